@@ -1,0 +1,130 @@
+//! The service configuration: one typed struct, parsed by clap from flags or `DRAMA_*` environment variables
+//! and passed down as is.
+
+use std::{net::SocketAddr, time::Duration};
+
+use clap::Args;
+
+/// Everything `drama serve` can be told. Every flag has a `DRAMA_*` environment twin.
+#[derive(Debug, Clone, Args)]
+pub struct ServeConfig {
+    /// Address of the REST/JSON server (also serves /metrics, /healthz, /readyz).
+    #[arg(long, env = "DRAMA_HTTP_ADDR", default_value = "0.0.0.0:8080")]
+    pub http_addr: SocketAddr,
+
+    /// Address of the gRPC server (drama.v1.PlannerService, grpc.health.v1, server reflection).
+    #[arg(long, env = "DRAMA_GRPC_ADDR", default_value = "0.0.0.0:50051")]
+    pub grpc_addr: SocketAddr,
+
+    /// Planner used when a request names none.
+    #[arg(long, env = "DRAMA_DEFAULT_PLANNER", default_value = "constant-velocity")]
+    pub default_planner: String,
+
+    /// Largest request accepted, in bytes: the REST body limit and the gRPC message limit.
+    #[arg(long, env = "DRAMA_MAX_REQUEST_BYTES", default_value_t = 64 * 1024 * 1024)]
+    pub max_request_bytes: usize,
+
+    /// Most LiDAR points accepted in one sweep.
+    #[arg(long, env = "DRAMA_MAX_LIDAR_POINTS", default_value_t = 1_000_000)]
+    pub max_lidar_points: usize,
+
+    /// Most pixels accepted in one decoded camera image (guards against decompression bombs).
+    #[arg(long, env = "DRAMA_MAX_IMAGE_PIXELS", default_value_t = 4096 * 4096)]
+    pub max_image_pixels: usize,
+
+    /// Most camera images in one scene.
+    #[arg(long, env = "DRAMA_MAX_CAMERAS", default_value_t = 8)]
+    pub max_cameras: usize,
+
+    /// Most agents in one scoring context.
+    #[arg(long, env = "DRAMA_MAX_AGENTS", default_value_t = 2_000)]
+    pub max_agents: usize,
+
+    /// Most map polygons in one scoring context.
+    #[arg(long, env = "DRAMA_MAX_POLYGONS", default_value_t = 20_000)]
+    pub max_polygons: usize,
+
+    /// Largest batch a model worker runs.
+    #[arg(long, env = "DRAMA_MAX_BATCH_SIZE", default_value_t = 8)]
+    pub max_batch_size: usize,
+
+    /// How long the batcher waits for more requests once the first of a batch arrived, ms (0 = greedy).
+    #[arg(long, env = "DRAMA_MAX_BATCH_DELAY_MS", default_value_t = 2)]
+    pub max_batch_delay_ms: u64,
+
+    /// Most requests waiting in one planner's queue; more are refused with RESOURCE_EXHAUSTED / 429.
+    #[arg(long, env = "DRAMA_MAX_QUEUE_SIZE", default_value_t = 64)]
+    pub max_queue_size: usize,
+
+    /// Most requests admitted at once (queued, running or being scored), over all planners.
+    #[arg(long, env = "DRAMA_MAX_INFLIGHT", default_value_t = 256)]
+    pub max_inflight: usize,
+
+    /// Model workers: each is an OS thread with its own replica of the model (weights shared).
+    #[arg(long, env = "DRAMA_WORKERS", default_value_t = 1)]
+    pub workers: usize,
+
+    /// Compute threads per model worker (0 = the cores divided by the workers).
+    #[arg(long, env = "DRAMA_THREADS_PER_WORKER", default_value_t = 0)]
+    pub threads_per_worker: usize,
+
+    /// Worker threads of the CPU pool for rule-based planners, feature building and PDM scoring (0 = cores).
+    #[arg(long, env = "DRAMA_CPU_THREADS", default_value_t = 0)]
+    pub cpu_threads: usize,
+
+    /// Deadline of a request that sets none, ms.
+    #[arg(long, env = "DRAMA_DEFAULT_TIMEOUT_MS", default_value_t = 10_000)]
+    pub default_timeout_ms: u64,
+
+    /// After SIGTERM: how long to keep serving while reporting not-ready, so load balancers stop routing, ms.
+    #[arg(long, env = "DRAMA_DRAIN_GRACE_MS", default_value_t = 5_000)]
+    pub drain_grace_ms: u64,
+
+    /// After the grace period: how long queued and running work may take before it is answered UNAVAILABLE, ms.
+    #[arg(long, env = "DRAMA_SHUTDOWN_TIMEOUT_MS", default_value_t = 20_000)]
+    pub shutdown_timeout_ms: u64,
+
+    /// Log as JSON lines instead of human-readable text.
+    #[arg(long, env = "DRAMA_LOG_JSON", default_value_t = false)]
+    pub log_json: bool,
+}
+
+impl ServeConfig {
+    /// The configuration `drama serve` runs with when given no flags.
+    pub fn defaults() -> Self {
+        #[derive(clap::Parser)]
+        struct Wrapper {
+            #[command(flatten)]
+            cfg: ServeConfig,
+        }
+        <Wrapper as clap::Parser>::parse_from(["drama"]).cfg
+    }
+
+    /// The batch delay as a duration.
+    pub fn max_batch_delay(&self) -> Duration {
+        Duration::from_millis(self.max_batch_delay_ms)
+    }
+
+    /// The default request deadline as a duration.
+    pub fn default_timeout(&self) -> Duration {
+        Duration::from_millis(self.default_timeout_ms)
+    }
+
+    /// Compute threads per model worker after resolving 0 to cores / workers (at least 1).
+    pub fn resolved_threads_per_worker(&self) -> usize {
+        if self.threads_per_worker > 0 {
+            return self.threads_per_worker;
+        }
+        (available_cores() / self.workers.max(1)).max(1)
+    }
+
+    /// CPU pool threads after resolving 0 to the number of cores.
+    pub fn resolved_cpu_threads(&self) -> usize {
+        if self.cpu_threads > 0 { self.cpu_threads } else { available_cores() }
+    }
+}
+
+/// Cores this process may use.
+pub fn available_cores() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}

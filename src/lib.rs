@@ -1,0 +1,12 @@
+//! DRAMA planning service: NAVSIM's end-to-end planners (DRAMA, TransFuser and baselines) served over gRPC and
+//! REST, with NAVSIM's PDM Score.
+//!
+//! Folders follow the request path: [`api`] turns untrusted wire messages into validated [`scene`] types,
+//! [`planner`] holds the planners behind one trait, [`serve`] runs the queue, the batcher, the worker pools
+//! and both servers, and [`config`] is the one typed configuration passed down from the command line.
+
+pub mod api;
+pub mod config;
+pub mod planner;
+pub mod scene;
+pub mod serve;

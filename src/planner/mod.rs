@@ -1,0 +1,142 @@
+//! The planners behind one trait, so the server, the CLI and the batcher call DRAMA, PDM-Closed and the
+//! baselines the same way.
+
+pub mod constant_velocity;
+
+use std::{collections::BTreeMap, sync::Arc};
+
+use crate::scene::{
+    scoring::{ScoringScene, Trajectory},
+    sensors::EgoStatus,
+};
+
+/// What a planner reads from a scene, so requests that lack it are refused before any work.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct PlannerNeeds {
+    /// Cameras and LiDAR.
+    pub sensors: bool,
+    /// `scene.scoring` (map, route, agents).
+    pub scoring: bool,
+}
+
+/// A learned planner's model: variant, size, weights.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ModelDescription {
+    /// The variant name (`drama`, `transfuser`, ...).
+    pub variant: String,
+    /// Exact parameter count.
+    pub parameters: u64,
+    /// Where the weights came from (`seeded-init:<seed>` or a path).
+    pub weights_source: String,
+    /// SHA-256 of the weights, hex.
+    pub weights_sha256: String,
+    /// The model config as JSON.
+    pub config_json: String,
+}
+
+/// What a planner says about itself.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannerInfo {
+    /// Name clients put in `options.planner`.
+    pub name: String,
+    /// One line for people.
+    pub description: String,
+    /// What it reads.
+    pub needs: PlannerNeeds,
+    /// The model, for learned planners.
+    pub model: Option<ModelDescription>,
+    /// Whether batches larger than one run faster per sample (model planners); rule-based ones get batch 1.
+    pub batches: bool,
+}
+
+/// One scene, as a planner sees it.
+#[derive(Debug, Clone)]
+pub struct PlanInput {
+    /// Ego status (velocity, acceleration, command).
+    pub status: EgoStatus,
+    /// The scoring part, for planners that need the map (PDM-Closed).
+    pub scoring: Option<Arc<ScoringScene>>,
+}
+
+/// A planner's failure on one scene or one batch.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum PlanError {
+    /// The scene cannot be planned (e.g. no route); the client's fault.
+    #[error("{0}")]
+    Unplannable(String),
+    /// Something broke inside the planner.
+    #[error("{0}")]
+    Internal(String),
+}
+
+/// A planner. Implementations are immutable and shared by every worker thread.
+pub trait Planner: Send + Sync + 'static {
+    /// Name, needs and model description.
+    fn info(&self) -> PlannerInfo;
+
+    /// Plans one scene.
+    fn plan(&self, input: &PlanInput) -> Result<Trajectory, PlanError>;
+
+    /// Plans a batch; answer `i` belongs to input `i`. Model planners override this to run one forward pass.
+    fn plan_batch(&self, inputs: &[PlanInput]) -> Vec<Result<Trajectory, PlanError>> {
+        inputs.iter().map(|i| self.plan(i)).collect()
+    }
+
+    /// An input for the warm-up batch run before the server reports ready.
+    fn warmup_input(&self) -> Option<PlanInput> {
+        Some(PlanInput {
+            status: EgoStatus {
+                command: crate::scene::sensors::DrivingCommand::Straight,
+                velocity: [5.0, 0.0],
+                acceleration: [0.0, 0.0],
+            },
+            scoring: None,
+        })
+    }
+}
+
+/// The planners a server or CLI run can use, by name, with a default.
+#[derive(Clone)]
+pub struct Planners {
+    by_name: BTreeMap<String, Arc<dyn Planner>>,
+    default: String,
+}
+
+impl Planners {
+    /// A registry of `planners` whose default is `default` (which must be one of them).
+    pub fn new(planners: Vec<Arc<dyn Planner>>, default: &str) -> anyhow::Result<Self> {
+        let by_name: BTreeMap<_, _> = planners.into_iter().map(|p| (p.info().name, p)).collect();
+        anyhow::ensure!(
+            by_name.contains_key(default),
+            "default planner {default:?} is not loaded (have: {})",
+            by_name.keys().cloned().collect::<Vec<_>>().join(", ")
+        );
+        Ok(Self { by_name, default: default.to_string() })
+    }
+
+    /// The built-in planners that need no model weights.
+    pub fn builtin() -> Vec<Arc<dyn Planner>> {
+        vec![Arc::new(constant_velocity::ConstantVelocity::default())]
+    }
+
+    /// Resolves a requested name (empty = default) to the planner's name and planner.
+    pub fn resolve(&self, name: &str) -> Result<(&str, &Arc<dyn Planner>), String> {
+        let key = if name.is_empty() { self.default.as_str() } else { name };
+        self.by_name.get_key_value(key).map(|(k, p)| (k.as_str(), p)).ok_or_else(|| {
+            format!(
+                "unknown planner {key:?}; available: {}",
+                self.by_name.keys().cloned().collect::<Vec<_>>().join(", ")
+            )
+        })
+    }
+
+    /// The default planner's name.
+    pub fn default_name(&self) -> &str {
+        &self.default
+    }
+
+    /// All planners, by name.
+    pub fn iter(&self) -> impl Iterator<Item = (&str, &Arc<dyn Planner>)> {
+        self.by_name.iter().map(|(k, v)| (k.as_str(), v))
+    }
+}

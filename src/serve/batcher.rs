@@ -1,0 +1,322 @@
+//! One planner's pool: a bounded queue owned by one batcher task, which forms a batch whenever a worker is
+//! free (up to `max_batch_size`, waiting at most `max_batch_delay` after the oldest request for more), and N
+//! worker OS threads that run the planner, each in its own compute thread pool.
+//!
+//! Cancelled requests (the caller dropped its answer channel) and expired ones are skipped before inference;
+//! a panic inside a batch fails only that batch and the worker carries on.
+
+use std::{
+    panic::AssertUnwindSafe,
+    sync::{
+        Arc,
+        atomic::{AtomicBool, Ordering},
+    },
+    time::{Duration, Instant},
+};
+
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc, oneshot, watch};
+
+use super::{errors::ServiceError, metrics::Metrics};
+use crate::{
+    planner::{PlanError, PlanInput, Planner},
+    scene::scoring::Trajectory,
+};
+
+/// Sizing of one planner pool.
+#[derive(Debug, Clone)]
+pub struct PoolConfig {
+    /// Worker OS threads.
+    pub workers: usize,
+    /// Compute threads inside each worker.
+    pub threads_per_worker: usize,
+    /// Largest batch.
+    pub max_batch_size: usize,
+    /// Longest wait for a fuller batch, measured from the oldest queued request.
+    pub max_batch_delay: Duration,
+    /// Most queued requests.
+    pub max_queue_size: usize,
+}
+
+/// One queued request.
+pub struct Job {
+    /// What to plan.
+    pub input: PlanInput,
+    /// When the answer is no longer wanted.
+    pub deadline: Instant,
+    /// When it was queued.
+    pub enqueued: Instant,
+    /// Where the answer goes.
+    pub reply: oneshot::Sender<Result<JobOutput, ServiceError>>,
+}
+
+/// A planned request with its timings.
+#[derive(Debug, Clone)]
+pub struct JobOutput {
+    /// The plan.
+    pub trajectory: Trajectory,
+    /// Time from queueing to the start of its batch.
+    pub queue_wait: Duration,
+    /// Duration of the batch it ran in.
+    pub inference: Duration,
+    /// Size of that batch.
+    pub batch_size: usize,
+}
+
+struct WorkItem {
+    jobs: Vec<Job>,
+    _permit: OwnedSemaphorePermit,
+}
+
+/// A running pool for one planner.
+pub struct PlannerPool {
+    name: String,
+    tx: mpsc::Sender<Job>,
+    closing: watch::Sender<bool>,
+    aborted: Arc<AtomicBool>,
+    metrics: Metrics,
+    idle: Arc<Semaphore>,
+    workers: usize,
+}
+
+impl PlannerPool {
+    /// Starts the batcher task (on the current tokio runtime) and the worker threads.
+    pub fn start(planner: Arc<dyn Planner>, cfg: PoolConfig, metrics: Metrics) -> anyhow::Result<Self> {
+        let name = planner.info().name;
+        let workers = cfg.workers.max(1);
+        let (tx, rx) = mpsc::channel(cfg.max_queue_size.max(1));
+        let (closing, closing_rx) = watch::channel(false);
+        let idle = Arc::new(Semaphore::new(workers));
+        let aborted = Arc::new(AtomicBool::new(false));
+        let (work_tx, work_rx) = crossbeam_channel::unbounded::<WorkItem>();
+        for w in 0..workers {
+            let compute = rayon::ThreadPoolBuilder::new()
+                .num_threads(cfg.threads_per_worker.max(1))
+                .thread_name(move |i| format!("{w}-compute-{i}"))
+                .build()?;
+            let ctx = WorkerCtx {
+                name: name.clone(),
+                planner: planner.clone(),
+                rx: work_rx.clone(),
+                metrics: metrics.clone(),
+                aborted: aborted.clone(),
+                compute,
+            };
+            std::thread::Builder::new().name(format!("{name}-worker-{w}")).spawn(move || ctx.run())?;
+        }
+        let batcher = Batcher {
+            name: name.clone(),
+            rx,
+            closing: closing_rx,
+            idle: idle.clone(),
+            work_tx,
+            metrics: metrics.clone(),
+            max_batch_size: cfg.max_batch_size.max(1),
+            max_batch_delay: cfg.max_batch_delay,
+            aborted: aborted.clone(),
+        };
+        tokio::spawn(batcher.run());
+        Ok(Self { name, tx, closing, aborted, metrics, idle, workers })
+    }
+
+    /// Queues a request, or refuses it at once when the queue is full or closed.
+    pub fn submit(&self, job: Job) -> Result<(), ServiceError> {
+        match self.tx.try_send(job) {
+            Ok(()) => {
+                self.metrics.queue_depth.with_label_values(&[&self.name]).inc();
+                Ok(())
+            }
+            Err(mpsc::error::TrySendError::Full(_)) => {
+                self.metrics.reject("queue_full");
+                Err(ServiceError::Overloaded { reason: "queue full", retry_after: Duration::from_millis(100) })
+            }
+            Err(mpsc::error::TrySendError::Closed(_)) => {
+                self.metrics.reject("unavailable");
+                Err(ServiceError::Unavailable { reason: "shutting down".into() })
+            }
+        }
+    }
+
+    /// Stops accepting; queued requests still run.
+    pub fn close(&self) {
+        let _ = self.closing.send(true);
+    }
+
+    /// Answers everything still queued or not yet started with UNAVAILABLE.
+    pub fn abort(&self) {
+        self.aborted.store(true, Ordering::SeqCst);
+        self.close();
+    }
+
+    /// Whether no request is queued and every worker is idle.
+    pub fn is_idle(&self) -> bool {
+        self.tx.capacity() == self.tx.max_capacity() && self.idle.available_permits() == self.workers
+    }
+}
+
+struct Batcher {
+    name: String,
+    rx: mpsc::Receiver<Job>,
+    closing: watch::Receiver<bool>,
+    idle: Arc<Semaphore>,
+    work_tx: crossbeam_channel::Sender<WorkItem>,
+    metrics: Metrics,
+    max_batch_size: usize,
+    max_batch_delay: Duration,
+    aborted: Arc<AtomicBool>,
+}
+
+impl Batcher {
+    async fn recv(&mut self) -> Option<Job> {
+        loop {
+            if *self.closing.borrow() {
+                self.rx.close();
+            }
+            tokio::select! {
+                job = self.rx.recv() => {
+                    if job.is_some() {
+                        self.metrics.queue_depth.with_label_values(&[&self.name]).dec();
+                    }
+                    return job;
+                }
+                changed = self.closing.changed() => {
+                    if changed.is_err() {
+                        // The pool handle is gone: stop accepting, drain what is queued.
+                        self.rx.close();
+                    }
+                }
+            }
+        }
+    }
+
+    /// Keeps a job if it is still wanted; answers or drops it otherwise.
+    fn admit(&self, job: Job, batch: &mut Vec<Job>) {
+        if job.reply.is_closed() {
+            self.metrics.reject("cancelled");
+        } else if self.aborted.load(Ordering::SeqCst) {
+            self.metrics.reject("unavailable");
+            let _ = job.reply.send(Err(ServiceError::Unavailable { reason: "shutting down".into() }));
+        } else if Instant::now() >= job.deadline {
+            self.metrics.reject("deadline");
+            let waited = job.enqueued.elapsed();
+            let _ = job.reply.send(Err(ServiceError::DeadlineExceeded(waited)));
+        } else {
+            batch.push(job);
+        }
+    }
+
+    async fn run(mut self) {
+        loop {
+            // A batch is formed only once a worker is free, so requests accumulate in the queue meanwhile.
+            let Ok(permit) = self.idle.clone().acquire_owned().await else { return };
+            let mut batch = Vec::with_capacity(self.max_batch_size);
+            let Some(first) = self.recv().await else { return };
+            let window_end = first.enqueued + self.max_batch_delay;
+            self.admit(first, &mut batch);
+            while batch.len() < self.max_batch_size {
+                // Take what is already queued without waiting, then wait out the window for more.
+                match self.rx.try_recv() {
+                    Ok(job) => {
+                        self.metrics.queue_depth.with_label_values(&[&self.name]).dec();
+                        self.admit(job, &mut batch);
+                        continue;
+                    }
+                    Err(mpsc::error::TryRecvError::Disconnected) => break,
+                    Err(mpsc::error::TryRecvError::Empty) => {}
+                }
+                if batch.is_empty() || Instant::now() >= window_end {
+                    break;
+                }
+                match tokio::time::timeout_at(window_end.into(), self.recv()).await {
+                    Ok(Some(job)) => self.admit(job, &mut batch),
+                    Ok(None) | Err(_) => break,
+                }
+            }
+            if batch.is_empty() {
+                continue;
+            }
+            if self.work_tx.send(WorkItem { jobs: batch, _permit: permit }).is_err() {
+                return;
+            }
+        }
+    }
+}
+
+struct WorkerCtx {
+    name: String,
+    planner: Arc<dyn Planner>,
+    rx: crossbeam_channel::Receiver<WorkItem>,
+    metrics: Metrics,
+    aborted: Arc<AtomicBool>,
+    compute: rayon::ThreadPool,
+}
+
+impl WorkerCtx {
+    fn run(self) {
+        while let Ok(item) = self.rx.recv() {
+            self.run_batch(item);
+        }
+    }
+
+    fn run_batch(&self, item: WorkItem) {
+        let mut jobs = Vec::with_capacity(item.jobs.len());
+        for job in item.jobs {
+            if job.reply.is_closed() {
+                self.metrics.reject("cancelled");
+            } else if self.aborted.load(Ordering::SeqCst) {
+                self.metrics.reject("unavailable");
+                let _ = job.reply.send(Err(ServiceError::Unavailable { reason: "shutting down".into() }));
+            } else {
+                jobs.push(job);
+            }
+        }
+        if jobs.is_empty() {
+            return;
+        }
+        let n = jobs.len();
+        let started = Instant::now();
+        let inputs: Vec<PlanInput> = jobs.iter().map(|j| j.input.clone()).collect();
+        let planner = &self.planner;
+        let result =
+            std::panic::catch_unwind(AssertUnwindSafe(|| self.compute.install(|| planner.plan_batch(&inputs))));
+        let inference = started.elapsed();
+        self.metrics.batch_size.with_label_values(&[&self.name]).observe(n as f64);
+        self.metrics.observe_stage("inference", inference.as_secs_f64());
+        let outcome = match result {
+            Ok(outputs) if outputs.len() == n => {
+                self.metrics.batches.with_label_values(&[&self.name, "ok"]).inc();
+                for (job, out) in jobs.into_iter().zip(outputs) {
+                    let queue_wait = started.saturating_duration_since(job.enqueued);
+                    let answer = match out {
+                        Ok(trajectory) if Instant::now() < job.deadline => {
+                            Ok(JobOutput { trajectory, queue_wait, inference, batch_size: n })
+                        }
+                        Ok(_) => Err(ServiceError::DeadlineExceeded(job.enqueued.elapsed())),
+                        Err(PlanError::Unplannable(why)) => Err(ServiceError::FailedPrecondition(why)),
+                        Err(PlanError::Internal(why)) => Err(ServiceError::Internal(why)),
+                    };
+                    let _ = job.reply.send(answer);
+                }
+                return;
+            }
+            Ok(outputs) => {
+                self.metrics.batches.with_label_values(&[&self.name, "error"]).inc();
+                format!("planner returned {} answers for a batch of {n}", outputs.len())
+            }
+            Err(panic) => {
+                self.metrics.batches.with_label_values(&[&self.name, "panic"]).inc();
+                // The worker's state is only the immutable planner, so carrying on is a clean restart.
+                self.metrics.worker_restarts.with_label_values(&[&self.name]).inc();
+                let msg = panic
+                    .downcast_ref::<String>()
+                    .map(String::as_str)
+                    .or_else(|| panic.downcast_ref::<&str>().copied())
+                    .unwrap_or("panic");
+                tracing::error!(planner = %self.name, "worker panicked in a batch of {n}: {msg}; restarting");
+                format!("planner panicked: {msg}")
+            }
+        };
+        for job in jobs {
+            let _ = job.reply.send(Err(ServiceError::Internal(outcome.clone())));
+        }
+    }
+}

@@ -1,0 +1,16 @@
+//! The running service: planner pools (queue, batcher, workers), the service functions, both servers, metrics
+//! and shutdown.
+
+pub mod batcher;
+pub mod errors;
+pub mod grpc;
+pub mod http;
+pub mod metrics;
+pub mod scoring;
+pub mod server;
+pub mod service;
+pub mod shutdown;
+
+pub use errors::ServiceError;
+pub use server::{Running, start};
+pub use service::{CallContext, Service};

@@ -1,0 +1,416 @@
+//! The service functions both surfaces (and `drama plan`) call: admission, validation, features, the planner
+//! pools, scoring and the response with its stage timings. gRPC and HTTP only translate in and out.
+
+use std::{
+    collections::HashMap,
+    sync::{
+        Arc,
+        atomic::{AtomicBool, Ordering},
+    },
+    time::{Duration, Instant},
+};
+
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot, watch};
+
+use super::{
+    batcher::{Job, PlannerPool, PoolConfig},
+    errors::ServiceError,
+    metrics::Metrics,
+};
+use crate::{
+    api::{self, Limits, pb},
+    config::ServeConfig,
+    planner::{PlanInput, PlannerInfo, Planners},
+};
+
+/// Where a call came from and what deadline its transport set.
+#[derive(Debug, Clone, Copy)]
+pub struct CallContext {
+    /// `grpc` or `http` (metric label).
+    pub protocol: &'static str,
+    /// The transport's deadline (gRPC `grpc-timeout`, HTTP `x-request-timeout-ms`), if any.
+    pub deadline: Option<Instant>,
+}
+
+struct Inner {
+    cfg: ServeConfig,
+    limits: Limits,
+    planners: Planners,
+    pools: HashMap<String, PlannerPool>,
+    metrics: Metrics,
+    inflight: Arc<Semaphore>,
+    cpu: rayon::ThreadPool,
+    ready: watch::Sender<bool>,
+    draining: AtomicBool,
+}
+
+/// The planning service. Cheap to clone; all clones share one state.
+#[derive(Clone)]
+pub struct Service {
+    inner: Arc<Inner>,
+}
+
+/// A request's hold on an in-flight slot; released when the answer is sent.
+struct Admission {
+    _permit: OwnedSemaphorePermit,
+    metrics: Metrics,
+}
+
+impl Drop for Admission {
+    fn drop(&mut self) {
+        self.metrics.inflight.dec();
+    }
+}
+
+impl Service {
+    /// Builds the pools for `planners` (on the current tokio runtime). The service is not ready until
+    /// [`Service::warm_up`] has run.
+    pub fn new(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Self> {
+        let names: Vec<String> = planners.iter().map(|(n, _)| n.to_string()).collect();
+        let metrics = Metrics::new(&names);
+        let cpu_threads = cfg.resolved_cpu_threads();
+        let cpu = rayon::ThreadPoolBuilder::new()
+            .num_threads(cpu_threads)
+            .thread_name(|i| format!("cpu-{i}"))
+            .build()?;
+        let mut pools = HashMap::new();
+        for (name, planner) in planners.iter() {
+            let info = planner.info();
+            // Model planners get the configured workers and batching; rule-based ones a batch-1 pool sized to
+            // the CPU pool, so a slow scene never holds up others.
+            let pool_cfg = if info.batches {
+                PoolConfig {
+                    workers: cfg.workers,
+                    threads_per_worker: cfg.resolved_threads_per_worker(),
+                    max_batch_size: cfg.max_batch_size,
+                    max_batch_delay: cfg.max_batch_delay(),
+                    max_queue_size: cfg.max_queue_size,
+                }
+            } else {
+                PoolConfig {
+                    workers: cpu_threads,
+                    threads_per_worker: 1,
+                    max_batch_size: 1,
+                    max_batch_delay: Duration::ZERO,
+                    max_queue_size: cfg.max_queue_size,
+                }
+            };
+            pools.insert(name.to_string(), PlannerPool::start(planner.clone(), pool_cfg, metrics.clone())?);
+            metrics.model_loaded.with_label_values(&[name]).set(1);
+        }
+        let limits = Limits {
+            max_lidar_points: cfg.max_lidar_points,
+            max_cameras: cfg.max_cameras,
+            max_image_pixels: cfg.max_image_pixels,
+            max_agents: cfg.max_agents,
+            max_polygons: cfg.max_polygons,
+        };
+        let (ready, _) = watch::channel(false);
+        let svc = Self {
+            inner: Arc::new(Inner {
+                inflight: Arc::new(Semaphore::new(cfg.max_inflight.max(1))),
+                cfg,
+                limits,
+                planners,
+                pools,
+                metrics,
+                cpu,
+                ready,
+                draining: AtomicBool::new(false),
+            }),
+        };
+        Ok(svc)
+    }
+
+    /// Builds the service and warms it up: ready when this returns.
+    pub async fn start(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Self> {
+        let svc = Self::new(cfg, planners)?;
+        svc.warm_up().await?;
+        Ok(svc)
+    }
+
+    /// Runs a warm-up batch through every planner's pool, then reports ready.
+    pub async fn warm_up(&self) -> anyhow::Result<()> {
+        for (name, planner) in self.inner.planners.iter() {
+            let Some(input) = planner.warmup_input() else { continue };
+            let started = Instant::now();
+            let (tx, rx) = oneshot::channel();
+            let deadline = Instant::now() + Duration::from_secs(600);
+            self.pool(name)?.submit(Job { input, deadline, enqueued: Instant::now(), reply: tx })?;
+            rx.await
+                .map_err(|_| anyhow::anyhow!("warm-up of {name} got no answer"))?
+                .map_err(|e| anyhow::anyhow!("warm-up of {name} failed: {e}"))?;
+            let secs = started.elapsed().as_secs_f64();
+            self.inner.metrics.warmup_duration.with_label_values(&[name]).set(secs);
+            tracing::info!(planner = name, seconds = secs, "warm-up batch done");
+        }
+        self.set_ready(true);
+        Ok(())
+    }
+
+    fn pool(&self, name: &str) -> Result<&PlannerPool, ServiceError> {
+        self.inner
+            .pools
+            .get(name)
+            .ok_or_else(|| ServiceError::Internal(format!("no pool for planner {name}")))
+    }
+
+    /// The metrics registry.
+    pub fn metrics(&self) -> &Metrics {
+        &self.inner.metrics
+    }
+
+    /// The configuration the service runs with.
+    pub fn config(&self) -> &ServeConfig {
+        &self.inner.cfg
+    }
+
+    /// Whether the service is ready (warmed up, not draining).
+    pub fn is_ready(&self) -> bool {
+        *self.inner.ready.borrow()
+    }
+
+    /// A receiver of readiness changes (for the gRPC health reporter).
+    pub fn readiness(&self) -> watch::Receiver<bool> {
+        self.inner.ready.subscribe()
+    }
+
+    fn set_ready(&self, ready: bool) {
+        self.inner.ready.send_replace(ready);
+        self.inner.metrics.ready.set(i64::from(ready));
+    }
+
+    /// First step of a shutdown: report not-ready but keep serving.
+    pub fn begin_drain(&self) {
+        self.inner.draining.store(true, Ordering::SeqCst);
+        self.set_ready(false);
+    }
+
+    /// Stops accepting new planning work; queued and running batches finish.
+    pub fn close(&self) {
+        for pool in self.inner.pools.values() {
+            pool.close();
+        }
+    }
+
+    /// Answers everything still queued with UNAVAILABLE.
+    pub fn abort(&self) {
+        for pool in self.inner.pools.values() {
+            pool.abort();
+        }
+    }
+
+    /// Whether no request is in flight.
+    pub fn is_idle(&self) -> bool {
+        self.inner.inflight.available_permits() == self.inner.cfg.max_inflight.max(1)
+            && self.inner.pools.values().all(PlannerPool::is_idle)
+    }
+
+    fn admit(&self) -> Result<Admission, ServiceError> {
+        if !self.is_ready() {
+            self.inner.metrics.reject("unavailable");
+            let reason = if self.inner.draining.load(Ordering::SeqCst) { "draining" } else { "not ready" };
+            return Err(ServiceError::Unavailable { reason: reason.into() });
+        }
+        match self.inner.inflight.clone().try_acquire_owned() {
+            Ok(permit) => {
+                self.inner.metrics.inflight.inc();
+                Ok(Admission { _permit: permit, metrics: self.inner.metrics.clone() })
+            }
+            Err(_) => {
+                self.inner.metrics.reject("inflight_limit");
+                Err(ServiceError::Overloaded {
+                    reason: "too many requests in flight",
+                    retry_after: Duration::from_millis(100),
+                })
+            }
+        }
+    }
+
+    fn deadline(&self, ctx: &CallContext, own: Option<Duration>, start: Instant) -> Instant {
+        let mut d = start + self.inner.cfg.default_timeout();
+        if let Some(t) = own {
+            d = d.min(start + t);
+        }
+        if let Some(t) = ctx.deadline {
+            d = d.min(t);
+        }
+        d
+    }
+
+    fn invalid(&self, v: Vec<crate::scene::FieldViolation>) -> ServiceError {
+        self.inner.metrics.reject("invalid");
+        ServiceError::InvalidArgument(v)
+    }
+
+    /// Runs `f` on the CPU pool (features, scoring), off the tokio reactor.
+    async fn offload<T: Send + 'static>(
+        &self,
+        f: impl FnOnce() -> T + Send + 'static,
+    ) -> Result<T, ServiceError> {
+        let (tx, rx) = oneshot::channel();
+        self.inner.cpu.spawn(move || {
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+            let _ = tx.send(r);
+        });
+        match rx.await {
+            Ok(Ok(v)) => Ok(v),
+            Ok(Err(_)) => Err(ServiceError::Internal("a CPU task panicked".into())),
+            Err(_) => Err(ServiceError::Internal("a CPU task was dropped".into())),
+        }
+    }
+
+    /// Plans one scene (and scores it when asked).
+    pub async fn plan(&self, req: pb::PlanRequest, ctx: CallContext) -> Result<pb::PlanResponse, ServiceError> {
+        let start = Instant::now();
+        let _admission = self.admit()?;
+        let planners = &self.inner.planners;
+        let valid = api::convert::plan_request(req, &self.inner.limits, |name| {
+            planners.resolve(name).map(|(n, p)| (n.to_string(), p.info().needs))
+        })
+        .map_err(|v| self.invalid(v))?;
+        let decode = start.elapsed();
+        self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
+        let deadline = self.deadline(&ctx, valid.timeout, start);
+        let (_, planner) = planners.resolve(&valid.planner).map_err(ServiceError::Internal)?;
+        let info = planner.info();
+
+        let scoring = valid.scoring.map(Arc::new);
+        let input = PlanInput { status: valid.sensors.status, scoring: scoring.clone() };
+        let (tx, rx) = oneshot::channel();
+        self.pool(&valid.planner)?.submit(Job { input, deadline, enqueued: Instant::now(), reply: tx })?;
+        let out = match tokio::time::timeout_at(deadline.into(), rx).await {
+            Ok(Ok(answer)) => answer?,
+            Ok(Err(_)) => return Err(ServiceError::Internal("the worker dropped the request".into())),
+            Err(_) => {
+                self.inner.metrics.reject("deadline");
+                return Err(ServiceError::DeadlineExceeded(start.elapsed()));
+            }
+        };
+        self.inner.metrics.observe_stage("queue", out.queue_wait.as_secs_f64());
+
+        let mut scoring_ms = 0.0;
+        let score = match (valid.score, scoring) {
+            (true, Some(scene)) => {
+                let started = Instant::now();
+                let s = self.score_scene(scene, out.trajectory.clone(), deadline).await?;
+                scoring_ms = ms(started.elapsed());
+                Some(s)
+            }
+            _ => None,
+        };
+        let model = info.model.unwrap_or_default();
+        Ok(pb::PlanResponse {
+            request_id: valid.request_id,
+            trajectory: Some(api::convert::trajectory_to_pb(&out.trajectory)),
+            planner: info.name,
+            model_variant: model.variant,
+            weights_sha256: model.weights_sha256,
+            score,
+            timings: Some(pb::StageTimings {
+                decode_ms: ms(decode),
+                features_ms: 0.0,
+                queue_ms: ms(out.queue_wait),
+                inference_ms: ms(out.inference),
+                scoring_ms,
+                total_ms: ms(start.elapsed()),
+            }),
+            warnings: Vec::new(),
+            batch_size: out.batch_size as u32,
+        })
+    }
+
+    /// Scores a given trajectory on a scene.
+    pub async fn score(&self, req: pb::ScoreRequest, ctx: CallContext) -> Result<pb::ScoreResponse, ServiceError> {
+        let start = Instant::now();
+        let _admission = self.admit()?;
+        let valid = api::convert::score_request(req, &self.inner.limits).map_err(|v| self.invalid(v))?;
+        let decode = start.elapsed();
+        self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
+        let deadline = self.deadline(&ctx, valid.timeout, start);
+        let started = Instant::now();
+        let score = self.score_scene(Arc::new(valid.scoring), valid.trajectory, deadline).await?;
+        Ok(pb::ScoreResponse {
+            request_id: valid.request_id,
+            score: Some(score),
+            timings: Some(pb::StageTimings {
+                decode_ms: ms(decode),
+                scoring_ms: ms(started.elapsed()),
+                total_ms: ms(start.elapsed()),
+                ..Default::default()
+            }),
+        })
+    }
+
+    async fn score_scene(
+        &self,
+        scene: Arc<crate::scene::scoring::ScoringScene>,
+        trajectory: crate::scene::scoring::Trajectory,
+        deadline: Instant,
+    ) -> Result<pb::PdmScore, ServiceError> {
+        let started = Instant::now();
+        let work = self.offload(move || super::scoring::score(&scene, &trajectory));
+        let result = match tokio::time::timeout_at(deadline.into(), work).await {
+            Ok(r) => r??,
+            Err(_) => {
+                self.inner.metrics.reject("deadline");
+                return Err(ServiceError::DeadlineExceeded(started.elapsed()));
+            }
+        };
+        self.inner.metrics.observe_stage("scoring", started.elapsed().as_secs_f64());
+        self.inner.metrics.pdm_score.observe(result.score);
+        Ok(result)
+    }
+
+    fn planner_info(&self, info: PlannerInfo) -> pb::PlannerInfo {
+        let model = info.model.unwrap_or_default();
+        pb::PlannerInfo {
+            is_default: info.name == self.inner.planners.default_name(),
+            name: info.name,
+            description: info.description,
+            uses_sensors: info.needs.sensors,
+            needs_scoring_context: info.needs.scoring,
+            model_variant: model.variant,
+            parameters: model.parameters,
+            weights_source: model.weights_source,
+            weights_sha256: model.weights_sha256,
+            config_json: model.config_json,
+        }
+    }
+
+    /// The planners this server runs.
+    pub fn list_planners(&self) -> pb::ListPlannersResponse {
+        pb::ListPlannersResponse {
+            planners: self.inner.planners.iter().map(|(_, p)| self.planner_info(p.info())).collect(),
+            default_planner: self.inner.planners.default_name().to_string(),
+        }
+    }
+
+    /// Planners, model, weights, limits.
+    pub fn model_info(&self) -> pb::ModelInfo {
+        let cfg = &self.inner.cfg;
+        let listed = self.list_planners();
+        pb::ModelInfo {
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            planners: listed.planners,
+            default_planner: listed.default_planner,
+            limits: Some(pb::Limits {
+                max_request_bytes: cfg.max_request_bytes as u64,
+                max_lidar_points: cfg.max_lidar_points as u32,
+                max_cameras: cfg.max_cameras as u32,
+                max_agents: cfg.max_agents as u32,
+                max_polygons: cfg.max_polygons as u32,
+                max_batch_size: cfg.max_batch_size as u32,
+                max_queue_size: cfg.max_queue_size as u32,
+                default_timeout_ms: cfg.default_timeout_ms as u32,
+                max_image_pixels: cfg.max_image_pixels as u32,
+            }),
+            workers: cfg.workers as u32,
+            threads_per_worker: cfg.resolved_threads_per_worker() as u32,
+        }
+    }
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
