@@ -11,7 +11,8 @@ pub fn parse<T: DeserializeOwned>(body: &[u8]) -> Result<T, FieldViolation> {
     serde_path_to_error::deserialize(de).map_err(|err| {
         let path = snake_path(&err.path().to_string());
         let inner = err.into_inner();
-        let field = if path == "." { String::new() } else { path };
+        // serde_path_to_error writes `.` for the root and `?` for a position it could not name.
+        let field = path.trim_end_matches('?').trim_end_matches('.').to_string();
         FieldViolation::new(field, format!("malformed JSON: {inner}"))
     })
 }

@@ -1,0 +1,265 @@
+//! Black-box tests of the service: the real server on loopback, called with a real tonic client and a real
+//! HTTP client.
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+use drama::api::pb;
+use tonic::Code;
+
+#[tokio::test]
+async fn plan_over_grpc_and_http_agree() {
+    let running = start(test_config()).await;
+    let mut client = grpc(&running).await;
+    let g = client.plan(plan_request(3.0, 4.0)).await.expect("gRPC plan").into_inner();
+    let poses = g.trajectory.as_ref().unwrap().poses.clone();
+    assert_eq!(poses.len(), 8);
+    assert!((poses[7].x - 20.0).abs() < 1e-6);
+    assert_eq!(g.planner, "constant-velocity");
+    assert!(!g.request_id.is_empty());
+    assert!(g.timings.unwrap().total_ms > 0.0);
+
+    let (status, body) = post_json(&running, "/v1/plan", &plan_request(3.0, 4.0)).await;
+    assert_eq!(status, 200, "{body}");
+    let h: pb::PlanResponse = serde_json::from_value(body.clone()).expect("response is proto3 JSON");
+    assert_eq!(h.trajectory, g.trajectory);
+    // proto3 JSON: camelCase names.
+    assert!(body.get("requestId").is_some() && body.get("batchSize").is_some(), "{body}");
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn request_id_is_echoed() {
+    let running = start(test_config()).await;
+    let mut req = plan_request(1.0, 0.0);
+    req.request_id = "abc-123".into();
+    let mut client = grpc(&running).await;
+    assert_eq!(client.plan(req.clone()).await.unwrap().into_inner().request_id, "abc-123");
+    let (_, body) = post_json(&running, "/v1/plan", &req).await;
+    assert_eq!(body["requestId"], "abc-123");
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn model_info_and_planners() {
+    let running = start(test_config()).await;
+    let mut client = grpc(&running).await;
+    let info = client.get_model_info(pb::GetModelInfoRequest {}).await.unwrap().into_inner();
+    assert_eq!(info.default_planner, "constant-velocity");
+    assert!(info.planners.iter().any(|p| p.name == "constant-velocity" && p.is_default));
+    assert_eq!(info.limits.as_ref().unwrap().max_request_bytes, 64 * 1024 * 1024);
+    let list = client.list_planners(pb::ListPlannersRequest {}).await.unwrap().into_inner();
+    assert_eq!(list.planners.len(), info.planners.len());
+
+    for path in ["/v1/models", "/v1/info"] {
+        let resp = http().get(url(&running, path)).send().await.unwrap();
+        assert_eq!(resp.status(), 200);
+        let body: pb::ModelInfo = serde_json::from_value(resp.json().await.unwrap()).unwrap();
+        assert_eq!(body, info);
+    }
+    let resp = http().get(url(&running, "/v1/planners")).send().await.unwrap();
+    let body: pb::ListPlannersResponse = serde_json::from_value(resp.json().await.unwrap()).unwrap();
+    assert_eq!(body, list);
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn health_and_readiness() {
+    let running = start(test_config()).await;
+    assert_eq!(http().get(url(&running, "/healthz")).send().await.unwrap().status(), 200);
+    assert_eq!(http().get(url(&running, "/readyz")).send().await.unwrap().status(), 200);
+
+    let channel = tonic::transport::Channel::from_shared(format!("http://{}", running.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    for service in ["", "drama.v1.PlannerService"] {
+        let resp = health
+            .check(tonic_health::pb::HealthCheckRequest { service: service.into() })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(resp.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    }
+    running.service.begin_drain();
+    assert_eq!(http().get(url(&running, "/readyz")).send().await.unwrap().status(), 503);
+    // Health updates are pushed by a task; give it a moment.
+    let mut status = 0;
+    for _ in 0..50 {
+        status = health
+            .check(tonic_health::pb::HealthCheckRequest { service: "drama.v1.PlannerService".into() })
+            .await
+            .unwrap()
+            .into_inner()
+            .status;
+        if status == tonic_health::pb::health_check_response::ServingStatus::NotServing as i32 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(status, tonic_health::pb::health_check_response::ServingStatus::NotServing as i32);
+    // Draining refuses new work with UNAVAILABLE / 503.
+    let err = grpc(&running).await.plan(plan_request(1.0, 0.0)).await.unwrap_err();
+    assert_eq!(err.code(), Code::Unavailable);
+    let (status, body) = post_json(&running, "/v1/plan", &plan_request(1.0, 0.0)).await;
+    assert_eq!(status, 503);
+    assert_eq!(body["error"]["code"], "UNAVAILABLE");
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn reflection_lists_the_services() {
+    use tonic_reflection::pb::v1::{
+        ServerReflectionRequest, server_reflection_client::ServerReflectionClient,
+        server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+    };
+    let running = start(test_config()).await;
+    let channel = tonic::transport::Channel::from_shared(format!("http://{}", running.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut client = ServerReflectionClient::new(channel);
+    let req = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+    let mut stream = client.server_reflection_info(tokio_stream::iter([req])).await.unwrap().into_inner();
+    let resp = stream.message().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = resp.message_response else {
+        panic!("unexpected reflection answer: {resp:?}");
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(names.contains(&"drama.v1.PlannerService".to_string()), "{names:?}");
+    assert!(names.contains(&"grpc.health.v1.Health".to_string()), "{names:?}");
+
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::FileContainingSymbol("drama.v1.PlannerService".into())),
+    };
+    let mut stream = client.server_reflection_info(tokio_stream::iter([req])).await.unwrap().into_inner();
+    let resp = stream.message().await.unwrap().unwrap();
+    assert!(matches!(resp.message_response, Some(MessageResponse::FileDescriptorResponse(_))), "{resp:?}");
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn metrics_are_exposed_from_the_start_and_count_requests() {
+    let running = start(test_config()).await;
+    let text = http().get(url(&running, "/metrics")).send().await.unwrap().text().await.unwrap();
+    for name in [
+        "drama_requests_total",
+        "drama_request_duration_seconds",
+        "drama_stage_duration_seconds",
+        "drama_batch_size",
+        "drama_queue_depth",
+        "drama_inflight_requests",
+        "drama_rejections_total",
+        "drama_worker_restarts_total",
+        "drama_model_loaded",
+        "drama_ready",
+        "drama_pdm_score",
+        "drama_build_info",
+    ] {
+        assert!(text.contains(&format!("# TYPE {name} ")), "{name} missing before the first request");
+    }
+    let mut client = grpc(&running).await;
+    client.plan(plan_request(1.0, 0.0)).await.unwrap();
+    let _ = client.plan(pb::PlanRequest::default()).await.unwrap_err();
+    let text = http().get(url(&running, "/metrics")).send().await.unwrap().text().await.unwrap();
+    assert!(text.contains(r#"drama_requests_total{code="OK",method="plan",protocol="grpc"} 1"#), "{text}");
+    assert!(text.contains(r#"drama_requests_total{code="INVALID_ARGUMENT",method="plan",protocol="grpc"} 1"#));
+    assert!(text.contains(r#"drama_rejections_total{reason="invalid"} 1"#));
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn plan_stream_answers_in_order_and_survives_a_bad_request() {
+    let running = start(test_config()).await;
+    let mut client = grpc(&running).await;
+    let mut reqs = Vec::new();
+    for i in 0..20 {
+        let mut r = if i == 7 { pb::PlanRequest::default() } else { plan_request(f64::from(i), 0.0) };
+        r.request_id = format!("r{i}");
+        reqs.push(r);
+    }
+    let mut stream = client.plan_stream(tokio_stream::iter(reqs)).await.unwrap().into_inner();
+    let mut i = 0;
+    while let Some(msg) = stream.message().await.unwrap() {
+        assert_eq!(msg.request_id, format!("r{i}"));
+        match msg.result.unwrap() {
+            pb::plan_stream_response::Result::Plan(p) => {
+                assert_ne!(i, 7);
+                let last = p.trajectory.unwrap().poses[7].x;
+                assert!((last - 4.0 * f64::from(i)).abs() < 1e-4, "{i}: {last}");
+            }
+            pb::plan_stream_response::Result::Error(e) => {
+                assert_eq!(i, 7);
+                assert_eq!(e.code, "INVALID_ARGUMENT");
+                assert_eq!(e.details[0].field, "scene");
+            }
+        }
+        i += 1;
+    }
+    assert_eq!(i, 20);
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn oversized_requests_are_refused_on_both_surfaces() {
+    let mut cfg = test_config();
+    cfg.max_request_bytes = 64 * 1024;
+    let running = start(cfg).await;
+    let mut req = plan_request(1.0, 0.0);
+    req.scene.as_mut().unwrap().cameras.push(pb::CameraImage {
+        camera: pb::CameraId::CamF0 as i32,
+        encoding: pb::ImageEncoding::Jpeg as i32,
+        data: vec![0xFFu8; 100 * 1024].into(),
+        width: 0,
+        height: 0,
+    });
+    let err = grpc(&running).await.plan(req.clone()).await.unwrap_err();
+    assert_eq!(err.code(), Code::OutOfRange, "{err:?}");
+    let (status, body) = post_json(&running, "/v1/plan", &req).await;
+    assert_eq!(status, 413);
+    assert_eq!(body["error"]["code"], "OUT_OF_RANGE");
+    assert!(body["error"]["message"].as_str().unwrap().contains("65536"), "{body}");
+    // The server is fine afterwards.
+    grpc(&running).await.plan(plan_request(1.0, 0.0)).await.unwrap();
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn unknown_routes_and_methods_get_json_errors() {
+    let running = start(test_config()).await;
+    let resp = http().get(url(&running, "/v2/nothing")).send().await.unwrap();
+    assert_eq!(resp.status(), 404);
+    let body: serde_json::Value = resp.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "NOT_FOUND");
+    let resp = http().get(url(&running, "/v1/plan")).send().await.unwrap();
+    assert_eq!(resp.status(), 405);
+    let body: serde_json::Value = resp.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "UNIMPLEMENTED");
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn shutdown_is_clean_and_closes_the_ports() {
+    let running = start(test_config()).await;
+    let (http_addr, grpc_addr) = (running.http_addr, running.grpc_addr);
+    grpc(&running).await.plan(plan_request(1.0, 0.0)).await.unwrap();
+    running.shutdown();
+    tokio::time::timeout(Duration::from_secs(10), running.wait()).await.expect("shuts down in time").unwrap();
+    assert!(tokio::net::TcpStream::connect(http_addr).await.is_err());
+    assert!(tokio::net::TcpStream::connect(grpc_addr).await.is_err());
+}
