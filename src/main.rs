@@ -32,6 +32,36 @@ enum Command {
         #[command(flatten)]
         cfg: ServeConfig,
     },
+    /// Probe a running server: GET the URL, exit 0 on HTTP 200 (the container's HEALTHCHECK).
+    Healthcheck {
+        /// The URL to GET (plain http).
+        #[arg(long, default_value = "http://127.0.0.1:8080/readyz")]
+        url: String,
+        /// Give up after this many ms.
+        #[arg(long, default_value_t = 2000)]
+        timeout_ms: u64,
+    },
+}
+
+/// A dependency-free HTTP/1.1 GET: the runtime image has no curl.
+fn healthcheck(url: &str, timeout_ms: u64) -> anyhow::Result<ExitCode> {
+    use std::io::{Read, Write};
+    let rest = url.strip_prefix("http://").ok_or_else(|| anyhow::anyhow!("only http:// URLs: {url}"))?;
+    let (authority, path) = rest.split_once('/').map_or((rest, "/".to_string()), |(a, p)| (a, format!("/{p}")));
+    let timeout = std::time::Duration::from_millis(timeout_ms);
+    let addr = std::net::ToSocketAddrs::to_socket_addrs(authority)?
+        .next()
+        .ok_or_else(|| anyhow::anyhow!("cannot resolve {authority}"))?;
+    let mut stream = std::net::TcpStream::connect_timeout(&addr, timeout)?;
+    stream.set_read_timeout(Some(timeout))?;
+    stream.set_write_timeout(Some(timeout))?;
+    write!(stream, "GET {path} HTTP/1.1\r\nHost: {authority}\r\nConnection: close\r\n\r\n")?;
+    let mut head = [0u8; 64];
+    let n = stream.read(&mut head)?;
+    let status_line = String::from_utf8_lossy(&head[..n]);
+    let ok = status_line.split_whitespace().nth(1) == Some("200");
+    eprintln!("{url}: {}", status_line.lines().next().unwrap_or("no answer"));
+    Ok(if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
 }
 
 fn init_logging(json: bool) {
@@ -101,6 +131,7 @@ fn main() -> ExitCode {
             init_logging(cfg.log_json);
             plan(request, planner, cfg)
         }
+        Command::Healthcheck { url, timeout_ms } => healthcheck(&url, timeout_ms),
     };
     match result {
         Ok(code) => code,

@@ -1,0 +1,29 @@
+# Multi-stage build of the DRAMA planning service. Build from the repository root:
+#   docker build -f docker/Dockerfile -t drama-planner .
+# The build step is the one .ci/run runs (cargo build --release --locked --bin drama), so CI exercises it.
+# protox compiles the protos in pure Rust: no protoc, no downloads besides crates.io.
+
+FROM rust:1.95-bookworm AS build
+WORKDIR /src
+# Dependencies first, so that code changes do not rebuild the ~250 crates.
+COPY Cargo.toml Cargo.lock build.rs ./
+COPY proto proto
+RUN mkdir -p src benches && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
+    && for b in $(sed -n 's/^path = "benches\/\(.*\)"$/\1/p' Cargo.toml); do echo 'fn main() {}' > "benches/$b"; done \
+    && cargo build --release --locked --bin drama || true
+COPY . .
+RUN touch src/main.rs src/lib.rs && cargo build --release --locked --bin drama \
+    && strip target/release/drama
+
+FROM debian:bookworm-slim
+RUN groupadd --system --gid 10001 drama && useradd --system --uid 10001 --gid drama --no-create-home drama
+COPY --from=build /src/target/release/drama /usr/local/bin/drama
+USER drama:drama
+ENV DRAMA_HTTP_ADDR=0.0.0.0:8080 DRAMA_GRPC_ADDR=0.0.0.0:50051 RUST_LOG=info
+EXPOSE 8080 50051
+# Ready = weights loaded and a warm-up batch done; probed with the binary itself (no curl in the image).
+HEALTHCHECK --interval=10s --timeout=3s --start-period=120s --retries=3 \
+    CMD ["drama", "healthcheck", "--url", "http://127.0.0.1:8080/readyz"]
+STOPSIGNAL SIGTERM
+ENTRYPOINT ["drama"]
+CMD ["serve"]

@@ -1,0 +1,29 @@
+# The planning service and a Prometheus that scrapes it. From the repository root:
+#   docker compose -f docker/compose.yaml up --build
+# REST on :8080, gRPC on :50051, Prometheus UI on :9090.
+services:
+  planner:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    image: drama-planner:latest
+    ports:
+      - "8080:8080"
+      - "50051:50051"
+    environment:
+      RUST_LOG: info
+      DRAMA_DRAIN_GRACE_MS: "5000"
+      DRAMA_SHUTDOWN_TIMEOUT_MS: "20000"
+    # Longer than drain grace + shutdown timeout, so SIGKILL never cuts a drain short.
+    stop_grace_period: 30s
+    restart: unless-stopped
+
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    command: ["--config.file=/etc/prometheus/prometheus.yml"]
+    volumes:
+      - ./prometheus.yml:/etc/prometheus/prometheus.yml:ro
+    ports:
+      - "9090:9090"
+    depends_on:
+      - planner
