@@ -1,0 +1,65 @@
+#!/usr/bin/env python3
+"""Calls drama.v1.PlannerService/Plan from Python.
+
+    pip install grpcio grpcio-tools
+    python examples/python_client.py --request examples/plan_request.json [--target localhost:50051]
+
+The stubs are generated from proto/ at start-up with grpcio-tools, so they always match the server's contract.
+The request file is the REST body of POST /v1/plan (proto3 JSON), which the protobuf JSON parser reads as is.
+"""
+import argparse
+import importlib
+import pathlib
+import sys
+import tempfile
+
+import grpc
+from google.protobuf import json_format
+from grpc_tools import protoc
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+PROTO_DIR = ROOT / "proto"
+
+
+def compile_protos(out_dir: pathlib.Path) -> None:
+    import grpc_tools
+
+    include = pathlib.Path(grpc_tools.__file__).parent / "_proto"
+    files = [str(p.relative_to(PROTO_DIR)) for p in sorted(PROTO_DIR.rglob("*.proto"))]
+    rc = protoc.main(
+        ["protoc", f"-I{PROTO_DIR}", f"-I{include}", f"--python_out={out_dir}", f"--grpc_python_out={out_dir}"]
+        + files
+    )
+    if rc != 0:
+        sys.exit(f"protoc failed with {rc}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--request", type=pathlib.Path, default=ROOT / "examples" / "plan_request.json")
+    ap.add_argument("--target", default="localhost:50051")
+    ap.add_argument("--planner", default="", help="override options.planner")
+    ap.add_argument("--timeout", type=float, default=30.0, help="gRPC deadline, s")
+    args = ap.parse_args()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        compile_protos(pathlib.Path(tmp))
+        sys.path.insert(0, tmp)
+        planner_pb2 = importlib.import_module("drama.v1.planner_pb2")
+        planner_pb2_grpc = importlib.import_module("drama.v1.planner_pb2_grpc")
+
+        request = json_format.Parse(args.request.read_text(), planner_pb2.PlanRequest())
+        if args.planner:
+            request.options.planner = args.planner
+        options = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)]
+        with grpc.insecure_channel(args.target, options=options) as channel:
+            stub = planner_pb2_grpc.PlannerServiceStub(channel)
+            try:
+                response = stub.Plan(request, timeout=args.timeout)
+            except grpc.RpcError as err:
+                sys.exit(f"{err.code().name}: {err.details()}")
+        print(json_format.MessageToJson(response))
+
+
+if __name__ == "__main__":
+    main()
