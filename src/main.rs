@@ -32,6 +32,17 @@ enum Command {
         #[command(flatten)]
         cfg: ServeConfig,
     },
+    /// Drive a running server with load over gRPC or HTTP and print a JSON report.
+    Loadgen {
+        /// The request to send (proto3 JSON of drama.v1.PlanRequest); default: an ego-status-only scene.
+        #[arg(long)]
+        request: Option<PathBuf>,
+        /// Planner to ask for, overriding the request's options.planner.
+        #[arg(long)]
+        planner: Option<String>,
+        #[command(flatten)]
+        load: drama::loadgen::LoadConfig,
+    },
     /// Probe a running server: GET the URL, exit 0 on HTTP 200 (the container's HEALTHCHECK).
     Healthcheck {
         /// The URL to GET (plain http).
@@ -120,6 +131,32 @@ fn plan(request: PathBuf, planner: Option<String>, cfg: ServeConfig) -> anyhow::
     })
 }
 
+fn loadgen(request: Option<PathBuf>, planner: Option<String>, load: drama::loadgen::LoadConfig) -> anyhow::Result<ExitCode> {
+    let mut req = match request {
+        Some(path) => {
+            let body = std::fs::read(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            json::parse::<pb::PlanRequest>(&body).map_err(|v| anyhow::anyhow!("{}: {v}", path.display()))?
+        }
+        None => pb::PlanRequest {
+            scene: Some(pb::SceneBundle {
+                ego: Some(pb::EgoStatus {
+                    velocity: Some(pb::Vector2 { x: 5.0, y: 0.0 }),
+                    acceleration: Some(pb::Vector2 { x: 0.0, y: 0.0 }),
+                    driving_command: pb::DrivingCommand::Straight as i32,
+                }),
+                ..Default::default()
+            }),
+            ..Default::default()
+        },
+    };
+    if let Some(p) = planner {
+        req.options.get_or_insert_with(Default::default).planner = p;
+    }
+    let report = runtime()?.block_on(drama::loadgen::run(&load, req))?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(ExitCode::SUCCESS)
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
@@ -132,6 +169,7 @@ fn main() -> ExitCode {
             plan(request, planner, cfg)
         }
         Command::Healthcheck { url, timeout_ms } => healthcheck(&url, timeout_ms),
+        Command::Loadgen { request, planner, load } => loadgen(request, planner, load),
     };
     match result {
         Ok(code) => code,
