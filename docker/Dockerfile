@@ -4,6 +4,8 @@
 # protox compiles the protos in pure Rust: no protoc, no downloads besides crates.io.
 
 FROM rust:1.95-bookworm AS build
+# nasm: libjpeg-turbo's SIMD JPEG decoder (mozjpeg-sys), as .ci/run installs it.
+RUN apt-get update && apt-get install -y --no-install-recommends nasm && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 # Dependencies first, so that code changes do not rebuild the ~250 crates.
 COPY Cargo.toml Cargo.lock build.rs ./

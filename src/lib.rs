@@ -7,6 +7,7 @@
 
 pub mod api;
 pub mod config;
+pub mod features;
 pub mod loadgen;
 pub mod planner;
 pub mod scene;

@@ -43,6 +43,26 @@ enum Command {
         #[command(flatten)]
         load: drama::loadgen::LoadConfig,
     },
+    /// Build the network's input tensors for a REST-style request file, as the server does.
+    Features {
+        /// The request file (proto3 JSON of drama.v1.PlanRequest).
+        #[arg(long)]
+        request: PathBuf,
+        /// Where to write `camera_feature`, `lidar_feature` and `status_feature` (safetensors).
+        #[arg(long)]
+        output: PathBuf,
+        /// Also write the stitched camera and the LiDAR raster as PNGs into this folder.
+        #[arg(long)]
+        png: Option<PathBuf>,
+        /// Keep NAVSIM's ground-plane LiDAR channel (2 channels).
+        #[arg(long)]
+        lidar_ground_plane: bool,
+    },
+    /// Benchmarks: `features` (the whole feature path on a realistic bundle).
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
     /// Probe a running server: GET the URL, exit 0 on HTTP 200 (the container's HEALTHCHECK).
     Healthcheck {
         /// The URL to GET (plain http).
@@ -52,6 +72,70 @@ enum Command {
         #[arg(long, default_value_t = 2000)]
         timeout_ms: u64,
     },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Decode + stitch + resize + LiDAR raster of three 1920x1080 JPEGs and ~100k points, ms per scene.
+    Features {
+        /// Timed iterations (after one warm-up).
+        #[arg(long, default_value_t = 20)]
+        iterations: usize,
+    },
+}
+
+fn features(request: PathBuf, output: PathBuf, png: Option<PathBuf>, ground: bool) -> anyhow::Result<ExitCode> {
+    use drama::{
+        api::{Limits, convert},
+        features::{FeatureBuilder, FeatureConfig, export},
+        planner::PlannerNeeds,
+    };
+    let body = std::fs::read(&request).map_err(|e| anyhow::anyhow!("{}: {e}", request.display()))?;
+    let parsed = json::parse::<pb::PlanRequest>(&body).map_err(|v| vec![v]).and_then(|req| {
+        let allow_missing = req.options.as_ref().is_some_and(|o| o.allow_missing_cameras);
+        let needs = PlannerNeeds { sensors: true, scoring: false };
+        let valid = convert::plan_request(req, &Limits::default(), |n| Ok((n.to_string(), needs)))?;
+        let cfg = FeatureConfig { lidar_ground_plane: ground, allow_missing_cameras: allow_missing, ..Default::default() };
+        FeatureBuilder::new(cfg)
+            .build(&valid.sensors)
+            .map_err(|v| v.into_iter().map(|f| f.prefixed("scene")).collect())
+    });
+    let feats = match parsed {
+        Ok(f) => f,
+        Err(violations) => {
+            let e = serve::ServiceError::InvalidArgument(violations);
+            let body = pb::ErrorResponse { error: Some(e.to_pb()), request_id: String::new() };
+            println!("{}", serde_json::to_string_pretty(&body)?);
+            return Ok(ExitCode::from(2));
+        }
+    };
+    export::write_safetensors(&[&feats], &output)?;
+    let mut written = vec![output.display().to_string()];
+    if let Some(dir) = png {
+        std::fs::create_dir_all(&dir)?;
+        written.extend(export::write_pngs(&feats, &dir)?.iter().map(|p| p.display().to_string()));
+    }
+    let t = feats.timings;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "written": written,
+            "lidar_channels": feats.lidar_channels,
+            "status_feature": feats.status,
+            "degraded": feats.degraded,
+            "ms": {"decode": t.decode.as_secs_f64() * 1e3, "stitch_resize": t.stitch_resize.as_secs_f64() * 1e3,
+                   "lidar": t.lidar.as_secs_f64() * 1e3, "total": t.total.as_secs_f64() * 1e3},
+        }))?
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
+    let report = match what {
+        BenchCommand::Features { iterations } => drama::features::bench::run(iterations),
+    };
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(ExitCode::SUCCESS)
 }
 
 /// A dependency-free HTTP/1.1 GET: the runtime image has no curl.
@@ -170,6 +254,10 @@ fn main() -> ExitCode {
         }
         Command::Healthcheck { url, timeout_ms } => healthcheck(&url, timeout_ms),
         Command::Loadgen { request, planner, load } => loadgen(request, planner, load),
+        Command::Features { request, output, png, lidar_ground_plane } => {
+            features(request, output, png, lidar_ground_plane)
+        }
+        Command::Bench { what } => bench(what),
     };
     match result {
         Ok(code) => code,

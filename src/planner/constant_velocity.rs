@@ -42,6 +42,7 @@ mod tests {
     fn keeps_speed_and_heading() {
         let input = PlanInput {
             status: EgoStatus { command: DrivingCommand::Left, velocity: [3.0, 4.0], acceleration: [1.0, 0.0] },
+            features: None,
             scoring: None,
         };
         let t = ConstantVelocity.plan(&input).unwrap();

@@ -5,6 +5,7 @@ pub mod constant_velocity;
 
 use std::{collections::BTreeMap, sync::Arc};
 
+use crate::features::Features;
 use crate::scene::{
     scoring::{ScoringScene, Trajectory},
     sensors::EgoStatus,
@@ -54,6 +55,8 @@ pub struct PlannerInfo {
 pub struct PlanInput {
     /// Ego status (velocity, acceleration, command).
     pub status: EgoStatus,
+    /// The network's input tensors, for planners that read the sensors (built before queueing).
+    pub features: Option<Arc<Features>>,
     /// The scoring part, for planners that need the map (PDM-Closed).
     pub scoring: Option<Arc<ScoringScene>>,
 }
@@ -90,6 +93,7 @@ pub trait Planner: Send + Sync + 'static {
                 velocity: [5.0, 0.0],
                 acceleration: [0.0, 0.0],
             },
+            features: None,
             scoring: None,
         })
     }

@@ -19,6 +19,7 @@ use super::{
 };
 use crate::{
     api::{self, Limits, pb},
+    features::{FeatureBuilder, FeatureConfig},
     config::ServeConfig,
     planner::{PlanInput, PlannerInfo, Planners},
 };
@@ -40,6 +41,7 @@ struct Inner {
     metrics: Metrics,
     inflight: Arc<Semaphore>,
     cpu: rayon::ThreadPool,
+    features: FeatureConfig,
     ready: watch::Sender<bool>,
     draining: AtomicBool,
 }
@@ -105,6 +107,11 @@ impl Service {
             max_agents: cfg.max_agents,
             max_polygons: cfg.max_polygons,
         };
+        let features = FeatureConfig {
+            max_lidar_points: cfg.max_lidar_points,
+            max_image_pixels: cfg.max_image_pixels,
+            ..FeatureConfig::default()
+        };
         let (ready, _) = watch::channel(false);
         let svc = Self {
             inner: Arc::new(Inner {
@@ -115,6 +122,7 @@ impl Service {
                 pools,
                 metrics,
                 cpu,
+                features,
                 ready,
                 draining: AtomicBool::new(false),
             }),
@@ -275,8 +283,29 @@ impl Service {
         let (_, planner) = planners.resolve(&valid.planner).map_err(ServiceError::Internal)?;
         let info = planner.info();
 
+        // Decode, stitch and rasterise before queueing, so the queue holds fixed-size tensors.
+        let mut features_ms = 0.0;
+        let mut warnings = Vec::new();
+        let features = if info.needs.sensors {
+            let started = Instant::now();
+            let builder = FeatureBuilder::new(FeatureConfig {
+                allow_missing_cameras: valid.allow_missing_cameras,
+                ..self.inner.features.clone()
+            });
+            let sensors = valid.sensors.clone();
+            let built = self.offload(move || builder.build(&sensors)).await?;
+            let f = built.map_err(|v| {
+                self.invalid(v.into_iter().map(|f| f.prefixed("scene")).collect())
+            })?;
+            features_ms = ms(started.elapsed());
+            self.inner.metrics.observe_stage("features", started.elapsed().as_secs_f64());
+            warnings.extend(f.degraded.iter().cloned());
+            Some(Arc::new(f))
+        } else {
+            None
+        };
         let scoring = valid.scoring.map(Arc::new);
-        let input = PlanInput { status: valid.sensors.status, scoring: scoring.clone() };
+        let input = PlanInput { status: valid.sensors.status, features, scoring: scoring.clone() };
         let (tx, rx) = oneshot::channel();
         self.pool(&valid.planner)?.submit(Job { input, deadline, enqueued: Instant::now(), reply: tx })?;
         let out = match tokio::time::timeout_at(deadline.into(), rx).await {
@@ -309,13 +338,13 @@ impl Service {
             score,
             timings: Some(pb::StageTimings {
                 decode_ms: ms(decode),
-                features_ms: 0.0,
+                features_ms,
                 queue_ms: ms(out.queue_wait),
                 inference_ms: ms(out.inference),
                 scoring_ms,
                 total_ms: ms(start.elapsed()),
             }),
-            warnings: Vec::new(),
+            warnings,
             batch_size: out.batch_size as u32,
         })
     }

@@ -1,0 +1,861 @@
+//! The camera feature, as NAVSIM's `transfuser_features.py: _get_camera_feature`:
+//!
+//! ```python
+//! l0 = cameras.cam_l0.image[28:-28, 416:-416]
+//! f0 = cameras.cam_f0.image[28:-28]
+//! r0 = cameras.cam_r0.image[28:-28, 416:-416]
+//! stitched_image = np.concatenate([l0, f0, r0], axis=1)      # 4096 x 1024
+//! resized_image = cv2.resize(stitched_image, (1024, 256))    # INTER_LINEAR on uint8
+//! tensor_image = transforms.ToTensor()(resized_image)        # CHW, / 255
+//! ```
+//!
+//! Decoding: JPEG with libjpeg-turbo's decoder (the `mozjpeg` crate builds MozJPEG, whose decompressor is
+//! libjpeg-turbo's, statically, with its NASM SIMD when `nasm` is installed): that is the library PIL uses, with
+//! PIL's settings (ISLOW IDCT, fancy upsampling), so the pixels are NAVSIM's bit for bit; pure-Rust decoders
+//! (zune-jpeg, jpeg-decoder) use other IDCT, upsampling and colour-conversion rounding: zune-jpeg 0.5 was off
+//! by up to 6 on a quarter of the pixels of a 4:2:0 1080p JPEG, where this decoder matched PIL exactly.
+//! PNG with `png`, raw RGB8 as is. Stitching and resizing are fused into one pass that reads the three decoded
+//! images in place (the 4096×1024 stitched image is never built): each output column knows which
+//! camera and column its two horizontal taps come from.
+//!
+//! The resize reproduces OpenCV's `cv::resize` INTER_LINEAR for `CV_8U` bit for bit (`resize.cpp`,
+//! `resizeGeneric_` with `HResizeLinear` / `VResizeLinear<uchar, int, short, FixedPtCast<…, 22>>`): source
+//! coordinate `(d + 0.5)·scale − 0.5` in float, weights rounded to 11-bit fixed point (`INTER_RESIZE_COEF_BITS`),
+//! columns clamped with the weight moved onto the edge pixel, rows clamped with the weights kept, horizontal
+//! sums in i32, and the vertical combine `((b0·(S0 >> 4)) >> 16) + ((b1·(S1 >> 4)) >> 16) + 2) >> 2` of its SIMD
+//! and scalar paths. It is hand-written on purpose: bit-exactness with OpenCV is the requirement, and a
+//! general-purpose resizer (`fast_image_resize` and the like) uses its own fixed-point scheme for u8, which
+//! nothing promises matches OpenCV's (not tried here); this one is checked against `cv2.resize` in the tests and is
+//! ~3 M integer multiply-adds per scene.
+
+use std::borrow::Cow;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::time::{Duration, Instant};
+
+use rayon::prelude::*;
+
+use crate::scene::sensors::{CameraId, CameraImage, ImageEncoding};
+use crate::scene::{FieldViolation, Violations};
+
+use super::{CAMERA_HEIGHT, CAMERA_WIDTH, FeatureConfig};
+
+/// The cameras NAVSIM's TransFuser stitches, left to right.
+pub const STITCHED_CAMERAS: [CameraId; 3] = [CameraId::L0, CameraId::F0, CameraId::R0];
+/// NAVSIM's camera size, for which the crops below are stated.
+pub const NAVSIM_IMAGE_SIZE: (usize, usize) = (1920, 1080);
+/// Rows cut at the top and at the bottom of a 1080-row image (`[28:-28]`).
+pub const NAVSIM_CROP_ROWS: usize = 28;
+/// Columns cut on each side of `cam_l0` and `cam_r0` in a 1920-column image (`[:, 416:-416]`).
+pub const NAVSIM_CROP_SIDE: usize = 416;
+
+/// A decoded image: interleaved RGB8, row-major, `width * height * 3` bytes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RgbImage<'a> {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// The pixels (borrowed from the request for raw RGB8, owned after decoding).
+    pub data: Cow<'a, [u8]>,
+}
+
+/// Rows cut at the top and bottom and columns cut on each side of `cam_l0`/`cam_r0` for a `width`×`height`
+/// camera: NAVSIM's 28/1080 and 416/1920, scaled and rounded half up (exactly 28 and 416 at 1920×1080).
+pub fn crop_geometry(width: usize, height: usize) -> (usize, usize) {
+    let (w0, h0) = NAVSIM_IMAGE_SIZE;
+    ((height * NAVSIM_CROP_ROWS + h0 / 2) / h0, (width * NAVSIM_CROP_SIDE + w0 / 2) / w0)
+}
+
+/// Decodes one camera image to RGB8. Violations are relative to the camera message (`data`, `width`,
+/// `height`) and their descriptions name the camera. The pixel count is checked against `max_pixels` from the
+/// header, before any pixel buffer is allocated.
+pub fn decode_image(img: &CameraImage, max_pixels: usize) -> Result<RgbImage<'_>, Vec<FieldViolation>> {
+    let name = img.camera.name();
+    let too_big = |w: usize, h: usize| {
+        let n = w.saturating_mul(h);
+        (n > max_pixels).then(|| {
+            FieldViolation::new("data", format!("{name}: {w}×{h} = {n} pixels is more than the limit of {max_pixels}"))
+        })
+    };
+    let decoded = match img.encoding {
+        ImageEncoding::RawRgb8 => {
+            let (w, h) = (img.width as usize, img.height as usize);
+            let mut v = Vec::new();
+            if w == 0 {
+                v.push(FieldViolation::new("width", format!("{name}: raw RGB8 needs its width")));
+            }
+            if h == 0 {
+                v.push(FieldViolation::new("height", format!("{name}: raw RGB8 needs its height")));
+            }
+            if !v.is_empty() {
+                return Err(v);
+            }
+            if let Some(e) = too_big(w, h) {
+                return Err(vec![e]);
+            }
+            let want = w * h * 3;
+            if img.data.len() != want {
+                return Err(vec![FieldViolation::new(
+                    "data",
+                    format!("{name}: raw RGB8 {w}×{h} needs {want} bytes, got {}", img.data.len()),
+                )]);
+            }
+            return Ok(RgbImage { width: w, height: h, data: Cow::Borrowed(&img.data[..]) });
+        }
+        // A decoder bug on hostile bytes must not take the process down: treat a panic as a corrupt image.
+        ImageEncoding::Jpeg => catch_unwind(AssertUnwindSafe(|| decode_jpeg(&img.data, max_pixels)))
+            .unwrap_or_else(|payload| Err(DecodeError::Corrupt(panic_message(payload)))),
+        ImageEncoding::Png => catch_unwind(AssertUnwindSafe(|| decode_png(&img.data, max_pixels)))
+            .unwrap_or_else(|payload| Err(DecodeError::Corrupt(panic_message(payload)))),
+    };
+    let kind = if img.encoding == ImageEncoding::Jpeg { "JPEG" } else { "PNG" };
+    let image = match decoded {
+        Ok(image) => image,
+        Err(DecodeError::TooBig(w, h)) => {
+            return Err(vec![too_big(w, h).expect("TooBig is only returned over the limit")]);
+        }
+        Err(DecodeError::Corrupt(why)) => {
+            return Err(vec![FieldViolation::new("data", format!("{name}: invalid or truncated {kind}: {why}"))]);
+        }
+    };
+    let mut v = Vec::new();
+    for (field, stated, actual) in [("width", img.width, image.width), ("height", img.height, image.height)] {
+        if stated != 0 && stated as usize != actual {
+            v.push(FieldViolation::new(
+                field,
+                format!("{name}: stated {field} {stated}, but the {kind} image is {actual}"),
+            ));
+        }
+    }
+    if v.is_empty() { Ok(image) } else { Err(v) }
+}
+
+/// The text of a decoder's unwind payload (libjpeg's formatted message, or a panic's).
+fn panic_message(payload: Box<dyn std::any::Any + Send>) -> String {
+    let text = payload
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| payload.downcast_ref::<&str>().copied())
+        .unwrap_or("the decoder failed on this data");
+    text.strip_prefix("libjpeg fatal error: ").unwrap_or(text).to_string()
+}
+
+/// Why an encoded image could not be decoded.
+enum DecodeError {
+    /// The header states more pixels than allowed (width, height).
+    TooBig(usize, usize),
+    /// Corrupt, truncated or unsupported data.
+    Corrupt(String),
+}
+
+fn decode_jpeg(data: &[u8], max_pixels: usize) -> Result<RgbImage<'static>, DecodeError> {
+    // libjpeg does not fail on a truncated stream (it warns, inserts an EOI and fills grey); PIL, which NAVSIM
+    // loads its images with, reports it as truncated, and so do we, before decoding anything.
+    if !ends_with_eoi(data) {
+        return Err(DecodeError::Corrupt("truncated: no end-of-image marker after the last scan".into()));
+    }
+    // libjpeg reports fatal errors by unwinding out of its `error_exit` (the mozjpeg crate's error manager);
+    // the caller's catch_unwind turns that into a violation. Its warnings are ignored, as PIL ignores them.
+    let dec = mozjpeg::Decompress::new_mem(data).map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    let (w, h) = dec.size();
+    if w.saturating_mul(h) > max_pixels {
+        return Err(DecodeError::TooBig(w, h));
+    }
+    if w == 0 || h == 0 {
+        return Err(DecodeError::Corrupt(format!("empty image {w}×{h}")));
+    }
+    // libjpeg's defaults are PIL's: JDCT_ISLOW and fancy (triangular) chroma upsampling.
+    let mut started = dec.rgb().map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    if (started.width(), started.height()) != (w, h) {
+        return Err(DecodeError::Corrupt("output size differs from the header".into()));
+    }
+    // Into a fresh, not zero-filled buffer (zeroing 6 MB per camera showed in the profile).
+    let out: Vec<u8> = started.read_scanlines().map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    if out.len() != w * h * 3 {
+        return Err(DecodeError::Corrupt(format!("decoded {} bytes for {w}×{h} RGB", out.len())));
+    }
+    started.finish().map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    Ok(RgbImage { width: w, height: h, data: Cow::Owned(out) })
+}
+
+/// Whether an EOI marker (FF D9) comes after the last SOS (FF DA). Searched backwards, so a complete file
+/// answers at its last two bytes; a marker inside an earlier segment (an EXIF thumbnail's EOI) does not count,
+/// and entropy-coded data cannot contain either (0xFF is stuffed there).
+fn ends_with_eoi(data: &[u8]) -> bool {
+    for i in (1..data.len()).rev() {
+        if data[i - 1] == 0xFF {
+            match data[i] {
+                0xD9 => return true,
+                0xDA => return false,
+                _ => {}
+            }
+        }
+    }
+    false
+}
+
+fn decode_png(data: &[u8], max_pixels: usize) -> Result<RgbImage<'static>, DecodeError> {
+    use png::{BitDepth, ColorType, Transformations};
+    let corrupt = |e: png::DecodingError| DecodeError::Corrupt(e.to_string());
+    let mut dec = png::Decoder::new(std::io::Cursor::new(data));
+    // Palette and low bit depths to 8-bit, tRNS to alpha, 16-bit to its high byte.
+    dec.set_transformations(Transformations::EXPAND | Transformations::STRIP_16);
+    dec.set_ignore_text_chunk(true);
+    // The pixel check below runs first; this also bounds what the decoder itself may allocate.
+    dec.set_limits(png::Limits { bytes: max_pixels.saturating_mul(4).saturating_add(1 << 20) });
+    let mut reader = dec.read_info().map_err(corrupt)?;
+    let (w, h) = (reader.info().width as usize, reader.info().height as usize);
+    if w.saturating_mul(h) > max_pixels {
+        return Err(DecodeError::TooBig(w, h));
+    }
+    if w == 0 || h == 0 {
+        return Err(DecodeError::Corrupt(format!("empty image {w}×{h}")));
+    }
+    let (color, depth) = reader.output_color_type();
+    if depth != BitDepth::Eight {
+        return Err(DecodeError::Corrupt(format!("unsupported bit depth {depth:?}")));
+    }
+    let n = reader.output_buffer_size().ok_or_else(|| DecodeError::Corrupt("image size overflows".into()))?;
+    let mut buf = vec![0u8; n];
+    let info = reader.next_frame(&mut buf).map_err(corrupt)?;
+    if (info.width as usize, info.height as usize) != (w, h) {
+        return Err(DecodeError::Corrupt("the first frame is not the whole image (APNG)".into()));
+    }
+    let line = info.line_size;
+    // PIL's convert("RGB"): grey replicated, alpha dropped (not composited).
+    let channels = match color {
+        ColorType::Rgb => 3,
+        ColorType::Rgba => 4,
+        ColorType::Grayscale => 1,
+        ColorType::GrayscaleAlpha => 2,
+        ColorType::Indexed => return Err(DecodeError::Corrupt("palette not expanded".into())),
+    };
+    if color == ColorType::Rgb && line == w * 3 {
+        buf.truncate(w * h * 3);
+        return Ok(RgbImage { width: w, height: h, data: Cow::Owned(buf) });
+    }
+    let mut out = Vec::with_capacity(w * h * 3);
+    for row in buf.chunks_exact(line).take(h) {
+        for px in row[..w * channels].chunks_exact(channels) {
+            if channels >= 3 {
+                out.extend_from_slice(&px[..3]);
+            } else {
+                out.extend_from_slice(&[px[0]; 3]);
+            }
+        }
+    }
+    Ok(RgbImage { width: w, height: h, data: Cow::Owned(out) })
+}
+
+/// The camera feature and how long its parts took.
+#[derive(Debug)]
+pub struct CameraFeature {
+    /// [3, 256, 1024] CHW RGB, k/255.
+    pub data: Vec<f32>,
+    /// Decoding time (wall).
+    pub decode: Duration,
+    /// Stitch + resize time.
+    pub stitch_resize: Duration,
+}
+
+/// Picks `cam_l0`, `cam_f0`, `cam_r0` out of `cameras` (other cameras are ignored, not decoded), decodes them
+/// (in parallel on `pool` if given), checks that they share one resolution and builds the feature. Violations:
+/// `cameras[i].camera` for a camera sent twice, `cameras` for a required camera missing (unless
+/// `cfg.allow_missing_cameras`, which zero-fills it and adds a line to `degraded`), `cameras[i].data` /
+/// `.width` / `.height` for undecodable or inconsistent images.
+pub fn camera_feature(
+    cameras: &[CameraImage],
+    cfg: &FeatureConfig,
+    pool: Option<&rayon::ThreadPool>,
+    violations: &mut Violations,
+    degraded: &mut Vec<String>,
+) -> Option<CameraFeature> {
+    let before = violations.0.len();
+    // Index of each camera's first occurrence; every later one is a duplicate.
+    let mut first: Vec<(CameraId, usize)> = Vec::new();
+    for (i, img) in cameras.iter().enumerate() {
+        match first.iter().find(|(id, _)| *id == img.camera) {
+            Some(&(_, j)) => violations.push(
+                format!("cameras[{i}].camera"),
+                format!("{} is sent twice (also cameras[{j}])", img.camera.name()),
+            ),
+            None => first.push((img.camera, i)),
+        }
+    }
+    let slots: [Option<usize>; 3] = STITCHED_CAMERAS.map(|id| first.iter().find(|(c, _)| *c == id).map(|&(_, i)| i));
+    for (id, slot) in STITCHED_CAMERAS.iter().zip(&slots) {
+        if slot.is_none() {
+            if cfg.allow_missing_cameras {
+                degraded.push(format!("{} missing: zero-filled", id.name()));
+            } else {
+                violations.push(
+                    "cameras",
+                    format!(
+                        "{} is missing: NAVSIM's TransFuser stitches cam_l0, cam_f0 and cam_r0 (zero-filling needs the \
+                         allow-missing-cameras option)",
+                        id.name()
+                    ),
+                );
+            }
+        }
+    }
+
+    let t = Instant::now();
+    let decode_one = |slot: &Option<usize>| slot.map(|i| decode_image(&cameras[i], cfg.max_image_pixels));
+    let decoded: Vec<Option<Result<RgbImage<'_>, Vec<FieldViolation>>>> = match pool {
+        Some(pool) => pool.install(|| slots.par_iter().map(decode_one).collect()),
+        None => slots.iter().map(decode_one).collect(),
+    };
+    let decode = t.elapsed();
+
+    let mut images: [Option<RgbImage<'_>>; 3] = [None, None, None];
+    for (k, d) in decoded.into_iter().enumerate() {
+        match d {
+            Some(Ok(img)) => images[k] = Some(img),
+            Some(Err(v)) => violations.extend_prefixed(&format!("cameras[{}]", slots[k].unwrap_or(0)), v),
+            None => {}
+        }
+    }
+    // One resolution for the three, compared with cam_f0 (else the first one present).
+    let reference = [1, 0, 2].into_iter().find(|&k| images[k].is_some());
+    let (width, height) = match reference {
+        Some(k) => {
+            let r = images[k].as_ref().map(|i| (i.width, i.height)).unwrap_or(NAVSIM_IMAGE_SIZE);
+            for j in 0..3 {
+                let (Some(img), Some(i)) = (&images[j], slots[j]) else { continue };
+                let field = if img.width != r.0 {
+                    "width"
+                } else if img.height != r.1 {
+                    "height"
+                } else {
+                    continue;
+                };
+                violations.push(
+                    format!("cameras[{i}].{field}"),
+                    format!(
+                        "{} is {}×{} but {} is {}×{}: the stitched cameras must share one resolution",
+                        STITCHED_CAMERAS[j].name(),
+                        img.width,
+                        img.height,
+                        STITCHED_CAMERAS[k].name(),
+                        r.0,
+                        r.1
+                    ),
+                );
+            }
+            r
+        }
+        None => NAVSIM_IMAGE_SIZE,
+    };
+    if violations.0.len() > before {
+        return None;
+    }
+    let t = Instant::now();
+    let data = stitch_resize([images[0].as_ref(), images[1].as_ref(), images[2].as_ref()], width, height);
+    Some(CameraFeature { data, decode, stitch_resize: t.elapsed() })
+}
+
+/// OpenCV's INTER_LINEAR fixed-point scale (`INTER_RESIZE_COEF_SCALE` = 2^11).
+const COEF_SCALE: f32 = 2048.0;
+
+/// One output coordinate's taps: source index of the first tap (the second is the next one, clamped) and the
+/// two 11-bit weights, computed as `cv::resize` does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Tap {
+    src: i64,
+    w0: i32,
+    w1: i32,
+}
+
+/// `resize.cpp`: `fx = (float)((dx + 0.5) * scale - 0.5); sx = cvFloor(fx); fx -= sx;`, weights
+/// `saturate_cast<short>((1 - fx) * 2048)` and `(fx * 2048)` (round half to even). `clamp_x` applies the column
+/// rule (outside taps collapse onto the edge pixel with weights 2048/0); rows keep the weights and only the row
+/// indices are clamped later.
+fn taps(src: usize, dst: usize, clamp_x: bool) -> Vec<Tap> {
+    let scale = 1.0 / (dst as f64 / src as f64);
+    (0..dst)
+        .map(|d| {
+            let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
+            let mut s = f.floor() as i64;
+            let mut f = f - s as f32;
+            if clamp_x {
+                if s < 0 {
+                    s = 0;
+                    f = 0.0;
+                }
+                if s >= src as i64 - 1 {
+                    s = src as i64 - 1;
+                    f = 0.0;
+                }
+            }
+            Tap {
+                src: s,
+                w0: ((1.0 - f) * COEF_SCALE).round_ties_even() as i32,
+                w1: (f * COEF_SCALE).round_ties_even() as i32,
+            }
+        })
+        .collect()
+}
+
+/// Crops, stitches and resizes three `width`×`height` RGB8 images (`None` = zero-filled) into the
+/// [3, 256, 1024] feature, k/255.
+pub fn stitch_resize(images: [Option<&RgbImage<'_>>; 3], width: usize, height: usize) -> Vec<f32> {
+    let (top, side) = crop_geometry(width, height);
+    // Segments of the stitched image, left to right: (first source column, width) in cameras l0, f0, r0.
+    let segs = [(side, width - 2 * side), (0, width), (side, width - 2 * side)];
+    let stitched_w: usize = segs.iter().map(|s| s.1).sum();
+    let stitched_h = height - 2 * top;
+    let zeros = vec![0u8; width * 3];
+
+    // Camera and byte offset within its row of stitched column `s`.
+    let locate = |mut s: usize| {
+        for (cam, &(x0, w)) in segs.iter().enumerate() {
+            if s < w {
+                return (cam, (x0 + s) * 3);
+            }
+            s -= w;
+        }
+        unreachable!("column inside the stitched width")
+    };
+    // Output columns whose two taps are adjacent pixels of one camera take the fast path (all but a few);
+    // the others (a tap pair straddling two cameras, or collapsed onto the last column) the general one.
+    #[derive(Clone, Copy)]
+    struct FastTap {
+        dx: usize,
+        off: usize,
+        w0: i32,
+        w1: i32,
+    }
+    struct SlowTap {
+        dx: usize,
+        at0: (usize, usize),
+        at1: (usize, usize),
+        w0: i32,
+        w1: i32,
+    }
+    let mut fast: [Vec<FastTap>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+    let mut slow: Vec<SlowTap> = Vec::new();
+    for (dx, t) in taps(stitched_w, CAMERA_WIDTH, true).into_iter().enumerate() {
+        let s0 = t.src as usize;
+        let at0 = locate(s0);
+        let at1 = locate((s0 + 1).min(stitched_w - 1));
+        if at0.0 == at1.0 && at1.1 == at0.1 + 3 {
+            fast[at0.0].push(FastTap { dx, off: at0.1, w0: t.w0, w1: t.w1 });
+        } else {
+            slow.push(SlowTap { dx, at0, at1, w0: t.w0, w1: t.w1 });
+        }
+    }
+    let ytaps = taps(stitched_h, CAMERA_HEIGHT, false);
+
+    // HResizeLinear for one stitched row into planar R, G, B rows of i32 sums (weights total 2048).
+    let hresize = |row: usize, out: &mut [i32]| {
+        let y = top + row;
+        let rows: [&[u8]; 3] = std::array::from_fn(|k| match images[k] {
+            Some(img) => &img.data[y * width * 3..(y + 1) * width * 3],
+            None => &zeros[..],
+        });
+        let (r, gb) = out.split_at_mut(CAMERA_WIDTH);
+        let (g, b) = gb.split_at_mut(CAMERA_WIDTH);
+        for (cam, taps) in fast.iter().enumerate() {
+            let src = rows[cam];
+            for t in taps {
+                let p: &[u8; 6] = src[t.off..t.off + 6].try_into().expect("6 bytes");
+                r[t.dx] = p[0] as i32 * t.w0 + p[3] as i32 * t.w1;
+                g[t.dx] = p[1] as i32 * t.w0 + p[4] as i32 * t.w1;
+                b[t.dx] = p[2] as i32 * t.w0 + p[5] as i32 * t.w1;
+            }
+        }
+        for t in &slow {
+            let (p0, p1) = (&rows[t.at0.0][t.at0.1..t.at0.1 + 3], &rows[t.at1.0][t.at1.1..t.at1.1 + 3]);
+            r[t.dx] = p0[0] as i32 * t.w0 + p1[0] as i32 * t.w1;
+            g[t.dx] = p0[1] as i32 * t.w0 + p1[1] as i32 * t.w1;
+            b[t.dx] = p0[2] as i32 * t.w0 + p1[2] as i32 * t.w1;
+        }
+    };
+
+    let plane = CAMERA_HEIGHT * CAMERA_WIDTH;
+    let mut out = vec![0.0f32; 3 * plane];
+    // Two cached horizontal rows (OpenCV keeps a ring of them too), so upscaling computes each source row once.
+    let mut cache: [(usize, Vec<i32>); 2] =
+        [(usize::MAX, vec![0; CAMERA_WIDTH * 3]), (usize::MAX, vec![0; CAMERA_WIDTH * 3])];
+    for (dy, t) in ytaps.iter().enumerate() {
+        let clamp = |r: i64| r.clamp(0, stitched_h as i64 - 1) as usize;
+        let (r0, r1) = (clamp(t.src), clamp(t.src + 1));
+        if cache[0].0 != r0 {
+            if cache[1].0 == r0 {
+                cache.swap(0, 1);
+            } else {
+                hresize(r0, &mut cache[0].1);
+                cache[0].0 = r0;
+            }
+        }
+        if cache[1].0 != r1 {
+            hresize(r1, &mut cache[1].1);
+            cache[1].0 = r1;
+        }
+        let (b0, b1) = (t.w0, t.w1);
+        for c in 0..3 {
+            let s0 = &cache[0].1[c * CAMERA_WIDTH..(c + 1) * CAMERA_WIDTH];
+            let s1 = &cache[1].1[c * CAMERA_WIDTH..(c + 1) * CAMERA_WIDTH];
+            let o = &mut out[c * plane + dy * CAMERA_WIDTH..c * plane + (dy + 1) * CAMERA_WIDTH];
+            for ((o, &a), &b) in o.iter_mut().zip(s0).zip(s1) {
+                // VResizeLinear<uchar, int, short, FixedPtCast<int, uchar, 22>> (its SIMD and scalar paths
+                // agree), then ToTensor's `/ 255` in f32.
+                let v = (((b0 * (a >> 4)) >> 16) + ((b1 * (b >> 4)) >> 16) + 2) >> 2;
+                *o = v.clamp(0, 255) as f32 / 255.0;
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bytes::Bytes;
+
+    const DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/features");
+
+    /// The synthetic image of `tools/features/make_fixtures.py: synth_image`, bit for bit.
+    pub(crate) fn synth_image(width: usize, height: usize, seed: u32, noise: bool) -> Vec<u8> {
+        (0..width * height * 3)
+            .map(|i| {
+                let mut h = (i as u32).wrapping_mul(0x9E37_79B1).wrapping_add(seed.wrapping_mul(0x85EB_CA77));
+                h ^= h >> 15;
+                h = h.wrapping_mul(0x2C1B_3C6D);
+                h ^= h >> 12;
+                h = h.wrapping_mul(0x297A_2D39);
+                h ^= h >> 15;
+                if noise {
+                    (h >> 24) as u8
+                } else {
+                    let (p, c) = (i / 3, i % 3);
+                    let (x, y) = (p % width, p / width);
+                    ((x * 3 + y * 2 + c * 85 + seed as usize * 40 + (h >> 29) as usize) % 256) as u8
+                }
+            })
+            .collect()
+    }
+
+    fn fnv1a64(bytes: impl Iterator<Item = u8>) -> u64 {
+        bytes.fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
+    }
+
+    /// The feature back as HWC uint8 (`round(v · 255)` inverts `k / 255` exactly).
+    fn to_hwc_u8(f: &[f32]) -> Vec<u8> {
+        let plane = CAMERA_HEIGHT * CAMERA_WIDTH;
+        (0..plane * 3).map(|i| (f[(i % 3) * plane + i / 3] * 255.0).round() as u8).collect()
+    }
+
+    fn raw(camera: CameraId, width: usize, height: usize, data: Vec<u8>) -> CameraImage {
+        CameraImage {
+            camera,
+            encoding: ImageEncoding::RawRgb8,
+            data: Bytes::from(data),
+            width: width as u32,
+            height: height as u32,
+        }
+    }
+
+    #[test]
+    fn crop_geometry_is_navsims_at_1920x1080_and_proportional_otherwise() {
+        assert_eq!(crop_geometry(1920, 1080), (28, 416));
+        assert_eq!(crop_geometry(960, 540), (14, 208));
+        assert_eq!(crop_geometry(1280, 720), (19, 277));
+        assert_eq!(crop_geometry(1, 1), (0, 0));
+    }
+
+    #[test]
+    fn weights_are_opencvs() {
+        // 4096 → 1024: source x = 4d + 1.5, weights 1024/1024.
+        let t = taps(4096, 1024, true);
+        assert_eq!(t[0], Tap { src: 1, w0: 1024, w1: 1024 });
+        assert_eq!(t[1023], Tap { src: 4093, w0: 1024, w1: 1024 });
+        // Upscaling clamps at the borders.
+        let t = taps(4, 8, true);
+        assert_eq!(t[0], Tap { src: 0, w0: 2048, w1: 0 });
+        assert_eq!(t[7], Tap { src: 3, w0: 2048, w1: 0 });
+        assert_eq!(t[1], Tap { src: 0, w0: 1536, w1: 512 });
+        let t = taps(4, 8, false);
+        assert_eq!(t[0], Tap { src: -1, w0: 512, w1: 1536 });
+    }
+
+    /// Each case of `camera_meta.json`: three synthetic cameras through the whole path, compared with
+    /// `cv2.resize` row by row on the stored rows and by an FNV-1a hash over the whole 256×1024×3 output.
+    #[test]
+    fn stitch_and_resize_match_opencv() {
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(format!("{DIR}/camera_meta.json")).unwrap()).unwrap();
+        let rows_blob = std::fs::read(format!("{DIR}/camera_rows.bin")).unwrap();
+        let cases = meta["cases"].as_array().unwrap();
+        assert!(cases.len() >= 4);
+        for case in cases {
+            let name = case["name"].as_str().unwrap();
+            let (w, h) = (case["width"].as_u64().unwrap() as usize, case["height"].as_u64().unwrap() as usize);
+            let noise = case["kind"] == "noise";
+            let seeds: Vec<u32> =
+                case["seeds"].as_array().unwrap().iter().map(|s| s.as_u64().unwrap() as u32).collect();
+            let crop: Vec<usize> =
+                case["crop_top_side"].as_array().unwrap().iter().map(|s| s.as_u64().unwrap() as usize).collect();
+            assert_eq!(crop_geometry(w, h), (crop[0], crop[1]), "{name}");
+            let cams: Vec<CameraImage> = STITCHED_CAMERAS
+                .iter()
+                .zip(&seeds)
+                .map(|(&id, &s)| raw(id, w, h, synth_image(w, h, s, noise)))
+                .collect();
+            let mut v = Violations::new();
+            let f = camera_feature(&cams, &FeatureConfig::default(), None, &mut v, &mut vec![]).unwrap();
+            let got = to_hwc_u8(&f.data);
+            let mut offset = case["rows_offset"].as_u64().unwrap() as usize;
+            for r in case["rows"].as_array().unwrap() {
+                let r = r.as_u64().unwrap() as usize;
+                let want = &rows_blob[offset..offset + CAMERA_WIDTH * 3];
+                let have = &got[r * CAMERA_WIDTH * 3..(r + 1) * CAMERA_WIDTH * 3];
+                let bad: Vec<(usize, u8, u8)> =
+                    (0..want.len()).filter(|&i| want[i] != have[i]).map(|i| (i, have[i], want[i])).take(8).collect();
+                assert!(bad.is_empty(), "{name}: row {r} differs from cv2.resize at (byte, got, want) {bad:?}");
+                offset += CAMERA_WIDTH * 3;
+            }
+            assert_eq!(format!("{:016x}", fnv1a64(got.iter().copied())), case["fnv1a64"].as_str().unwrap(), "{name}");
+        }
+        // The tiny 16×9 case (upscaled 4.4× horizontally), in full by hash.
+        let cams: Vec<CameraImage> = STITCHED_CAMERAS
+            .iter()
+            .zip([21, 22, 23])
+            .map(|(&id, s)| raw(id, 16, 9, synth_image(16, 9, s, true)))
+            .collect();
+        let f = camera_feature(&cams, &FeatureConfig::default(), None, &mut Violations::new(), &mut vec![]).unwrap();
+        let got = to_hwc_u8(&f.data);
+        let first: Vec<Vec<u8>> = serde_json::from_value(meta["first_pixels_tiny_16x9"].clone()).unwrap();
+        assert_eq!(got[..24], first.concat()[..]);
+        assert_eq!(format!("{:016x}", fnv1a64(got.into_iter())), meta["tiny_16x9_fnv1a64"].as_str().unwrap());
+    }
+
+    /// A stitch known pixel by pixel without OpenCV: 4096 → 1024 averages source columns 4d+1 and 4d+2 and
+    /// rows 4d+1 and 4d+2 of the cropped image (weights 1/2), rounded half up.
+    #[test]
+    fn full_size_resize_is_the_2x2_average_at_offset_1() {
+        let (w, h) = (1920, 1080);
+        // Value = (column of the stitched image + 3 · row) mod 256, per camera segment, same for R, G, B + c.
+        let cam = |k: usize| {
+            let mut d = vec![0u8; w * h * 3];
+            for y in 0..h {
+                for x in 0..w {
+                    let sx = match k {
+                        0 => x as i64 - 416,
+                        1 => x as i64 + 1088,
+                        _ => x as i64 - 416 + 1088 + 1920,
+                    };
+                    for c in 0..3 {
+                        d[(y * w + x) * 3 + c] = ((sx + 3 * (y as i64 - 28) + 50 * c as i64).rem_euclid(256)) as u8;
+                    }
+                }
+            }
+            d
+        };
+        let cams: Vec<CameraImage> = (0..3).map(|k| raw(STITCHED_CAMERAS[k], w, h, cam(k))).collect();
+        let f = camera_feature(&cams, &FeatureConfig::default(), None, &mut Violations::new(), &mut vec![]).unwrap();
+        let px = |sx: i64, sy: i64, c: i64| (sx + 3 * sy + 50 * c).rem_euclid(256) as u32;
+        for dy in [0usize, 1, 100, 255] {
+            for dx in [0usize, 1, 271, 272, 273, 500, 751, 752, 1023] {
+                for c in 0..3 {
+                    let (x, y) = (4 * dx as i64 + 1, 4 * dy as i64 + 1);
+                    let sum = px(x, y, c) + px(x + 1, y, c) + px(x, y + 1, c) + px(x + 1, y + 1, c);
+                    let want = (sum + 2) / 4;
+                    let got = (f.data[c as usize * 262144 + dy * 1024 + dx] * 255.0).round() as u32;
+                    assert_eq!(got, want, "dy {dy} dx {dx} c {c}");
+                }
+            }
+        }
+    }
+
+    fn encode_jpeg(w: usize, h: usize, rgb: &[u8], quality: u8) -> Vec<u8> {
+        let mut out = Vec::new();
+        jpeg_encoder::Encoder::new(&mut out, quality)
+            .encode(rgb, w as u16, h as u16, jpeg_encoder::ColorType::Rgb)
+            .unwrap();
+        out
+    }
+
+    pub(crate) fn encode_png(w: usize, h: usize, data: &[u8], color: png::ColorType) -> Vec<u8> {
+        let mut out = Vec::new();
+        let mut e = png::Encoder::new(&mut out, w as u32, h as u32);
+        e.set_color(color);
+        e.set_depth(png::BitDepth::Eight);
+        e.write_header().unwrap().write_image_data(data).unwrap();
+        out
+    }
+
+    fn camera(encoding: ImageEncoding, data: Vec<u8>) -> CameraImage {
+        CameraImage { camera: CameraId::F0, encoding, data: Bytes::from(data), width: 0, height: 0 }
+    }
+
+    #[test]
+    fn decodes_jpeg_close_to_the_source() {
+        let (w, h) = (64, 48);
+        let rgb = synth_image(w, h, 3, false);
+        let jpg = encode_jpeg(w, h, &rgb, 100);
+        let cam = camera(ImageEncoding::Jpeg, jpg.clone());
+        let img = decode_image(&cam, 1 << 20).unwrap();
+        assert_eq!((img.width, img.height), (w, h));
+        let mean_err: f64 =
+            img.data.iter().zip(&rgb).map(|(&a, &b)| (a as f64 - b as f64).abs()).sum::<f64>() / rgb.len() as f64;
+        assert!(mean_err < 8.0, "mean abs error {mean_err}");
+        // A stated size must match.
+        let mut c = camera(ImageEncoding::Jpeg, jpg);
+        c.width = 65;
+        let err = decode_image(&c, 1 << 20).unwrap_err();
+        assert_eq!(err[0].field, "width");
+    }
+
+    /// JPEGs written by PIL, and the pixels PIL decodes from them (`make_fixtures.py: jpeg_case`): libjpeg-turbo
+    /// here must give the same bytes, baseline 4:2:0 and progressive.
+    #[test]
+    fn jpeg_decoding_is_pils_bit_for_bit() {
+        for name in ["jpeg_420_72x40", "jpeg_prog_72x40"] {
+            let jpg = std::fs::read(format!("{DIR}/{name}.jpg")).unwrap();
+            let want = std::fs::read(format!("{DIR}/{name}.pil.rgb")).unwrap();
+            let cam = camera(ImageEncoding::Jpeg, jpg);
+            let img = decode_image(&cam, 1 << 20).unwrap();
+            assert_eq!((img.width, img.height), (72, 40));
+            let diff = img.data.iter().zip(&want).filter(|(a, b)| a != b).count();
+            assert_eq!(diff, 0, "{name}: {diff} bytes differ from PIL");
+            assert_eq!(img.data.len(), want.len());
+        }
+    }
+
+    #[test]
+    fn decodes_png_rgb_rgba_grey() {
+        let (w, h) = (5, 3);
+        let rgb = synth_image(w, h, 1, true);
+        let cam = camera(ImageEncoding::Png, encode_png(w, h, &rgb, png::ColorType::Rgb));
+        let img = decode_image(&cam, 100).unwrap();
+        assert_eq!(img.data[..], rgb[..]);
+        let rgba: Vec<u8> = rgb.chunks(3).flat_map(|p| [p[0], p[1], p[2], 7]).collect();
+        let cam = camera(ImageEncoding::Png, encode_png(w, h, &rgba, png::ColorType::Rgba));
+        let img = decode_image(&cam, 100).unwrap();
+        assert_eq!(img.data[..], rgb[..]);
+        let grey: Vec<u8> = (0..15).collect();
+        let cam = camera(ImageEncoding::Png, encode_png(w, h, &grey, png::ColorType::Grayscale));
+        let img = decode_image(&cam, 100).unwrap();
+        assert_eq!(img.data[..6], [0, 0, 0, 1, 1, 1]);
+    }
+
+    #[test]
+    fn corrupt_truncated_and_oversized_images_are_violations() {
+        let (w, h) = (64, 48);
+        let rgb = synth_image(w, h, 3, true);
+        let jpg = encode_jpeg(w, h, &rgb, 90);
+        let png_bytes = encode_png(w, h, &rgb, png::ColorType::Rgb);
+        let cases: Vec<(ImageEncoding, Vec<u8>, &str)> = vec![
+            (ImageEncoding::Jpeg, jpg[..jpg.len() / 2].to_vec(), "truncated"),
+            (ImageEncoding::Jpeg, jpg[..jpg.len() - 2].to_vec(), "truncated"),
+            (ImageEncoding::Jpeg, b"not a jpeg at all".to_vec(), "JPEG"),
+            (ImageEncoding::Jpeg, vec![], "JPEG"),
+            (ImageEncoding::Png, png_bytes[..png_bytes.len() / 2].to_vec(), "PNG"),
+            (ImageEncoding::Png, jpg.clone(), "PNG"),
+            (ImageEncoding::Jpeg, png_bytes.clone(), "JPEG"),
+        ];
+        for (k, (enc, data, needle)) in cases.into_iter().enumerate() {
+            let Err(err) = decode_image(&camera(enc, data), 1 << 20) else { panic!("case {k} decoded") };
+            assert_eq!(err.len(), 1);
+            assert_eq!(err[0].field, "data");
+            assert!(err[0].description.starts_with("cam_f0: "), "{}", err[0].description);
+            assert!(err[0].description.contains(needle), "{}", err[0].description);
+        }
+        // Pixel limit, from the header: 64 × 48 = 3072 > 3000.
+        for enc in [ImageEncoding::Jpeg, ImageEncoding::Png] {
+            let data = if enc == ImageEncoding::Jpeg { jpg.clone() } else { png_bytes.clone() };
+            let Err(err) = decode_image(&camera(enc, data), 3000) else { panic!("{enc:?} over the limit decoded") };
+            assert!(err[0].description.contains("more than the limit of 3000"), "{}", err[0].description);
+        }
+        // A PNG "bomb": a header claiming 100000 × 100000 is rejected before any allocation.
+        let mut bomb = png_bytes.clone();
+        bomb[16..20].copy_from_slice(&100_000u32.to_be_bytes());
+        bomb[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+        let crc = png_crc(&bomb[12..29]);
+        bomb[29..33].copy_from_slice(&crc.to_be_bytes());
+        let Err(err) = decode_image(&camera(ImageEncoding::Png, bomb), 1 << 24) else { panic!("bomb decoded") };
+        assert!(err[0].description.contains("100000×100000"), "{}", err[0].description);
+    }
+
+    /// Mutated and cut-off images (a poor man's fuzzer): whatever the decoders make of them, `decode_image`
+    /// returns instead of panicking or aborting, and a violation always names the camera.
+    #[test]
+    fn mutated_images_never_panic() {
+        let (w, h) = (40, 24);
+        let rgb = synth_image(w, h, 9, false);
+        let mut progressive = Vec::new();
+        let mut enc = jpeg_encoder::Encoder::new(&mut progressive, 80);
+        enc.set_progressive(true);
+        enc.encode(&rgb, w as u16, h as u16, jpeg_encoder::ColorType::Rgb).unwrap();
+        let seeds = [
+            (ImageEncoding::Jpeg, encode_jpeg(w, h, &rgb, 85)),
+            (ImageEncoding::Jpeg, progressive),
+            (ImageEncoding::Png, encode_png(w, h, &rgb, png::ColorType::Rgb)),
+        ];
+        let mut state = 0x1234_5678u32;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            state as usize
+        };
+        for (enc, good) in &seeds {
+            for _ in 0..300 {
+                let mut data = good.clone();
+                for _ in 0..1 + next() % 4 {
+                    let i = next() % data.len();
+                    data[i] = next() as u8;
+                }
+                if next() % 4 == 0 {
+                    data.truncate(next() % data.len());
+                }
+                if let Err(v) = decode_image(&camera(*enc, data), 1 << 20) {
+                    assert!(v.iter().all(|v| v.description.starts_with("cam_f0")), "{v:?}");
+                }
+            }
+        }
+    }
+
+    fn png_crc(data: &[u8]) -> u32 {
+        let mut crc = 0xffff_ffffu32;
+        for &b in data {
+            crc ^= b as u32;
+            for _ in 0..8 {
+                crc = if crc & 1 != 0 { 0xedb8_8320 ^ (crc >> 1) } else { crc >> 1 };
+            }
+        }
+        !crc
+    }
+
+    #[test]
+    fn raw_rgb8_sizes() {
+        let mut c = raw(CameraId::R0, 4, 2, vec![1; 24]);
+        assert_eq!(decode_image(&c, 100).unwrap().data.len(), 24);
+        c.data = Bytes::from(vec![1; 23]);
+        let err = decode_image(&c, 100).unwrap_err();
+        assert_eq!(err[0].field, "data");
+        assert!(err[0].description.contains("cam_r0: raw RGB8 4×2 needs 24 bytes, got 23"), "{}", err[0].description);
+        c.width = 0;
+        c.height = 0;
+        let err = decode_image(&c, 100).unwrap_err();
+        assert_eq!(err.iter().map(|v| v.field.as_str()).collect::<Vec<_>>(), ["width", "height"]);
+    }
+
+    #[test]
+    fn resolutions_must_agree_and_duplicates_are_named() {
+        let cams = vec![
+            raw(CameraId::L0, 8, 4, vec![0; 96]),
+            raw(CameraId::F0, 8, 6, vec![0; 144]),
+            raw(CameraId::R0, 8, 6, vec![0; 144]),
+            raw(CameraId::B0, 2, 2, vec![0; 3]), // not stitched: ignored, not even decoded
+            raw(CameraId::R0, 8, 6, vec![0; 144]),
+        ];
+        let mut v = Violations::new();
+        assert!(camera_feature(&cams, &FeatureConfig::default(), None, &mut v, &mut vec![]).is_none());
+        let fields: Vec<&str> = v.0.iter().map(|v| v.field.as_str()).collect();
+        assert_eq!(fields, ["cameras[4].camera", "cameras[0].height"], "{:?}", v.0);
+        assert!(v.0[1].description.contains("cam_l0 is 8×4 but cam_f0 is 8×6"), "{}", v.0[1].description);
+    }
+}
