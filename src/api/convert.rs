@@ -724,3 +724,198 @@ pub fn trajectory_to_pb(t: &Trajectory) -> pb::Trajectory {
         poses: t.poses.iter().map(|p| pb::Pose2 { x: p[0], y: p[1], heading: p[2] }).collect(),
     }
 }
+
+// Domain → wire, for clients built on this crate (loadgen, examples, tests): the inverse of the checks above.
+
+fn point_pb(p: &[f64; 2]) -> pb::Point2 {
+    pb::Point2 { x: p[0], y: p[1] }
+}
+
+fn pose_pb(p: &Pose) -> pb::Pose2 {
+    pb::Pose2 { x: p[0], y: p[1], heading: p[2] }
+}
+
+fn layer_pb(l: MapLayer) -> pb::MapLayer {
+    match l {
+        MapLayer::Roadblock => pb::MapLayer::Roadblock,
+        MapLayer::RoadblockConnector => pb::MapLayer::RoadblockConnector,
+        MapLayer::Lane => pb::MapLayer::Lane,
+        MapLayer::LaneConnector => pb::MapLayer::LaneConnector,
+        MapLayer::Intersection => pb::MapLayer::Intersection,
+        MapLayer::CarparkArea => pb::MapLayer::CarparkArea,
+        MapLayer::Crosswalk => pb::MapLayer::Crosswalk,
+        MapLayer::Walkway => pb::MapLayer::Walkway,
+        MapLayer::StopLine => pb::MapLayer::StopLine,
+    }
+}
+
+fn agent_type_pb(t: AgentType) -> pb::AgentType {
+    match t {
+        AgentType::Vehicle => pb::AgentType::Vehicle,
+        AgentType::Pedestrian => pb::AgentType::Pedestrian,
+        AgentType::Bicycle => pb::AgentType::Bicycle,
+        AgentType::TrafficCone => pb::AgentType::TrafficCone,
+        AgentType::Barrier => pb::AgentType::Barrier,
+        AgentType::CzoneSign => pb::AgentType::CzoneSign,
+        AgentType::GenericObject => pb::AgentType::GenericObject,
+    }
+}
+
+/// The wire form of a scoring context.
+pub fn scoring_to_pb(s: &ScoringScene) -> pb::ScoringContext {
+    let e = &s.ego;
+    pb::ScoringContext {
+        ego_state: Some(pb::EgoState {
+            x: e.x,
+            y: e.y,
+            heading: e.heading,
+            vx: e.vx,
+            vy: e.vy,
+            ax: e.ax,
+            ay: e.ay,
+            steering_angle: e.steering_angle,
+            steering_rate: e.steering_rate,
+            angular_velocity: e.angular_velocity,
+            angular_acceleration: e.angular_acceleration,
+        }),
+        polygons: s
+            .polygons
+            .iter()
+            .map(|p| pb::MapPolygon {
+                token: p.token.clone(),
+                layer: layer_pb(p.layer) as i32,
+                exterior: p.exterior.iter().map(point_pb).collect(),
+            })
+            .collect(),
+        route: Some(pb::Route {
+            centerline: s.route.centerline.iter().map(pose_pb).collect(),
+            route_lane_ids: s.route.route_lane_ids.clone(),
+            speed_limit_mps: s.route.speed_limit_mps,
+            roadblock_ids: s.route.roadblock_ids.clone(),
+        }),
+        agents: s
+            .agents
+            .iter()
+            .map(|a| pb::Agent {
+                token: a.token.clone(),
+                r#type: agent_type_pb(a.agent_type) as i32,
+                length: a.length,
+                width: a.width,
+                height: a.height,
+                keyframes: a
+                    .keyframes
+                    .iter()
+                    .map(|k| match k {
+                        Some(k) => pb::AgentKeyframe {
+                            observed: true,
+                            x: k.x,
+                            y: k.y,
+                            heading: k.heading,
+                            vx: k.vx,
+                            vy: k.vy,
+                        },
+                        None => pb::AgentKeyframe::default(),
+                    })
+                    .collect(),
+            })
+            .collect(),
+        reference: s.reference.as_ref().map(|r| pb::ReferenceTrajectory {
+            states: r.states.iter().map(|s| pb::TimedPose { t: s[0], x: s[1], y: s[2], heading: s[3] }).collect(),
+            keep_first_state: !r.replace_first_with_ego,
+        }),
+        lane_graph: s.lane_graph.as_ref().map(|g| pb::LaneGraph {
+            lanes: g
+                .lanes
+                .iter()
+                .map(|l| pb::GraphLane {
+                    id: l.id.clone(),
+                    layer: layer_pb(l.layer) as i32,
+                    roadblock_id: l.roadblock_id.clone(),
+                    speed_limit_mps: l.speed_limit_mps,
+                    polygon: l.polygon.iter().map(point_pb).collect(),
+                    baseline_path: l.baseline_path.iter().map(pose_pb).collect(),
+                    incoming: l.incoming.clone(),
+                    outgoing: l.outgoing.clone(),
+                })
+                .collect(),
+            roadblocks: g
+                .roadblocks
+                .iter()
+                .map(|r| pb::GraphRoadblock {
+                    id: r.id.clone(),
+                    layer: layer_pb(r.layer) as i32,
+                    polygon: r.polygon.iter().map(point_pb).collect(),
+                    lane_ids: r.lane_ids.clone(),
+                    incoming: r.incoming.clone(),
+                    outgoing: r.outgoing.clone(),
+                })
+                .collect(),
+            intersections: g
+                .intersections
+                .iter()
+                .map(|a| pb::GraphArea { id: a.id.clone(), polygon: a.polygon.iter().map(point_pb).collect() })
+                .collect(),
+            carpark_areas: g
+                .carpark_areas
+                .iter()
+                .map(|a| pb::GraphArea { id: a.id.clone(), polygon: a.polygon.iter().map(point_pb).collect() })
+                .collect(),
+        }),
+    }
+}
+
+fn camera_pb(c: CameraId) -> pb::CameraId {
+    match c {
+        CameraId::F0 => pb::CameraId::CamF0,
+        CameraId::L0 => pb::CameraId::CamL0,
+        CameraId::R0 => pb::CameraId::CamR0,
+        CameraId::L1 => pb::CameraId::CamL1,
+        CameraId::R1 => pb::CameraId::CamR1,
+        CameraId::L2 => pb::CameraId::CamL2,
+        CameraId::R2 => pb::CameraId::CamR2,
+        CameraId::B0 => pb::CameraId::CamB0,
+    }
+}
+
+/// The wire form of the sensor part of a scene (cameras, LiDAR, ego status).
+pub fn sensors_to_pb(s: &SensorScene) -> (pb::EgoStatus, Vec<pb::CameraImage>, Option<pb::LidarPointCloud>) {
+    let command = match s.status.command {
+        DrivingCommand::Left => pb::DrivingCommand::Left,
+        DrivingCommand::Straight => pb::DrivingCommand::Straight,
+        DrivingCommand::Right => pb::DrivingCommand::Right,
+        DrivingCommand::Unknown => pb::DrivingCommand::Unknown,
+    };
+    let ego = pb::EgoStatus {
+        velocity: Some(pb::Vector2 { x: f64::from(s.status.velocity[0]), y: f64::from(s.status.velocity[1]) }),
+        acceleration: Some(pb::Vector2 {
+            x: f64::from(s.status.acceleration[0]),
+            y: f64::from(s.status.acceleration[1]),
+        }),
+        driving_command: command as i32,
+    };
+    let cameras = s
+        .cameras
+        .iter()
+        .map(|c| pb::CameraImage {
+            camera: camera_pb(c.camera) as i32,
+            encoding: match c.encoding {
+                ImageEncoding::Jpeg => pb::ImageEncoding::Jpeg,
+                ImageEncoding::Png => pb::ImageEncoding::Png,
+                ImageEncoding::RawRgb8 => pb::ImageEncoding::RawRgb8,
+            } as i32,
+            data: c.data.clone(),
+            width: c.width,
+            height: c.height,
+        })
+        .collect();
+    let lidar = s.lidar.as_ref().map(|l| {
+        let mut layout = vec![pb::LidarChannel::Other as i32; l.stride_floats];
+        for (slot, ch) in l.xyz_offsets.iter().zip([pb::LidarChannel::X, pb::LidarChannel::Y, pb::LidarChannel::Z]) {
+            if let Some(x) = layout.get_mut(*slot) {
+                *x = ch as i32;
+            }
+        }
+        pb::LidarPointCloud { points: l.data.clone(), num_points: l.num_points() as u32, layout }
+    });
+    (ego, cameras, lidar)
+}
