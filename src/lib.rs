@@ -9,6 +9,8 @@ pub mod api;
 pub mod config;
 pub mod features;
 pub mod loadgen;
+pub mod model;
+pub mod pdm;
 pub mod planner;
 pub mod scene;
 pub mod serve;

@@ -21,11 +21,15 @@ struct Cli {
 enum Command {
     /// Run the gRPC and REST servers until SIGINT/SIGTERM.
     Serve(ServeConfig),
-    /// Run one REST-style JSON request (`POST /v1/plan` body) offline and print the JSON response.
+    /// Run one REST-style JSON request (`POST /v1/plan` body) offline and print the JSON response; or, with
+    /// `--navsim-case`, run PDM-Closed on a NAVSIM case file and print its poses and chosen proposal.
     Plan {
         /// The request file (proto3 JSON of drama.v1.PlanRequest).
+        #[arg(long, required_unless_present = "navsim_case", conflicts_with = "navsim_case")]
+        request: Option<PathBuf>,
+        /// A NAVSIM case file (tests/data/pdms/SCHEMA.md); needs `--planner pdm-closed`.
         #[arg(long)]
-        request: PathBuf,
+        navsim_case: Option<PathBuf>,
         /// Planner to use, overriding the request's options.planner.
         #[arg(long)]
         planner: Option<String>,
@@ -42,6 +46,16 @@ enum Command {
         planner: Option<String>,
         #[command(flatten)]
         load: drama::loadgen::LoadConfig,
+    },
+    /// Score a NAVSIM case file's `trajectory` with the PDM Score and print the sub-scores as JSON (PDM-Closed
+    /// supplies the reference when the file has none).
+    Score {
+        /// The case file (tests/data/pdms/SCHEMA.md); `expected` and `debug` are ignored.
+        #[arg(long)]
+        navsim_case: PathBuf,
+        /// Add the simulated states and per-step flags of both proposals.
+        #[arg(long)]
+        debug: bool,
     },
     /// Build the network's input tensors for a REST-style request file, as the server does.
     Features {
@@ -74,12 +88,56 @@ enum Command {
     },
 }
 
+fn plan_case(case: &std::path::Path, planner: Option<&str>) -> anyhow::Result<ExitCode> {
+    anyhow::ensure!(
+        planner == Some("pdm-closed"),
+        "--navsim-case runs the pdm-closed planner: pass --planner pdm-closed (other planners take --request)"
+    );
+    let (scene, _) = drama::pdm::case::load(case).map_err(|e| anyhow::anyhow!("{}: {e}", case.display()))?;
+    match drama::pdm::closed::plan(&scene) {
+        Ok(p) => {
+            println!("{}", serde_json::to_string_pretty(&p)?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => print_error(serve::scoring::error(e)),
+    }
+}
+
+fn score_case(case: &std::path::Path, debug: bool) -> anyhow::Result<ExitCode> {
+    let (scene, trajectory) =
+        drama::pdm::case::load(case).map_err(|e| anyhow::anyhow!("{}: {e}", case.display()))?;
+    match drama::pdm::score(&scene, &trajectory) {
+        Ok(r) => {
+            let v = if debug { r.to_debug_json() } else { r.to_json() };
+            println!("{}", serde_json::to_string_pretty(&v)?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => print_error(serve::scoring::error(e)),
+    }
+}
+
+fn print_error(e: serve::ServiceError) -> anyhow::Result<ExitCode> {
+    let body = pb::ErrorResponse { error: Some(e.to_pb()), request_id: String::new() };
+    println!("{}", serde_json::to_string_pretty(&body)?);
+    Ok(ExitCode::from(2))
+}
+
 #[derive(Subcommand)]
 enum BenchCommand {
     /// Decode + stitch + resize + LiDAR raster of three 1920x1080 JPEGs and ~100k points, ms per scene.
     Features {
         /// Timed iterations (after one warm-up).
         #[arg(long, default_value_t = 20)]
+        iterations: usize,
+    },
+    /// PDM scoring (two proposals) and PDM-Closed plans per second on one thread: the NAVSIM cases and a
+    /// dense scene (100 agents, 200 polygons).
+    Pdm {
+        /// Folder holding `cases/` and `pdm-closed-cases/`.
+        #[arg(long, default_value = "tests/data/pdms")]
+        cases: PathBuf,
+        /// Timed iterations per scene.
+        #[arg(long, default_value_t = 40)]
         iterations: usize,
     },
 }
@@ -102,12 +160,7 @@ fn features(request: PathBuf, output: PathBuf, png: Option<PathBuf>, ground: boo
     });
     let feats = match parsed {
         Ok(f) => f,
-        Err(violations) => {
-            let e = serve::ServiceError::InvalidArgument(violations);
-            let body = pb::ErrorResponse { error: Some(e.to_pb()), request_id: String::new() };
-            println!("{}", serde_json::to_string_pretty(&body)?);
-            return Ok(ExitCode::from(2));
-        }
+        Err(violations) => return print_error(serve::ServiceError::InvalidArgument(violations)),
     };
     export::write_safetensors(&[&feats], &output)?;
     let mut written = vec![output.display().to_string()];
@@ -133,6 +186,7 @@ fn features(request: PathBuf, output: PathBuf, png: Option<PathBuf>, ground: boo
 fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
     let report = match what {
         BenchCommand::Features { iterations } => drama::features::bench::run(iterations),
+        BenchCommand::Pdm { cases, iterations } => drama::pdm::bench::run(&cases, iterations),
     };
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(ExitCode::SUCCESS)
@@ -206,11 +260,7 @@ fn plan(request: PathBuf, planner: Option<String>, cfg: ServeConfig) -> anyhow::
                 println!("{}", serde_json::to_string_pretty(&resp)?);
                 ExitCode::SUCCESS
             }
-            Err(e) => {
-                let body = pb::ErrorResponse { error: Some(e.to_pb()), request_id: String::new() };
-                println!("{}", serde_json::to_string_pretty(&body)?);
-                ExitCode::from(2)
-            }
+            Err(e) => print_error(e)?,
         })
     })
 }
@@ -248,10 +298,15 @@ fn main() -> ExitCode {
             init_logging(cfg.log_json);
             serve(cfg).map(|()| ExitCode::SUCCESS)
         }
-        Command::Plan { request, planner, cfg } => {
+        Command::Plan { request, navsim_case, planner, cfg } => {
             init_logging(cfg.log_json);
-            plan(request, planner, cfg)
+            match (request, navsim_case) {
+                (Some(request), _) => plan(request, planner, cfg),
+                (None, Some(case)) => plan_case(&case, planner.as_deref()),
+                (None, None) => Err(anyhow::anyhow!("give --request or --navsim-case")),
+            }
         }
+        Command::Score { navsim_case, debug } => score_case(&navsim_case, debug),
         Command::Healthcheck { url, timeout_ms } => healthcheck(&url, timeout_ms),
         Command::Loadgen { request, planner, load } => loadgen(request, planner, load),
         Command::Features { request, output, png, lidar_ground_plane } => {

@@ -94,6 +94,24 @@ pub fn synth_scene() -> SensorScene {
     }
 }
 
+/// Writes the benchmark scene for `tools/features/bench_navsim.py` (NAVSIM's Python path on the same data, and
+/// a bit-for-bit comparison): `cam_l0.jpg`, `cam_f0.jpg`, `cam_r0.jpg`, `lidar_f32le_stride6.bin`, and this
+/// builder's `camera_feature_f32.bin` [3, 256, 1024] and `lidar_feature_f32.bin` [1, 256, 256] (raw f32 LE).
+pub fn dump(dir: &std::path::Path) -> std::io::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    let scene = synth_scene();
+    for c in &scene.cameras {
+        std::fs::write(dir.join(format!("{}.jpg", c.camera.name())), &c.data)?;
+    }
+    if let Some(l) = &scene.lidar {
+        std::fs::write(dir.join("lidar_f32le_stride6.bin"), &l.data)?;
+    }
+    let f = FeatureBuilder::default().build(&scene).map_err(|v| std::io::Error::other(format!("{v:?}")))?;
+    let raw = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    std::fs::write(dir.join("camera_feature_f32.bin"), raw(&f.camera))?;
+    std::fs::write(dir.join("lidar_feature_f32.bin"), raw(&f.lidar))
+}
+
 fn stats(mut v: Vec<Duration>) -> serde_json::Value {
     v.sort();
     let ms = |d: Duration| (d.as_secs_f64() * 1e3 * 1000.0).round() / 1000.0;

@@ -93,7 +93,7 @@ pub fn decode_image(img: &CameraImage, max_pixels: usize) -> Result<RgbImage<'_>
             if let Some(e) = too_big(w, h) {
                 return Err(vec![e]);
             }
-            let want = w * h * 3;
+            let want = w.checked_mul(h).and_then(|n| n.checked_mul(3)).unwrap_or(usize::MAX);
             if img.data.len() != want {
                 return Err(vec![FieldViolation::new(
                     "data",
@@ -398,8 +398,9 @@ fn taps(src: usize, dst: usize, clamp_x: bool) -> Vec<Tap> {
 }
 
 /// Crops, stitches and resizes three `width`×`height` RGB8 images (`None` = zero-filled) into the
-/// [3, 256, 1024] feature, k/255.
-pub fn stitch_resize(images: [Option<&RgbImage<'_>>; 3], width: usize, height: usize) -> Vec<f32> {
+/// [3, 256, 1024] feature, k/255. Each image must be `width`×`height` with `width * height * 3` bytes, as
+/// [`camera_feature`] ensures.
+pub(crate) fn stitch_resize(images: [Option<&RgbImage<'_>>; 3], width: usize, height: usize) -> Vec<f32> {
     let (top, side) = crop_geometry(width, height);
     // Segments of the stitched image, left to right: (first source column, width) in cameras l0, f0, r0.
     let segs = [(side, width - 2 * side), (0, width), (side, width - 2 * side)];

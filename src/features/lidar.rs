@@ -19,6 +19,8 @@ use super::{FeatureConfig, LIDAR_SIZE};
 pub const LIDAR_MIN: f32 = -32.0;
 /// NAVSIM `lidar_max_x` / `lidar_max_y` (m).
 pub const LIDAR_MAX: f32 = 32.0;
+// The range tests use |v| ≤ max, which needs the symmetric range TransfuserConfig has.
+const _: () = assert!(LIDAR_MIN == -LIDAR_MAX);
 /// NAVSIM `pixels_per_meter`.
 pub const PIXELS_PER_METER: f32 = 4.0;
 /// NAVSIM `max_height_lidar` (m): points at or above are dropped.
@@ -87,22 +89,21 @@ pub(crate) struct NonFinitePoints {
     pub xyz: [f32; 3],
 }
 
-/// Bin of a coordinate: `floor(4·v) + 128`, with 32 itself in the last bin (numpy's closed last edge); any
-/// value outside [−32, 32] (NaN included) gives some bin in range, and the caller drops such points.
+/// Bin of a coordinate in [−32, 32]: `floor(4·v) + 128`, with 32 itself in the last bin (numpy's closed last
+/// edge). Total: any other value (NaN included) gives some index in range, and the caller drops such points.
 #[inline(always)]
-#[allow(clippy::manual_clamp)] // f32::clamp keeps NaN; max/min map it into range
 fn bin(v: f32) -> usize {
     // 4·v is exact (a power-of-two scale), so flooring it is exactly numpy's edge search (a naive
     // floor((v + 32)·4) rounds −1e−30 into bin 128). The floor avoids float→int conversions, which were the
     // slowest part of this loop here (and `f32::floor` is a libm call on baseline x86-64): adding 1.5·2²³
     // rounds |q| < 2²² to the nearest integer in the low mantissa bits, exactly; one compare turns that into
-    // the floor. The clamp is NaN-safe (`max` returns the other operand) and keeps |q| small.
+    // the floor. Wrapping arithmetic keeps out-of-range inputs harmless.
     const MAGIC: f32 = 12_582_912.0; // 1.5 · 2^23, bits 0x4B40_0000
-    let q = (v * PIXELS_PER_METER).max(-130.0).min(130.0);
+    let q = v * PIXELS_PER_METER;
     let m = q + MAGIC;
-    let rounded = m.to_bits() as i32 - 0x4B40_0000;
-    let floor = rounded - ((m - MAGIC) > q) as i32;
-    (floor + 128).clamp(0, LIDAR_SIZE as i32 - 1) as usize
+    let rounded = m.to_bits().wrapping_sub(0x4B40_0000) as i32;
+    let floor = rounded.wrapping_sub(((m - MAGIC) > q) as i32);
+    (floor.wrapping_add(128) as u32 as usize).min(LIDAR_SIZE - 1)
 }
 
 /// The raster of packed little-endian f32 records (`stride` floats each, x/y/z at `xyz`), layout
@@ -140,15 +141,18 @@ pub(crate) fn rasterize(
         let mut n = 0;
         for rec in chunk.chunks_exact(4 * stride) {
             let (x, y, z) = get_xyz(rec);
-            non_finite += !(x.is_finite() & y.is_finite() & z.is_finite()) as usize;
-            // `lidar_pc[lidar_pc[..., 2] < max_height_lidar]`, the split at 0.2 m, and histogramdd's range.
+            // x·0 is NaN exactly for NaN and ±inf, so one compare covers the three coordinates.
+            let t = x * 0.0 + y * 0.0 + z * 0.0;
+            non_finite += t.is_nan() as usize;
+            // `lidar_pc[lidar_pc[..., 2] < max_height_lidar]`, the split at 0.2 m, and histogramdd's range
+            // (|v| ≤ 32 is [−32, 32] with both edges, false for NaN).
             let above = z > SPLIT_HEIGHT;
-            let keep = (z < MAX_HEIGHT)
-                & (above | ground_plane)
-                & (LIDAR_MIN..=LIDAR_MAX).contains(&x)
-                & (LIDAR_MIN..=LIDAR_MAX).contains(&y);
+            let (in_x, in_y) = (x.abs() <= LIDAR_MAX, y.abs() <= LIDAR_MAX);
+            let keep = (z < MAX_HEIGHT) & (above | ground_plane) & in_x & in_y;
             let channel = if ground_plane { above as usize } else { 0 };
-            cells[n] = (channel * CELLS + bin(x) * LIDAR_SIZE + bin(y)) as u32;
+            // Dropped points still compute a cell (branch-free); 0 stands in for coordinates out of range.
+            let (bx, by) = (bin(if in_x { x } else { 0.0 }), bin(if in_y { y } else { 0.0 }));
+            cells[n] = (channel * CELLS + bx * LIDAR_SIZE + by) as u32;
             n += keep as usize;
         }
         for &c in &cells[..n] {

@@ -2,6 +2,7 @@
 //! baselines the same way.
 
 pub mod constant_velocity;
+pub mod pdm_closed;
 
 use std::{collections::BTreeMap, sync::Arc};
 
@@ -120,7 +121,7 @@ impl Planners {
 
     /// The built-in planners that need no model weights.
     pub fn builtin() -> Vec<Arc<dyn Planner>> {
-        vec![Arc::new(constant_velocity::ConstantVelocity::default())]
+        vec![Arc::new(constant_velocity::ConstantVelocity), Arc::new(pdm_closed::PdmClosed)]
     }
 
     /// Resolves a requested name (empty = default) to the planner's name and planner.

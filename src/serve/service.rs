@@ -277,6 +277,12 @@ impl Service {
             planners.resolve(name).map(|(n, p)| (n.to_string(), p.info().needs))
         })
         .map_err(|v| self.invalid(v))?;
+        if let Some(scene) = valid.scoring.as_ref() {
+            let v = super::scoring::validate(scene, None);
+            if !v.is_empty() {
+                return Err(self.invalid(v));
+            }
+        }
         let decode = start.elapsed();
         self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
         let deadline = self.deadline(&ctx, valid.timeout, start);
@@ -354,6 +360,10 @@ impl Service {
         let start = Instant::now();
         let _admission = self.admit()?;
         let valid = api::convert::score_request(req, &self.inner.limits).map_err(|v| self.invalid(v))?;
+        let v = super::scoring::validate(&valid.scoring, Some(&valid.trajectory));
+        if !v.is_empty() {
+            return Err(self.invalid(v));
+        }
         let decode = start.elapsed();
         self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
         let deadline = self.deadline(&ctx, valid.timeout, start);

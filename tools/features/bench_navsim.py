@@ -3,10 +3,10 @@
 dataloader does, transfuser_features.py: _get_camera_feature / _get_lidar_feature) on one core, on the same
 scene the Rust benchmark generates, and a bit-for-bit comparison of the two outputs.
 
-    cargo run --release --example dump -- /tmp/featbench        # in a crate that has the dump example
+    # write the scene with features::bench::dump(dir) (e.g. via the `drama bench features` command), then
     OMP_NUM_THREADS=1 python tools/features/bench_navsim.py /tmp/featbench [iterations]
 
-Needs numpy, opencv-python-headless, pillow, torch-free (ToTensor is `/ 255` on a CHW float32 array).
+Needs numpy, opencv-python-headless and pillow; no torch (ToTensor is `/ 255` on a CHW float32 array).
 """
 import os
 import sys

@@ -1,0 +1,219 @@
+//! The query decoder: torch `nn.TransformerDecoder` of `nn.TransformerDecoderLayer`s
+//! (TransFuser) or DRAMA's `MTransformerDecoderLayer` (Mamba-2 in place of self-attention),
+//! post-norm, ReLU FFN, no final norm. Names: `layers.{i}.{self_attn | _mamba2,
+//! multihead_attn, linear1, linear2, norm1, norm2, norm3}`; the attentions use torch MHA's
+//! packed `in_proj_weight` `[3D, D]` (rows q, k, v) / `in_proj_bias` and `out_proj`.
+//!
+//! Feature state dropout lives here too: in training mode only, each BEV key is masked with
+//! probability `bev_dropout` and the status key with `status_dropout` (per sample, per forward,
+//! the same mask in every layer), as a `memory_key_padding_mask`, i.e. an additive −∞ on the
+//! cross-attention logits. At inference it is a no-op.
+
+use candle_core::{DType, Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use crate::model::config::{DecoderKind, FsdConfig, ModelConfig};
+use crate::model::layers::{LayerNorm, Linear, attention, layer_norm};
+use crate::model::mamba2::Mamba2;
+
+/// torch `nn.MultiheadAttention` (batch_first, bias, no dropout at the configured rate 0).
+#[derive(Clone, Debug)]
+pub struct MultiheadAttention {
+    w_q: Tensor,
+    w_kv: Tensor,
+    b_q: Tensor,
+    b_kv: Tensor,
+    w_qkv: Tensor,
+    b_qkv: Tensor,
+    out_proj: Linear,
+    n_head: usize,
+}
+
+impl MultiheadAttention {
+    /// Loads `in_proj_weight`, `in_proj_bias`, `out_proj.{weight,bias}` under `vb`.
+    pub fn new(d: usize, n_head: usize, vb: VarBuilder) -> Result<Self> {
+        // torch: xavier_uniform_ on in_proj_weight, zero biases.
+        let xb = (6.0 / (d + 3 * d) as f64).sqrt();
+        let w = vb.get_with_hints(
+            (3 * d, d),
+            "in_proj_weight",
+            Init::Uniform { lo: -xb, up: xb },
+        )?;
+        let b = vb.get_with_hints(3 * d, "in_proj_bias", Init::Const(0.0))?;
+        let out_proj = Linear::new(d, d, true, vb.pp("out_proj"))?;
+        Ok(Self {
+            w_q: w.narrow(0, 0, d)?,
+            w_kv: w.narrow(0, d, 2 * d)?,
+            b_q: b.narrow(0, 0, d)?,
+            b_kv: b.narrow(0, d, 2 * d)?,
+            w_qkv: w,
+            b_qkv: b,
+            out_proj,
+            n_head,
+        })
+    }
+
+    fn proj(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+        let (bs, t, d) = x.dims3()?;
+        x.reshape((bs * t, d))?
+            .matmul(&w.t()?)?
+            .broadcast_add(b)?
+            .reshape((bs, t, ()))
+    }
+
+    /// Self-attention (one packed projection).
+    pub fn forward_self(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let d = x.dim(2)?;
+        let qkv = Self::proj(x, &self.w_qkv, &self.b_qkv)?;
+        let (q, k, v) = (
+            qkv.narrow(2, 0, d)?,
+            qkv.narrow(2, d, d)?,
+            qkv.narrow(2, 2 * d, d)?,
+        );
+        let y = attention(&q, &k, &v, self.n_head, None, 0.0, train)?;
+        self.out_proj.forward(&y)
+    }
+
+    /// Cross-attention of `x` on `mem`, with an optional additive key mask `[B, 1, 1, Tk]`.
+    pub fn forward_cross(
+        &self,
+        x: &Tensor,
+        mem: &Tensor,
+        mask: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        let d = x.dim(2)?;
+        let q = Self::proj(x, &self.w_q, &self.b_q)?;
+        let kv = Self::proj(mem, &self.w_kv, &self.b_kv)?;
+        let (k, v) = (kv.narrow(2, 0, d)?, kv.narrow(2, d, d)?);
+        let y = attention(&q, &k, &v, self.n_head, mask, 0.0, train)?;
+        self.out_proj.forward(&y)
+    }
+}
+
+#[derive(Clone, Debug)]
+enum SelfMixer {
+    Attn(MultiheadAttention),
+    Mamba(Box<Mamba2>),
+}
+
+/// One post-norm decoder layer: `x = LN1(x + Mix(x))`, `x = LN2(x + CrossAttn(x, mem))`,
+/// `x = LN3(x + FFN(x))`.
+#[derive(Clone, Debug)]
+pub struct DecoderLayer {
+    mixer: SelfMixer,
+    cross: MultiheadAttention,
+    linear1: Linear,
+    linear2: Linear,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+    norm3: LayerNorm,
+}
+
+impl DecoderLayer {
+    fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.tf_d_model;
+        let mixer = match cfg.decoder {
+            DecoderKind::Transformer => SelfMixer::Attn(MultiheadAttention::new(
+                d,
+                cfg.tf_num_head,
+                vb.pp("self_attn"),
+            )?),
+            DecoderKind::MambaTransformer => SelfMixer::Mamba(Box::new(Mamba2::new(
+                d,
+                &cfg.decoder_mamba,
+                vb.pp("_mamba2"),
+            )?)),
+        };
+        Ok(Self {
+            mixer,
+            cross: MultiheadAttention::new(d, cfg.tf_num_head, vb.pp("multihead_attn"))?,
+            linear1: Linear::new(d, cfg.tf_d_ffn, true, vb.pp("linear1"))?,
+            linear2: Linear::new(cfg.tf_d_ffn, d, true, vb.pp("linear2"))?,
+            norm1: layer_norm(d, 1e-5, vb.pp("norm1"))?,
+            norm2: layer_norm(d, 1e-5, vb.pp("norm2"))?,
+            norm3: layer_norm(d, 1e-5, vb.pp("norm3"))?,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        mem: &Tensor,
+        mask: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        let m = match &self.mixer {
+            SelfMixer::Attn(a) => a.forward_self(x, train)?,
+            SelfMixer::Mamba(mb) => mb.forward_t(x, train)?,
+        };
+        let x = self.norm1.forward_t(&(x + m)?, train)?;
+        let x = self.norm2.forward_t(
+            &(&x + self.cross.forward_cross(&x, mem, mask, train)?)?,
+            train,
+        )?;
+        let f = self.linear2.forward(&self.linear1.forward(&x)?.relu()?)?;
+        self.norm3.forward_t(&(x + f)?, train)
+    }
+}
+
+/// The decoder stack plus the feature-state-dropout settings.
+#[derive(Clone, Debug)]
+pub struct Decoder {
+    layers: Vec<DecoderLayer>,
+    fsd: Option<FsdConfig>,
+}
+
+impl Decoder {
+    /// Loads `layers.{0..n}` under `vb` (`_tf_decoder`).
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let layers = (0..cfg.tf_num_layers)
+            .map(|i| DecoderLayer::new(cfg, vb.pp("layers").pp(i)))
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            layers,
+            fsd: cfg.fsd.clone(),
+        })
+    }
+
+    /// The FSD key mask `[B, 1, 1, T]` (0 or −∞) for `t_bev` BEV tokens plus the status token,
+    /// drawn only when `train` and FSD is configured.
+    pub fn fsd_mask(
+        &self,
+        b: usize,
+        t_bev: usize,
+        train: bool,
+        dev: &candle_core::Device,
+    ) -> Result<Option<Tensor>> {
+        let Some(fsd) = (if train { self.fsd.as_ref() } else { None }) else {
+            return Ok(None);
+        };
+        let bev = Tensor::rand(0f32, 1f32, (b, t_bev), dev)?.lt(fsd.bev_dropout)?;
+        let st = Tensor::rand(0f32, 1f32, (b, 1), dev)?.lt(fsd.status_dropout)?;
+        let masked = Tensor::cat(&[bev, st], 1)?; // u8, 1 = masked
+        let ninf = Tensor::full(f32::NEG_INFINITY, (b, t_bev + 1), dev)?;
+        let zero = Tensor::zeros((b, t_bev + 1), DType::F32, dev)?;
+        Ok(Some(masked.where_cond(&ninf, &zero)?.reshape((
+            b,
+            1,
+            1,
+            t_bev + 1,
+        ))?))
+    }
+
+    /// Runs the layers on `query` `[B, Q, D]` with memory `mem` `[B, T, D]` (dropout is 0 in
+    /// the official config, so `train` only selects differentiable kernels).
+    pub fn forward(
+        &self,
+        query: &Tensor,
+        mem: &Tensor,
+        mask: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
+        let mut x = query.clone();
+        for l in &self.layers {
+            x = l.forward(&x, mem, mask, train)?;
+        }
+        Ok(x)
+    }
+}

@@ -1,0 +1,259 @@
+//! The four TransFuser fusion stages (GPT or DRAMA's Mamba fusion), the channel-mapping 1×1
+//! convs and the BEV FPN. Names follow `TransfuserBackbone`: `transformers.{i}.{pos_emb,
+//! blocks..., ln_f}`, `lidar_channel_to_img.{i}`, `img_channel_to_lidar.{i}`, `c5_conv`,
+//! `up_conv5`, `up_conv4`.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use crate::model::config::{FusionKind, ModelConfig};
+use crate::model::layers::{
+    Conv2d, LayerNorm, Linear, attention, dropout, layer_norm, resize_bilinear,
+};
+use crate::model::mamba2::Mamba2;
+
+/// TransFuser's `SelfAttention`: separate `key`, `query`, `value` and `proj` Linears.
+#[derive(Clone, Debug)]
+struct GptSelfAttention {
+    key: Linear,
+    query: Linear,
+    value: Linear,
+    proj: Linear,
+    n_head: usize,
+    attn_pdrop: f32,
+    resid_pdrop: f32,
+}
+
+/// A pre-norm GPT block: `x += Attn(LN1 x)`, `x += MLP(LN2 x)` (MLP: C → 4C → ReLU → C).
+#[derive(Clone, Debug)]
+struct GptBlock {
+    ln1: LayerNorm,
+    ln2: LayerNorm,
+    attn: GptSelfAttention,
+    mlp0: Linear,
+    mlp2: Linear,
+}
+
+impl GptBlock {
+    fn new(c: usize, cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let va = vb.pp("attn");
+        Ok(Self {
+            ln1: layer_norm(c, 1e-5, vb.pp("ln1"))?,
+            ln2: layer_norm(c, 1e-5, vb.pp("ln2"))?,
+            attn: GptSelfAttention {
+                key: Linear::new(c, c, true, va.pp("key"))?,
+                query: Linear::new(c, c, true, va.pp("query"))?,
+                value: Linear::new(c, c, true, va.pp("value"))?,
+                proj: Linear::new(c, c, true, va.pp("proj"))?,
+                n_head: cfg.gpt_n_head,
+                attn_pdrop: cfg.attn_pdrop,
+                resid_pdrop: cfg.resid_pdrop,
+            },
+            mlp0: Linear::new(c, cfg.gpt_block_exp * c, true, vb.pp("mlp.0"))?,
+            mlp2: Linear::new(cfg.gpt_block_exp * c, c, true, vb.pp("mlp.2"))?,
+        })
+    }
+
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let a = &self.attn;
+        let h = self.ln1.forward_t(x, train)?;
+        let y = attention(
+            &a.query.forward(&h)?,
+            &a.key.forward(&h)?,
+            &a.value.forward(&h)?,
+            a.n_head,
+            None,
+            a.attn_pdrop,
+            train,
+        )?;
+        let y = dropout(&a.proj.forward(&y)?, a.resid_pdrop, train)?;
+        let x = (x + y)?;
+        let h = self.ln2.forward_t(&x, train)?;
+        let h = self.mlp2.forward(&self.mlp0.forward(&h)?.relu()?)?;
+        x + dropout(&h, a.resid_pdrop, train)?
+    }
+}
+
+/// The token mixer of one fusion stage.
+#[derive(Clone, Debug)]
+enum Mixer {
+    Gpt(Vec<GptBlock>),
+    Mamba(Box<Mamba2>),
+}
+
+/// One fusion stage: pool both branches to the anchors, map LiDAR channels to image channels,
+/// tokenise (image row-major, then LiDAR), add the positional embedding, dropout, mix, LayerNorm,
+/// split, map channels back, upsample bilinearly and add as residuals.
+#[derive(Clone, Debug)]
+pub struct FusionStage {
+    pos_emb: Tensor, // [1, T, C]
+    mixer: Mixer,
+    ln_f: LayerNorm,
+    lidar_to_img: Conv2d,
+    img_to_lidar: Conv2d,
+    img_anchors: (usize, usize),
+    lidar_anchors: (usize, usize),
+    embd_pdrop: f32,
+}
+
+impl FusionStage {
+    /// Stage `i` with image width `c_img` and LiDAR width `c_lidar`. `vb` is the backbone's
+    /// builder (`_backbone`).
+    pub fn new(
+        i: usize,
+        c_img: usize,
+        c_lidar: usize,
+        cfg: &ModelConfig,
+        vb: &VarBuilder,
+    ) -> Result<Self> {
+        let vt = vb.pp("transformers").pp(i);
+        let t = cfg.n_fusion_tokens();
+        let c = c_img;
+        let pos_emb = vt.get_with_hints((1, t, c), "pos_emb", Init::Const(0.0))?;
+        let mixer = match cfg.fusion {
+            FusionKind::Gpt => Mixer::Gpt(
+                (0..cfg.gpt_n_layer)
+                    .map(|j| GptBlock::new(c, cfg, vt.pp("blocks").pp(j)))
+                    .collect::<Result<_>>()?,
+            ),
+            FusionKind::Mamba => Mixer::Mamba(Box::new(Mamba2::new(
+                c,
+                &cfg.fusion_mamba,
+                vt.pp("blocks"),
+            )?)),
+        };
+        let ln_f = layer_norm(c, 1e-5, vt.pp("ln_f"))?;
+        let lidar_to_img = Conv2d::new(
+            c_lidar,
+            c_img,
+            1,
+            1,
+            0,
+            true,
+            vb.pp("lidar_channel_to_img").pp(i),
+        )?;
+        let img_to_lidar = Conv2d::new(
+            c_img,
+            c_lidar,
+            1,
+            1,
+            0,
+            true,
+            vb.pp("img_channel_to_lidar").pp(i),
+        )?;
+        Ok(Self {
+            pos_emb,
+            mixer,
+            ln_f,
+            lidar_to_img,
+            img_to_lidar,
+            img_anchors: cfg.img_anchors,
+            lidar_anchors: cfg.lidar_anchors,
+            embd_pdrop: cfg.embd_pdrop,
+        })
+    }
+
+    /// Fuses `image` `[B, C, Hi, Wi]` and `lidar` `[B, Cl, Hl, Wl]`; returns both updated.
+    pub fn forward_t(
+        &self,
+        image: &Tensor,
+        lidar: &Tensor,
+        train: bool,
+    ) -> Result<(Tensor, Tensor)> {
+        let (b, c, hi, wi) = image.dims4()?;
+        let (_, _, hl, wl) = lidar.dims4()?;
+        let (iv, ih) = self.img_anchors;
+        let (lv, lh) = self.lidar_anchors;
+        // Adaptive average pooling; the sizes divide exactly, so kernel = stride.
+        let img_emb = avg_pool_to(image, iv, ih)?;
+        let lidar_emb = self.lidar_to_img.forward(&avg_pool_to(lidar, lv, lh)?)?;
+        let ti = iv * ih;
+        let tl = lv * lh;
+        let img_tok = img_emb.permute((0, 2, 3, 1))?.reshape((b, ti, c))?;
+        let lidar_tok = lidar_emb.permute((0, 2, 3, 1))?.reshape((b, tl, c))?;
+        let tokens = Tensor::cat(&[img_tok, lidar_tok], 1)?;
+        let mut x = dropout(
+            &tokens.broadcast_add(&self.pos_emb)?,
+            self.embd_pdrop,
+            train,
+        )?;
+        match &self.mixer {
+            Mixer::Gpt(blocks) => {
+                for blk in blocks {
+                    x = blk.forward_t(&x, train)?;
+                }
+            }
+            Mixer::Mamba(m) => x = m.forward_t(&x, train)?,
+        }
+        let x = self.ln_f.forward_t(&x, train)?;
+        let img_out = x
+            .narrow(1, 0, ti)?
+            .reshape((b, iv, ih, c))?
+            .permute((0, 3, 1, 2))?
+            .contiguous()?;
+        let lidar_out = x
+            .narrow(1, ti, tl)?
+            .reshape((b, lv, lh, c))?
+            .permute((0, 3, 1, 2))?
+            .contiguous()?;
+        let lidar_out = self.img_to_lidar.forward(&lidar_out)?;
+        let img_up = resize_bilinear(&img_out, hi, wi)?;
+        let lidar_up = resize_bilinear(&lidar_out, hl, wl)?;
+        Ok(((image + img_up)?, (lidar + lidar_up)?))
+    }
+}
+
+/// `nn.AdaptiveAvgPool2d((h, w))` when the input size is a multiple of `(h, w)`.
+fn avg_pool_to(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+    let (_, _, hi, wi) = x.dims4()?;
+    let (kh, kw) = (hi / h, wi / w);
+    if kh == 1 && kw == 1 {
+        return Ok(x.clone());
+    }
+    x.avg_pool2d_with_stride((kh, kw), (kh, kw))
+}
+
+/// The BEV FPN (top-down): `p5 = ReLU(c5_conv x)`, `p4 = ReLU(up_conv5(up×2 p5))`,
+/// `p3 = ReLU(up_conv4(resize p4 to (H/4, W/4)))`.
+#[derive(Clone, Debug)]
+pub struct Fpn {
+    c5_conv: Conv2d,
+    up_conv5: Conv2d,
+    up_conv4: Conv2d,
+    up_factor: usize,
+    out_hw: (usize, usize),
+}
+
+impl Fpn {
+    /// Loads `c5_conv`, `up_conv5`, `up_conv4` under the backbone's `vb`.
+    pub fn new(cfg: &ModelConfig, vb: &VarBuilder) -> Result<Self> {
+        let ch = cfg.bev_features_channels;
+        Ok(Self {
+            c5_conv: Conv2d::new(cfg.resnet_channels[3], ch, 1, 1, 0, true, vb.pp("c5_conv"))?,
+            up_conv5: Conv2d::new(ch, ch, 3, 1, 1, true, vb.pp("up_conv5"))?,
+            up_conv4: Conv2d::new(ch, ch, 3, 1, 1, true, vb.pp("up_conv4"))?,
+            up_factor: cfg.bev_upsample_factor,
+            out_hw: (
+                cfg.lidar_height / cfg.bev_down_sample_factor,
+                cfg.lidar_width / cfg.bev_down_sample_factor,
+            ),
+        })
+    }
+
+    /// `[B, 512, 8, 8]` → `[B, 64, 64, 64]` at full size.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let p5 = self.c5_conv.forward(x)?.relu()?;
+        let (_, _, h, w) = p5.dims4()?;
+        let p4 = self
+            .up_conv5
+            .forward(&resize_bilinear(
+                &p5,
+                h * self.up_factor,
+                w * self.up_factor,
+            )?)?
+            .relu()?;
+        self.up_conv4
+            .forward(&resize_bilinear(&p4, self.out_hw.0, self.out_hw.1)?)?
+            .relu()
+    }
+}

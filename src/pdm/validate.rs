@@ -1,0 +1,156 @@
+//! Semantic checks of scoring input before any work, reported as [`FieldViolation`]s with paths relative
+//! to the scoring message (`polygons[3].exterior`, `agents[2].keyframes`, `trajectory.poses`).
+
+use crate::scene::scoring::{AGENT_KEYFRAMES, PLAN_POSES, ScoringScene, Trajectory};
+use crate::scene::{FieldViolation, Violations};
+
+fn finite_all(v: &mut Violations, field: &str, xs: &[f64]) -> bool {
+    if let Some(x) = xs.iter().find(|x| !x.is_finite()) {
+        v.push(field, format!("must be finite numbers, got {x}"));
+        return false;
+    }
+    true
+}
+
+fn check_ring(v: &mut Violations, field: impl Fn() -> String, ring: &[[f64; 2]]) {
+    if ring.len() < 3 {
+        v.push(field(), format!("a polygon needs at least 3 points, has {}", ring.len()));
+        return;
+    }
+    if let Some(x) = ring.iter().flatten().find(|x| !x.is_finite()) {
+        v.push(field(), format!("must be finite numbers, got {x}"));
+        return;
+    }
+    if crate::pdm::geometry::signed_area(ring).abs() <= 1e-12 {
+        v.push(field(), "polygon has zero area");
+    }
+}
+
+/// Validates a scene (and optionally a plan). An empty result means [`crate::pdm::score`] can run.
+pub fn validate(scene: &ScoringScene, plan: Option<&Trajectory>) -> Vec<FieldViolation> {
+    let mut v = Violations::new();
+    let e = &scene.ego;
+    for (name, x) in [
+        ("x", e.x),
+        ("y", e.y),
+        ("heading", e.heading),
+        ("vx", e.vx),
+        ("vy", e.vy),
+        ("ax", e.ax),
+        ("ay", e.ay),
+        ("steering_angle", e.steering_angle),
+        ("steering_rate", e.steering_rate),
+        ("angular_velocity", e.angular_velocity),
+        ("angular_acceleration", e.angular_acceleration),
+    ] {
+        v.check_finite(format!("ego_state.{name}"), x);
+    }
+    for (i, p) in scene.polygons.iter().enumerate() {
+        check_ring(&mut v, || format!("polygons[{i}].exterior"), &p.exterior);
+    }
+    let has_graph =
+        scene.lane_graph.as_ref().is_some_and(|g| !g.lanes.is_empty()) && !scene.route.roadblock_ids.is_empty();
+    if scene.route.centerline.len() < 2 && !has_graph {
+        v.push(
+            "route.centerline",
+            format!(
+                "needs at least 2 points (or a lane graph with route roadblocks), has {}",
+                scene.route.centerline.len()
+            ),
+        );
+    }
+    if let Some(i) = scene.route.centerline.iter().position(|p| p.iter().any(|x| !x.is_finite())) {
+        v.push(format!("route.centerline[{i}]"), "must be finite numbers");
+    }
+    if let Some(s) = scene.route.speed_limit_mps
+        && (!s.is_finite() || s <= 0.0)
+    {
+        v.push("route.speed_limit_mps", format!("must be a positive finite speed, got {s}"));
+    }
+    if let Some(g) = &scene.lane_graph {
+        for (i, l) in g.lanes.iter().enumerate() {
+            let f = format!("lane_graph.lanes[{i}]");
+            if l.baseline_path.len() < 2 {
+                v.push(format!("{f}.baseline_path"), format!("needs at least 2 points, has {}", l.baseline_path.len()));
+            } else {
+                finite_all(
+                    &mut v,
+                    &format!("{f}.baseline_path"),
+                    &l.baseline_path.iter().flatten().copied().collect::<Vec<_>>(),
+                );
+            }
+            check_ring(&mut v, || format!("{f}.polygon"), &l.polygon);
+            if let Some(s) = l.speed_limit_mps
+                && (!s.is_finite() || s <= 0.0)
+            {
+                v.push(format!("{f}.speed_limit_mps"), format!("must be a positive finite speed, got {s}"));
+            }
+        }
+        for (i, b) in g.roadblocks.iter().enumerate() {
+            check_ring(&mut v, || format!("lane_graph.roadblocks[{i}].polygon"), &b.polygon);
+        }
+        for (i, a) in g.intersections.iter().enumerate() {
+            check_ring(&mut v, || format!("lane_graph.intersections[{i}].polygon"), &a.polygon);
+        }
+        for (i, a) in g.carpark_areas.iter().enumerate() {
+            check_ring(&mut v, || format!("lane_graph.carpark_areas[{i}].polygon"), &a.polygon);
+        }
+    }
+    let mut tokens: std::collections::HashSet<&str> = std::collections::HashSet::new();
+    for (i, a) in scene.agents.iter().enumerate() {
+        let f = || format!("agents[{i}]");
+        if !tokens.insert(a.token.as_str()) {
+            v.push(format!("{}.token", f()), format!("duplicate track token {:?}", a.token));
+        }
+        for (name, x) in [("length", a.length), ("width", a.width)] {
+            if !x.is_finite() || x <= 0.0 {
+                v.push(format!("{}.{name}", f()), format!("must be a positive finite size, got {x}"));
+            }
+        }
+        if !a.height.is_finite() || a.height < 0.0 {
+            v.push(format!("{}.height", f()), format!("must be a non-negative finite size, got {}", a.height));
+        }
+        if a.keyframes.len() != AGENT_KEYFRAMES {
+            v.push(
+                format!("{}.keyframes", f()),
+                format!("must have {AGENT_KEYFRAMES} entries (t = 0, 0.5, ..., 5 s), has {}", a.keyframes.len()),
+            );
+        }
+        if let Some(j) = a
+            .keyframes
+            .iter()
+            .position(|k| k.is_some_and(|k| [k.x, k.y, k.heading, k.vx, k.vy].iter().any(|x| !x.is_finite())))
+        {
+            v.push(format!("{}.keyframes[{j}]", f()), "must be finite numbers");
+        }
+    }
+    if let Some(r) = &scene.reference {
+        if r.states.len() != 41 {
+            v.push("reference.states", format!("must have 41 rows (t = 0..4 s at 10 Hz), has {}", r.states.len()));
+        }
+        for (i, s) in r.states.iter().enumerate() {
+            if !finite_all(&mut v, &format!("reference.states[{i}]"), s) {
+                break;
+            }
+        }
+        let mut prev = f64::NEG_INFINITY;
+        for (i, s) in r.states.iter().enumerate() {
+            if s[0].is_finite() && s[0] <= prev {
+                v.push(format!("reference.states[{i}]"), "times must increase");
+                break;
+            }
+            prev = s[0];
+        }
+    }
+    if let Some(p) = plan {
+        if p.poses.len() != PLAN_POSES {
+            v.push("trajectory.poses", format!("must have {PLAN_POSES} poses (0.5 .. 4 s), has {}", p.poses.len()));
+        }
+        for (i, x) in p.poses.iter().enumerate() {
+            if !finite_all(&mut v, &format!("trajectory.poses[{i}]"), x) {
+                break;
+            }
+        }
+    }
+    v.0
+}

@@ -1,0 +1,213 @@
+//! Every NAVSIM reference case through the CLI (`drama score`, `drama plan --planner pdm-closed`) and through
+//! the real server (Score and Plan over gRPC and REST), compared with the numbers NAVSIM's own code produced.
+//! The library path is checked in `src/pdm/tests.rs`.
+
+mod common;
+
+use std::{path::PathBuf, process::Command};
+
+use common::*;
+use drama::api::{convert, pb};
+use serde_json::Value;
+
+const BIN: &str = env!("CARGO_BIN_EXE_drama");
+const KEYS: [&str; 7] = [
+    "no_at_fault_collisions",
+    "drivable_area_compliance",
+    "ego_progress",
+    "time_to_collision_within_bound",
+    "comfort",
+    "driving_direction_compliance",
+    "score",
+];
+
+fn cases(dir: &str) -> Vec<PathBuf> {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/pdms").join(dir);
+    let mut v: Vec<PathBuf> = std::fs::read_dir(root)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .collect();
+    v.sort();
+    assert!(!v.is_empty());
+    v
+}
+
+fn all_cases() -> Vec<PathBuf> {
+    let mut v = cases("cases");
+    v.extend(cases("pdm-closed-cases"));
+    v
+}
+
+fn read(path: &PathBuf) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// Discrete sub-scores exactly, continuous ones to 1e-6.
+fn assert_matches(name: &str, got: &Value, expected: &Value) {
+    for key in KEYS {
+        let (g, e) = (got[key].as_f64().unwrap(), expected[key].as_f64().unwrap());
+        if key == "ego_progress" || key == "score" {
+            assert!((g - e).abs() <= 1e-6, "{name}: {key} = {g}, NAVSIM {e}");
+        } else {
+            assert_eq!(g, e, "{name}: {key}");
+        }
+    }
+}
+
+#[test]
+fn score_command_reproduces_every_case() {
+    for path in all_cases() {
+        let case = read(&path);
+        let out = Command::new(BIN).args(["score", "--navsim-case"]).arg(&path).output().unwrap();
+        assert!(out.status.success(), "{}: {}", path.display(), String::from_utf8_lossy(&out.stderr));
+        let got: Value = serde_json::from_slice(&out.stdout).unwrap();
+        let keys: Vec<&str> = got.as_object().unwrap().keys().map(String::as_str).collect();
+        assert_eq!(keys.len(), KEYS.len(), "exactly the keys of expected: {keys:?}");
+        assert_matches(&path.display().to_string(), &got, &case["expected"]);
+    }
+}
+
+#[test]
+fn score_debug_adds_the_simulated_states() {
+    let path = &cases("cases")[0];
+    let case = read(path);
+    let out = Command::new(BIN).args(["score", "--debug", "--navsim-case"]).arg(path).output().unwrap();
+    let got: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let dbg = got["debug"]["prediction"]["simulated_states_10hz"].as_array().expect("simulated states");
+    let want = case["debug"]["prediction"]["simulated_states_10hz"].as_array().unwrap();
+    assert_eq!(dbg.len(), 41);
+    for (g, w) in dbg.iter().zip(want) {
+        for (a, b) in g.as_array().unwrap().iter().zip(w.as_array().unwrap()) {
+            assert!((a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-6);
+        }
+    }
+}
+
+#[test]
+fn pdm_closed_command_reproduces_every_case() {
+    for path in cases("pdm-closed-cases") {
+        let case = read(&path);
+        let out = Command::new(BIN)
+            .args(["plan", "--planner", "pdm-closed", "--navsim-case"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}: {}", path.display(), String::from_utf8_lossy(&out.stderr));
+        let got: Value = serde_json::from_slice(&out.stdout).unwrap();
+        let chosen = &case["pdm_closed"]["chosen"];
+        assert_eq!(got["proposal"]["index"], chosen["proposal_index"], "{}", path.display());
+        assert_eq!(got["proposal"]["lateral_offset_m"].as_f64(), chosen["lateral_offset_m"].as_f64());
+        let want = case["pdm_closed"]["poses_ego_frame"].as_array().unwrap();
+        let poses = got["poses"].as_array().unwrap();
+        assert_eq!(poses.len(), 8);
+        for (g, w) in poses.iter().zip(want) {
+            for (a, b) in g.as_array().unwrap().iter().zip(w.as_array().unwrap()) {
+                assert!((a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-6, "{}", path.display());
+            }
+        }
+    }
+}
+
+fn score_json(s: &pb::PdmScore) -> Value {
+    serde_json::json!({
+        "no_at_fault_collisions": s.no_at_fault_collisions,
+        "drivable_area_compliance": s.drivable_area_compliance,
+        "ego_progress": s.ego_progress,
+        "time_to_collision_within_bound": s.time_to_collision_within_bound,
+        "comfort": s.comfort,
+        "driving_direction_compliance": s.driving_direction_compliance,
+        "score": s.score,
+    })
+}
+
+fn score_request(path: &PathBuf) -> pb::ScoreRequest {
+    let (scene, trajectory) = drama::pdm::case::load(path).unwrap();
+    pb::ScoreRequest {
+        request_id: path.file_stem().unwrap().to_string_lossy().into_owned(),
+        scene: Some(pb::SceneBundle { scoring: Some(convert::scoring_to_pb(&scene)), ..Default::default() }),
+        trajectory: Some(convert::trajectory_to_pb(&trajectory)),
+        timeout_ms: 0,
+    }
+}
+
+#[tokio::test]
+async fn score_rpc_and_rest_reproduce_every_case() {
+    let running = start(test_config()).await;
+    let mut client = grpc(&running).await;
+    for path in all_cases() {
+        let case = read(&path);
+        let name = path.display().to_string();
+        let req = score_request(&path);
+        let resp = client.score(req.clone()).await.unwrap_or_else(|e| panic!("{name}: {e:?}")).into_inner();
+        let score = resp.score.unwrap();
+        assert_eq!(score.reference_source, "request");
+        assert_matches(&name, &score_json(&score), &case["expected"]);
+
+        let (status, body) = post_json(&running, "/v1/score", &req).await;
+        assert_eq!(status, 200, "{name}: {body}");
+        let rest: pb::ScoreResponse = serde_json::from_value(body).unwrap();
+        assert_eq!(rest.score.unwrap(), score, "{name}: REST and gRPC disagree");
+    }
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn plan_with_pdm_closed_and_scoring_matches_navsim() {
+    let running = start(test_config()).await;
+    let mut client = grpc(&running).await;
+    for path in cases("pdm-closed-cases") {
+        let case = read(&path);
+        let name = path.display().to_string();
+        let (mut scene, _) = drama::pdm::case::load(&path).unwrap();
+        // Live requests have no metric cache: PDM-Closed supplies the reference itself.
+        scene.reference = None;
+        let e = &case["ego_initial_state"];
+        let req = pb::PlanRequest {
+            request_id: name.clone(),
+            scene: Some(pb::SceneBundle {
+                ego: Some(pb::EgoStatus {
+                    velocity: Some(pb::Vector2 { x: e["vx"].as_f64().unwrap(), y: e["vy"].as_f64().unwrap() }),
+                    acceleration: Some(pb::Vector2 { x: e["ax"].as_f64().unwrap(), y: e["ay"].as_f64().unwrap() }),
+                    driving_command: pb::DrivingCommand::Unknown as i32,
+                }),
+                scoring: Some(convert::scoring_to_pb(&scene)),
+                ..Default::default()
+            }),
+            options: Some(pb::PlanOptions { planner: "pdm-closed".into(), score: true, ..Default::default() }),
+        };
+        let resp = client.plan(req).await.unwrap_or_else(|e| panic!("{name}: {e:?}")).into_inner();
+        assert_eq!(resp.planner, "pdm-closed");
+        let want = case["pdm_closed"]["poses_ego_frame"].as_array().unwrap();
+        for (g, w) in resp.trajectory.unwrap().poses.iter().zip(want) {
+            let w: Vec<f64> = w.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            assert!((g.x - w[0]).abs() < 1e-6 && (g.y - w[1]).abs() < 1e-6 && (g.heading - w[2]).abs() < 1e-6);
+        }
+        let score = resp.score.unwrap();
+        assert_eq!(score.reference_source, "pdm-closed");
+        assert_matches(&name, &score_json(&score), &case["expected"]);
+    }
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn semantic_scoring_errors_name_the_field() {
+    let running = start(test_config()).await;
+    let mut req = score_request(&cases("cases")[0]);
+    // A zero-area polygon passes the structural checks but not the scorer's.
+    let poly = &mut req.scene.as_mut().unwrap().scoring.as_mut().unwrap().polygons[0];
+    for p in &mut poly.exterior {
+        p.y = 0.0;
+    }
+    let status = grpc(&running).await.score(req.clone()).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    let fields = grpc_fields(&status);
+    assert!(fields.iter().any(|f| f == "scene.scoring.polygons[0].exterior"), "{fields:?}");
+    let (code, body) = post_json(&running, "/v1/score", &req).await;
+    assert_eq!(code, 400);
+    assert_eq!(http_fields(&body), fields);
+    running.shutdown();
+    running.wait().await.unwrap();
+}
