@@ -16,9 +16,26 @@ pub struct ServeConfig {
     #[arg(long, env = "DRAMA_GRPC_ADDR", default_value = "0.0.0.0:50051")]
     pub grpc_addr: SocketAddr,
 
-    /// Planner used when a request names none.
-    #[arg(long, env = "DRAMA_DEFAULT_PLANNER", default_value = "constant-velocity")]
+    /// Planner used when a request names none; empty means the model, or constant-velocity without one.
+    #[arg(long, env = "DRAMA_DEFAULT_PLANNER", default_value = "")]
     pub default_planner: String,
+
+    /// Model variant to serve (transfuser, t-msc, t-mf, t-fsd, t-mt, drama, drama-msc), or `none`.
+    #[arg(long, env = "DRAMA_MODEL_VARIANT", default_value = "drama")]
+    pub model_variant: String,
+
+    /// A model config as JSON (see `drama model info`), instead of the variant's full-size config.
+    #[arg(long, env = "DRAMA_MODEL_CONFIG")]
+    pub model_config: Option<std::path::PathBuf>,
+
+    /// Weights: safetensors, or an official PyTorch / Lightning checkpoint. Without it the model starts from
+    /// the seeded initialisation (deterministic, untrained).
+    #[arg(long, env = "DRAMA_WEIGHTS")]
+    pub weights: Option<std::path::PathBuf>,
+
+    /// Seed of the initialisation used when no weights are given.
+    #[arg(long, env = "DRAMA_SEED", default_value_t = 0)]
+    pub seed: u64,
 
     /// Largest request accepted, in bytes: the REST body limit and the gRPC message limit.
     #[arg(long, env = "DRAMA_MAX_REQUEST_BYTES", default_value_t = 64 * 1024 * 1024)]

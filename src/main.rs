@@ -72,7 +72,12 @@ enum Command {
         #[arg(long)]
         lidar_ground_plane: bool,
     },
-    /// Benchmarks: `features` (the whole feature path on a realistic bundle).
+    /// The network: `info`, `init`, `run`.
+    Model {
+        #[command(subcommand)]
+        what: ModelCommand,
+    },
+    /// Benchmarks: `features`, `pdm`, `model`.
     Bench {
         #[command(subcommand)]
         what: BenchCommand,
@@ -123,6 +128,38 @@ fn print_error(e: serve::ServiceError) -> anyhow::Result<ExitCode> {
 }
 
 #[derive(Subcommand)]
+enum ModelCommand {
+    /// Print the variant's exact parameter count, FLOPs and config as JSON.
+    Info {
+        /// transfuser, t-msc, t-mf, t-fsd, t-mt, drama, drama-msc.
+        #[arg(long, default_value = "drama")]
+        variant: String,
+    },
+    /// Write the seeded initialisation (official tensor names) to a safetensors file.
+    Init {
+        #[arg(long, default_value = "drama")]
+        variant: String,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Run the network on feature tensors (`camera_feature`, `lidar_feature`, `status_feature`) and write
+    /// `trajectory`, `agent_states`, `agent_labels`, `bev_semantic_map`.
+    Run {
+        #[arg(long, default_value = "drama")]
+        variant: String,
+        /// Safetensors or PyTorch/Lightning checkpoint; default: the seeded initialisation (seed 0).
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
 enum BenchCommand {
     /// Decode + stitch + resize + LiDAR raster of three 1920x1080 JPEGs and ~100k points, ms per scene.
     Features {
@@ -140,6 +177,29 @@ enum BenchCommand {
         #[arg(long, default_value_t = 40)]
         iterations: usize,
     },
+    /// The network's forward pass per variant and batch size: ms per sample and achieved GFLOP/s.
+    Model {
+        /// Variants, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "drama,transfuser")]
+        variants: Vec<String>,
+        /// Batch sizes, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "1,8")]
+        batch_sizes: Vec<usize>,
+        /// Timed iterations (after one warm-up).
+        #[arg(long, default_value_t = 3)]
+        iterations: usize,
+    },
+}
+
+fn model(what: ModelCommand) -> anyhow::Result<ExitCode> {
+    use drama::model::cli;
+    let out = match what {
+        ModelCommand::Info { variant } => cli::info(&variant)?,
+        ModelCommand::Init { variant, out, seed } => cli::init(&variant, seed, &out)?,
+        ModelCommand::Run { variant, weights, input, output } => cli::run(&variant, weights.as_deref(), &input, &output)?,
+    };
+    println!("{}", serde_json::to_string_pretty(&out)?);
+    Ok(ExitCode::SUCCESS)
 }
 
 fn features(request: PathBuf, output: PathBuf, png: Option<PathBuf>, ground: bool) -> anyhow::Result<ExitCode> {
@@ -151,7 +211,7 @@ fn features(request: PathBuf, output: PathBuf, png: Option<PathBuf>, ground: boo
     let body = std::fs::read(&request).map_err(|e| anyhow::anyhow!("{}: {e}", request.display()))?;
     let parsed = json::parse::<pb::PlanRequest>(&body).map_err(|v| vec![v]).and_then(|req| {
         let allow_missing = req.options.as_ref().is_some_and(|o| o.allow_missing_cameras);
-        let needs = PlannerNeeds { sensors: true, scoring: false };
+        let needs = PlannerNeeds { sensors: true, scoring: false, lidar_ground_plane: ground };
         let valid = convert::plan_request(req, &Limits::default(), |n| Ok((n.to_string(), needs)))?;
         let cfg = FeatureConfig { lidar_ground_plane: ground, allow_missing_cameras: allow_missing, ..Default::default() };
         FeatureBuilder::new(cfg)
@@ -187,6 +247,9 @@ fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
     let report = match what {
         BenchCommand::Features { iterations } => drama::features::bench::run(iterations),
         BenchCommand::Pdm { cases, iterations } => drama::pdm::bench::run(&cases, iterations),
+        BenchCommand::Model { variants, batch_sizes, iterations } => {
+            drama::model::bench::run(&variants, &batch_sizes, iterations)?
+        }
     };
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(ExitCode::SUCCESS)
@@ -225,7 +288,7 @@ fn init_logging(json: bool) {
 }
 
 fn planners(cfg: &ServeConfig) -> anyhow::Result<Planners> {
-    Planners::new(Planners::builtin(), &cfg.default_planner)
+    Planners::from_config(cfg)
 }
 
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
@@ -313,6 +376,7 @@ fn main() -> ExitCode {
             features(request, output, png, lidar_ground_plane)
         }
         Command::Bench { what } => bench(what),
+        Command::Model { what } => model(what),
     };
     match result {
         Ok(code) => code,

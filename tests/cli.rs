@@ -19,7 +19,7 @@ const BIN: &str = env!("CARGO_BIN_EXE_drama");
 /// logs that it is ready.
 fn spawn_server(extra: &[&str]) -> (Child, SocketAddr, SocketAddr) {
     let mut child = Command::new(BIN)
-        .args(["serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--log-json"])
+        .args(["serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--log-json", "--model-variant", "none"])
         .args(extra)
         .env_remove("RUST_LOG")
         .stderr(Stdio::piped())
@@ -88,13 +88,13 @@ fn plan_command_runs_a_request_file() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("req.json");
     std::fs::write(&path, to_json(&plan_request(4.0, 3.0))).unwrap();
-    let out = Command::new(BIN).args(["plan", "--request"]).arg(&path).output().unwrap();
+    let out = Command::new(BIN).args(["plan", "--model-variant", "none", "--request"]).arg(&path).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let resp: pb::PlanResponse = serde_json::from_slice(&out.stdout).unwrap();
     assert!((resp.trajectory.unwrap().poses[1].x - 5.0).abs() < 1e-6);
 
     std::fs::write(&path, br#"{"scene": {}}"#).unwrap();
-    let out = Command::new(BIN).args(["plan", "--request"]).arg(&path).output().unwrap();
+    let out = Command::new(BIN).args(["plan", "--model-variant", "none", "--request"]).arg(&path).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(err["error"]["details"][0]["field"], "scene.ego");

@@ -2,6 +2,7 @@
 //! baselines the same way.
 
 pub mod constant_velocity;
+pub mod drama;
 pub mod pdm_closed;
 
 use std::{collections::BTreeMap, sync::Arc};
@@ -19,6 +20,8 @@ pub struct PlannerNeeds {
     pub sensors: bool,
     /// `scene.scoring` (map, route, agents).
     pub scoring: bool,
+    /// Whether the LiDAR raster keeps NAVSIM's ground-plane channel (2 channels).
+    pub lidar_ground_plane: bool,
 }
 
 /// A learned planner's model: variant, size, weights.
@@ -122,6 +125,40 @@ impl Planners {
     /// The built-in planners that need no model weights.
     pub fn builtin() -> Vec<Arc<dyn Planner>> {
         vec![Arc::new(constant_velocity::ConstantVelocity), Arc::new(pdm_closed::PdmClosed)]
+    }
+
+    /// The planners `drama serve` runs with `cfg`: the model variant (unless `--model-variant none`), then
+    /// PDM-Closed and constant-velocity; the default is `--default-planner`, else the model, else
+    /// constant-velocity.
+    pub fn from_config(cfg: &crate::config::ServeConfig) -> anyhow::Result<Self> {
+        let mut planners = Self::builtin();
+        let mut default = "constant-velocity".to_string();
+        if cfg.model_variant != "none" {
+            let model_cfg = match &cfg.model_config {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path)
+                        .map_err(|e| anyhow::anyhow!("--model-config {}: {e}", path.display()))?;
+                    serde_json::from_str(&text)
+                        .map_err(|e| anyhow::anyhow!("--model-config {}: {e}", path.display()))?
+                }
+                None => crate::model::ModelConfig::variant(&cfg.model_variant)?,
+            };
+            let started = std::time::Instant::now();
+            let model = drama::ModelPlanner::load(model_cfg, cfg.weights.as_deref(), cfg.seed)?;
+            let info = model.info();
+            tracing::info!(
+                planner = %info.name,
+                parameters = info.model.as_ref().map_or(0, |m| m.parameters),
+                seconds = started.elapsed().as_secs_f64(),
+                "model loaded"
+            );
+            default = info.name;
+            planners.insert(0, Arc::new(model));
+        }
+        if !cfg.default_planner.is_empty() {
+            default = cfg.default_planner.clone();
+        }
+        Self::new(planners, &default)
     }
 
     /// Resolves a requested name (empty = default) to the planner's name and planner.

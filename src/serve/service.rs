@@ -296,6 +296,7 @@ impl Service {
             let started = Instant::now();
             let builder = FeatureBuilder::new(FeatureConfig {
                 allow_missing_cameras: valid.allow_missing_cameras,
+                lidar_ground_plane: info.needs.lidar_ground_plane,
                 ..self.inner.features.clone()
             });
             let sensors = valid.sensors.clone();

@@ -20,12 +20,14 @@ pub fn test_config() -> ServeConfig {
     cfg.drain_grace_ms = 0;
     cfg.shutdown_timeout_ms = 5_000;
     cfg.cpu_threads = 2;
+    // Rule-based planners only; the model tests serve a small configuration of the network explicitly.
+    cfg.model_variant = "none".into();
     cfg
 }
 
-/// Starts the real server with the built-in planners.
+/// Starts the real server with the planners the configuration names.
 pub async fn start(cfg: ServeConfig) -> Running {
-    let planners = Planners::new(Planners::builtin(), &cfg.default_planner).unwrap();
+    let planners = Planners::from_config(&cfg).unwrap();
     serve::start(cfg, planners).await.expect("server starts")
 }
 
