@@ -72,6 +72,22 @@ enum Command {
         #[arg(long)]
         lidar_ground_plane: bool,
     },
+    /// Write a synthetic, complete plan request (three 1920x1080 JPEGs, a LiDAR sweep, ego status and, from a
+    /// NAVSIM case file, the scoring part) as proto3 JSON: how examples/plan_request.json is made.
+    Synth {
+        /// Where to write the request.
+        #[arg(long)]
+        out: PathBuf,
+        /// NAVSIM case file supplying the ego state and the scoring part.
+        #[arg(long)]
+        case: Option<PathBuf>,
+        /// Planner to put in options.planner (empty = the server's default).
+        #[arg(long, default_value = "")]
+        planner: String,
+        /// Realistic ~1 MB JPEGs and 100k points instead of the compact bundle.
+        #[arg(long)]
+        full_size: bool,
+    },
     /// The network: `info`, `init`, `run`.
     Model {
         #[command(subcommand)]
@@ -377,6 +393,14 @@ fn main() -> ExitCode {
         }
         Command::Bench { what } => bench(what),
         Command::Model { what } => model(what),
+        Command::Synth { out, case, planner, full_size } => {
+            let opts = if full_size { drama::synth::SynthOptions::benchmark() } else { drama::synth::SynthOptions::compact() };
+            drama::synth::plan_request(&opts, case.as_deref(), &planner).and_then(|req| {
+                std::fs::write(&out, serde_json::to_string_pretty(&req)?)?;
+                eprintln!("wrote {} ({} bytes)", out.display(), std::fs::metadata(&out)?.len());
+                Ok(ExitCode::SUCCESS)
+            })
+        }
     };
     match result {
         Ok(code) => code,

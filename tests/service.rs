@@ -105,7 +105,9 @@ async fn health_and_readiness() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     assert_eq!(status, tonic_health::pb::health_check_response::ServingStatus::NotServing as i32);
-    // Draining refuses new work with UNAVAILABLE / 503.
+    // During the drain grace period work is still served; once closed it is refused with UNAVAILABLE / 503.
+    grpc(&running).await.plan(plan_request(1.0, 0.0)).await.expect("still serving while draining");
+    running.service.close();
     let err = grpc(&running).await.plan(plan_request(1.0, 0.0)).await.unwrap_err();
     assert_eq!(err.code(), Code::Unavailable);
     let (status, body) = post_json(&running, "/v1/plan", &plan_request(1.0, 0.0)).await;

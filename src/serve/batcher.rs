@@ -191,8 +191,10 @@ impl Batcher {
     /// Keeps a job if it is still wanted; answers or drops it otherwise.
     fn admit(&self, job: Job, batch: &mut Vec<Job>) {
         if job.reply.is_closed() {
-            self.metrics.reject("cancelled");
-        } else if self.aborted.load(Ordering::SeqCst) {
+            // The caller went away (the service counts the cancellation): drop it.
+            return;
+        }
+        if self.aborted.load(Ordering::SeqCst) {
             self.metrics.reject("unavailable");
             let _ = job.reply.send(Err(ServiceError::Unavailable { reason: "shutting down".into() }));
         } else if Instant::now() >= job.deadline {
@@ -261,8 +263,10 @@ impl WorkerCtx {
         let mut jobs = Vec::with_capacity(item.jobs.len());
         for job in item.jobs {
             if job.reply.is_closed() {
-                self.metrics.reject("cancelled");
-            } else if self.aborted.load(Ordering::SeqCst) {
+                // Cancelled while waiting for this worker (counted by the service).
+                continue;
+            }
+            if self.aborted.load(Ordering::SeqCst) {
                 self.metrics.reject("unavailable");
                 let _ = job.reply.send(Err(ServiceError::Unavailable { reason: "shutting down".into() }));
             } else {

@@ -35,12 +35,15 @@ impl GrpcPlanner {
     }
 
     fn ctx<T>(req: &Request<T>) -> CallContext {
+        // tonic's own timeout layer (and a tonic client's timer) end the call at the client's deadline as
+        // CANCELLED; answering a little earlier (a quarter of the budget, at most 50 ms) lets the client see
+        // DEADLINE_EXCEEDED instead.
         let deadline = req
             .metadata()
             .get("grpc-timeout")
             .and_then(|v| v.to_str().ok())
             .and_then(parse_grpc_timeout)
-            .map(|d| Instant::now() + d);
+            .map(|d| Instant::now() + d.saturating_sub((d / 4).min(Duration::from_millis(50))));
         CallContext { protocol: "grpc", deadline }
     }
 

@@ -43,6 +43,9 @@ struct Inner {
     cpu: rayon::ThreadPool,
     features: FeatureConfig,
     ready: watch::Sender<bool>,
+    /// True from the end of the warm-up until [`Service::close`]: new work is admitted. During the drain grace
+    /// period the service is not ready (probes say so) but still accepting.
+    accepting: AtomicBool,
     draining: AtomicBool,
 }
 
@@ -50,6 +53,21 @@ struct Inner {
 #[derive(Clone)]
 pub struct Service {
     inner: Arc<Inner>,
+}
+
+/// Counts a request as cancelled when its future is dropped before it finished (the client went away): the
+/// gRPC or HTTP connection dropped the handler, wherever it was waiting (features, queue, scoring).
+struct CancelGuard {
+    metrics: Metrics,
+    done: bool,
+}
+
+impl Drop for CancelGuard {
+    fn drop(&mut self) {
+        if !self.done {
+            self.metrics.reject("cancelled");
+        }
+    }
 }
 
 /// A request's hold on an in-flight slot; released when the answer is sent.
@@ -124,6 +142,7 @@ impl Service {
                 cpu,
                 features,
                 ready,
+                accepting: AtomicBool::new(false),
                 draining: AtomicBool::new(false),
             }),
         };
@@ -152,6 +171,7 @@ impl Service {
             self.inner.metrics.warmup_duration.with_label_values(&[name]).set(secs);
             tracing::info!(planner = name, seconds = secs, "warm-up batch done");
         }
+        self.inner.accepting.store(true, Ordering::SeqCst);
         self.set_ready(true);
         Ok(())
     }
@@ -196,6 +216,7 @@ impl Service {
 
     /// Stops accepting new planning work; queued and running batches finish.
     pub fn close(&self) {
+        self.inner.accepting.store(false, Ordering::SeqCst);
         for pool in self.inner.pools.values() {
             pool.close();
         }
@@ -215,9 +236,9 @@ impl Service {
     }
 
     fn admit(&self) -> Result<Admission, ServiceError> {
-        if !self.is_ready() {
+        if !self.inner.accepting.load(Ordering::SeqCst) {
             self.inner.metrics.reject("unavailable");
-            let reason = if self.inner.draining.load(Ordering::SeqCst) { "draining" } else { "not ready" };
+            let reason = if self.inner.draining.load(Ordering::SeqCst) { "shutting down" } else { "not ready" };
             return Err(ServiceError::Unavailable { reason: reason.into() });
         }
         match self.inner.inflight.clone().try_acquire_owned() {
@@ -270,6 +291,13 @@ impl Service {
 
     /// Plans one scene (and scores it when asked).
     pub async fn plan(&self, req: pb::PlanRequest, ctx: CallContext) -> Result<pb::PlanResponse, ServiceError> {
+        let mut guard = CancelGuard { metrics: self.inner.metrics.clone(), done: false };
+        let result = self.plan_inner(req, ctx).await;
+        guard.done = true;
+        result
+    }
+
+    async fn plan_inner(&self, req: pb::PlanRequest, ctx: CallContext) -> Result<pb::PlanResponse, ServiceError> {
         let start = Instant::now();
         let _admission = self.admit()?;
         let planners = &self.inner.planners;
@@ -358,6 +386,13 @@ impl Service {
 
     /// Scores a given trajectory on a scene.
     pub async fn score(&self, req: pb::ScoreRequest, ctx: CallContext) -> Result<pb::ScoreResponse, ServiceError> {
+        let mut guard = CancelGuard { metrics: self.inner.metrics.clone(), done: false };
+        let result = self.score_inner(req, ctx).await;
+        guard.done = true;
+        result
+    }
+
+    async fn score_inner(&self, req: pb::ScoreRequest, ctx: CallContext) -> Result<pb::ScoreResponse, ServiceError> {
         let start = Instant::now();
         let _admission = self.admit()?;
         let valid = api::convert::score_request(req, &self.inner.limits).map_err(|v| self.invalid(v))?;

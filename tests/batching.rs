@@ -1,0 +1,247 @@
+//! Dynamic batching, overload, deadlines and cancellation against the real server running a real network (a
+//! small-width configuration of the DRAMA code at NAVSIM's full input resolution, so a batch takes
+//! milliseconds).
+
+mod common;
+
+use std::{sync::Arc, time::Duration};
+
+use common::*;
+use drama::{
+    api::pb,
+    config::ServeConfig,
+    planner::{Planners, drama::ModelPlanner, drama::small_serving_config},
+    serve::{self, Running},
+    synth::{SynthOptions, plan_request as synth_request},
+};
+use tonic::Code;
+
+async fn start_model(cfg: ServeConfig) -> Running {
+    let model = ModelPlanner::load(small_serving_config("drama").unwrap(), None, 7).unwrap();
+    let mut planners = Planners::builtin();
+    planners.push(Arc::new(model));
+    let planners = Planners::new(planners, "drama").unwrap();
+    serve::start(cfg, planners).await.expect("server starts")
+}
+
+/// The same synthetic sensors with a different ego speed per request, so every plan differs.
+fn requests(n: usize) -> Vec<pb::PlanRequest> {
+    let base = synth_request(&SynthOptions::compact(), None, "drama").unwrap();
+    (0..n)
+        .map(|i| {
+            let mut r = base.clone();
+            r.request_id = format!("req-{i}");
+            let ego = r.scene.as_mut().unwrap().ego.as_mut().unwrap();
+            ego.velocity = Some(pb::Vector2 { x: 2.0 + i as f64, y: 0.0 });
+            r
+        })
+        .collect()
+}
+
+fn poses(r: &pb::PlanResponse) -> Vec<(f64, f64, f64)> {
+    r.trajectory.as_ref().unwrap().poses.iter().map(|p| (p.x, p.y, p.heading)).collect()
+}
+
+fn metric(text: &str, line_prefix: &str) -> f64 {
+    text.lines()
+        .find(|l| l.starts_with(line_prefix))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no metric line {line_prefix}"))
+}
+
+async fn metrics_text(running: &Running) -> String {
+    http().get(url(running, "/metrics")).send().await.unwrap().text().await.unwrap()
+}
+
+#[tokio::test]
+async fn concurrent_requests_are_batched_and_split_back_exactly() {
+    let mut cfg = test_config();
+    cfg.max_batch_size = 8;
+    cfg.max_batch_delay_ms = 200;
+    cfg.workers = 1;
+    let running = start_model(cfg).await;
+    let reqs = requests(12);
+
+    // Alone: one at a time, each in a batch of one.
+    let mut client = grpc(&running).await;
+    let mut alone = Vec::new();
+    for r in &reqs {
+        let resp = client.plan(r.clone()).await.unwrap().into_inner();
+        assert_eq!(resp.batch_size, 1);
+        alone.push(resp);
+    }
+    // Together: all at once, over gRPC and REST.
+    let mut tasks = Vec::new();
+    for (i, r) in reqs.iter().cloned().enumerate() {
+        let mut client = client.clone();
+        let running_http = url(&running, "/v1/plan");
+        tasks.push(tokio::spawn(async move {
+            if i % 2 == 0 {
+                client.plan(r).await.unwrap().into_inner()
+            } else {
+                let body = to_json(&r);
+                let resp = http().post(running_http).header("content-type", "application/json").body(body).send().await.unwrap();
+                assert_eq!(resp.status(), 200);
+                serde_json::from_value(resp.json().await.unwrap()).unwrap()
+            }
+        }));
+    }
+    let mut max_batch = 0;
+    for (i, t) in tasks.into_iter().enumerate() {
+        let resp = t.await.unwrap();
+        assert_eq!(resp.request_id, format!("req-{i}"));
+        max_batch = max_batch.max(resp.batch_size);
+        // Equal up to float rounding: the matrix kernels block a batch of n differently from a batch of 1.
+        for (a, b) in poses(&resp).iter().zip(poses(&alone[i])) {
+            let close = |x: f64, y: f64| (x - y).abs() <= 1e-5 * (1.0 + y.abs());
+            assert!(close(a.0, b.0) && close(a.1, b.1) && close(a.2, b.2), "request {i}: batched {a:?}, alone {b:?}");
+        }
+        if i > 0 {
+            assert_ne!(poses(&resp), poses(&alone[i - 1]), "different scenes get different plans");
+        }
+    }
+    assert!(max_batch > 1, "no batch larger than one formed");
+    let text = metrics_text(&running).await;
+    assert!(metric(&text, r#"drama_batch_size_count{planner="drama"}"#) < 12.0 + 12.0 + 1.0);
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn a_full_queue_is_refused_with_429_and_nothing_else_fails() {
+    let mut cfg = test_config();
+    cfg.max_batch_size = 1;
+    cfg.max_batch_delay_ms = 0;
+    cfg.max_queue_size = 1;
+    cfg.workers = 1;
+    let running = start_model(cfg).await;
+    let reqs = requests(1);
+    let client = grpc(&running).await;
+    let mut tasks = Vec::new();
+    for i in 0..24 {
+        let mut client = client.clone();
+        let r = reqs[0].clone();
+        let url = url(&running, "/v1/plan");
+        tasks.push(tokio::spawn(async move {
+            if i % 2 == 0 {
+                client.plan(r).await.map(|_| ()).map_err(|s| (s.code(), s.metadata().contains_key("grpc-retry-pushback-ms")))
+            } else {
+                let resp = http().post(url).header("content-type", "application/json").body(to_json(&r)).send().await.unwrap();
+                match resp.status().as_u16() {
+                    200 => Ok(()),
+                    429 => Err((Code::ResourceExhausted, resp.headers().contains_key("retry-after"))),
+                    other => panic!("unexpected HTTP {other}"),
+                }
+            }
+        }));
+    }
+    let (mut ok, mut refused) = (0, 0);
+    for t in tasks {
+        match t.await.unwrap() {
+            Ok(()) => ok += 1,
+            Err((Code::ResourceExhausted, hint)) => {
+                assert!(hint, "a 429 / RESOURCE_EXHAUSTED carries a retry hint");
+                refused += 1
+            }
+            Err((code, _)) => panic!("unexpected {code:?}"),
+        }
+    }
+    assert!(ok >= 1 && refused >= 1, "ok {ok}, refused {refused}");
+    let text = metrics_text(&running).await;
+    assert_eq!(metric(&text, r#"drama_rejections_total{reason="queue_full"}"#), f64::from(refused));
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn deadlines_are_honoured_without_running_expired_work() {
+    let mut cfg = test_config();
+    cfg.max_batch_size = 1;
+    cfg.workers = 1;
+    let running = start_model(cfg).await;
+    let reqs = requests(6);
+    let client = grpc(&running).await;
+    // Keep the worker busy, then queue requests whose deadline passes while they wait.
+    let mut busy = Vec::new();
+    for r in reqs.iter().take(4).cloned() {
+        let mut c = client.clone();
+        busy.push(tokio::spawn(async move { c.plan(r).await }));
+    }
+    tokio::time::sleep(Duration::from_millis(30)).await;
+    // Three requests, each with a 150 ms deadline set a different way, queued behind ~4 x 90 ms of work.
+    let mut short = tonic::Request::new(reqs[4].clone());
+    short.set_timeout(Duration::from_millis(150));
+    let mut c = client.clone();
+    let by_grpc = tokio::spawn(async move { c.plan(short).await });
+    let http_url = url(&running, "/v1/plan");
+    let body = to_json(&reqs[5]);
+    let by_header = tokio::spawn(async move {
+        http().post(http_url).header("content-type", "application/json").header("x-request-timeout-ms", "150").body(body).send().await
+    });
+    let mut field = reqs[5].clone();
+    field.options.as_mut().unwrap().timeout_ms = 150;
+    let mut c = client.clone();
+    let by_field = tokio::spawn(async move { c.plan(field).await });
+
+    let err = by_grpc.await.unwrap().unwrap_err();
+    assert_eq!(err.code(), Code::DeadlineExceeded, "{err:?}");
+    let resp = by_header.await.unwrap().unwrap();
+    assert_eq!(resp.status(), 504);
+    let body: serde_json::Value = resp.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "DEADLINE_EXCEEDED");
+    let err = by_field.await.unwrap().unwrap_err();
+    assert_eq!(err.code(), Code::DeadlineExceeded);
+    for b in busy {
+        b.await.unwrap().expect("the busy requests succeed");
+    }
+    // Only the 4 busy requests (and the warm-up) ran: the expired ones never reached the network.
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let text = metrics_text(&running).await;
+    assert_eq!(metric(&text, r#"drama_batch_size_sum{planner="drama"}"#), 5.0);
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn cancelled_requests_are_not_run() {
+    let mut cfg = test_config();
+    cfg.max_batch_size = 1;
+    cfg.workers = 1;
+    let running = start_model(cfg).await;
+    let reqs = requests(8);
+    let client = grpc(&running).await;
+    let mut busy = Vec::new();
+    for r in reqs.iter().take(3).cloned() {
+        let mut c = client.clone();
+        busy.push(tokio::spawn(async move { c.plan(r).await }));
+    }
+    tokio::time::sleep(Duration::from_millis(30)).await;
+    // Five clients give up while their requests wait in the queue behind ~3 x 90 ms of work.
+    let waiting: Vec<_> = reqs
+        .iter()
+        .skip(3)
+        .cloned()
+        .map(|r| {
+            let mut c = client.clone();
+            tokio::spawn(async move { c.plan(r).await })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(80)).await;
+    for t in &waiting {
+        t.abort();
+    }
+    for b in busy {
+        b.await.unwrap().expect("the busy requests succeed");
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let text = metrics_text(&running).await;
+    // The warm-up batch ran too.
+    let ran = metric(&text, r#"drama_batch_size_sum{planner="drama"}"#) - 1.0;
+    let cancelled = metric(&text, r#"drama_rejections_total{reason="cancelled"}"#);
+    assert_eq!(ran + cancelled, 8.0, "every request either ran or was dropped: ran {ran}, cancelled {cancelled}");
+    assert_eq!(ran, 3.0, "a cancelled request ran");
+    assert_eq!(cancelled, 5.0);
+    running.shutdown();
+    running.wait().await.unwrap();
+}
