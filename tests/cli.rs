@@ -18,8 +18,10 @@ const BIN: &str = env!("CARGO_BIN_EXE_drama");
 /// Starts `drama serve` on ephemeral loopback ports; returns the child and its HTTP and gRPC addresses once it
 /// logs that it is ready.
 fn spawn_server(extra: &[&str]) -> (Child, SocketAddr, SocketAddr) {
+    let model = if extra.contains(&"--model-variant") { &[][..] } else { &["--model-variant", "none"][..] };
     let mut child = Command::new(BIN)
-        .args(["serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--log-json", "--model-variant", "none"])
+        .args(["serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--log-json"])
+        .args(model)
         .args(extra)
         .env_remove("RUST_LOG")
         .stderr(Stdio::piped())
@@ -81,6 +83,82 @@ async fn serve_exits_zero_on_sigterm_after_draining() {
     assert_eq!(ready.status(), 503);
     let status = tokio::task::spawn_blocking(move || wait_with_timeout(&mut child, 30)).await.unwrap();
     assert_eq!(status.code(), Some(0), "{status:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_under_load_loses_no_accepted_request() {
+    use std::time::Instant;
+    let dir = tempfile::tempdir().unwrap();
+    let model_cfg = dir.path().join("small.json");
+    let cfg = drama::planner::drama::small_serving_config("drama").unwrap();
+    std::fs::write(&model_cfg, serde_json::to_vec(&cfg).unwrap()).unwrap();
+    let grace = Duration::from_millis(1000);
+    let (mut child, _http, grpc_addr) = spawn_server(&[
+        "--model-variant",
+        "drama",
+        "--model-config",
+        model_cfg.to_str().unwrap(),
+        "--drain-grace-ms",
+        "1000",
+        "--shutdown-timeout-ms",
+        "20000",
+        "--max-batch-size",
+        "4",
+    ]);
+    let request = drama::synth::plan_request(&drama::synth::SynthOptions::compact(), None, "drama").unwrap();
+    let channel = tonic::transport::Channel::from_shared(format!("http://{grpc_addr}")).unwrap().connect().await.unwrap();
+    let client = pb::planner_service_client::PlannerServiceClient::new(channel);
+    let start = Instant::now();
+    let stop_at = start + Duration::from_secs(20);
+    let mut clients = Vec::new();
+    for _ in 0..6 {
+        let mut c = client.clone();
+        let r = request.clone();
+        clients.push(tokio::spawn(async move {
+            let mut log = Vec::new();
+            while Instant::now() < stop_at {
+                let sent = Instant::now();
+                let result = c.plan(r.clone()).await;
+                let failed = result.is_err();
+                log.push((sent, result.map(|_| ()).map_err(|s| (s.code(), s.message().to_string()))));
+                if failed {
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    if log.iter().rev().take(3).filter(|(_, r)| r.is_err()).count() == 3 {
+                        break;
+                    }
+                }
+            }
+            log
+        }));
+    }
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let sigterm_at = Instant::now();
+    sigterm(&child);
+    let status = tokio::task::spawn_blocking(move || wait_with_timeout(&mut child, 60)).await.unwrap();
+    assert_eq!(status.code(), Some(0), "{status:?}");
+    let (mut ok, mut refused) = (0, 0);
+    for c in clients {
+        for (sent, result) in c.await.unwrap() {
+            match result {
+                Ok(()) => ok += 1,
+                // Sent while the server still accepted work: must have been answered with a plan.
+                Err(e) if sent < sigterm_at + grace - Duration::from_millis(200) => {
+                    panic!("a request sent {:?} after SIGTERM failed: {e:?}", sent.saturating_duration_since(sigterm_at))
+                }
+                // After the grace period: refused by the server (UNAVAILABLE) or never delivered because the
+                // connection was closing (the client's "operation was canceled").
+                Err((code, m)) => {
+                    assert!(
+                        code == tonic::Code::Unavailable || (code == tonic::Code::Cancelled && m.contains("canceled")),
+                        "unexpected failure after the grace period: {code:?} {m}"
+                    );
+                    refused += 1;
+                }
+            }
+        }
+    }
+    assert!(ok > 6, "too little load: {ok} plans");
+    assert!(refused >= 1, "no request saw the shutdown");
 }
 
 #[test]

@@ -324,3 +324,105 @@ impl WorkerCtx {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{
+        planner::{PlannerInfo, PlannerNeeds, constant_velocity::ConstantVelocity},
+        scene::sensors::{DrivingCommand, EgoStatus},
+    };
+
+    /// Constant velocity, except that a scene at exactly 13 m/s makes it panic: a stand-in for a bug in a
+    /// planner, to check what the pool does about it.
+    struct PanicsAt13;
+
+    impl Planner for PanicsAt13 {
+        fn info(&self) -> PlannerInfo {
+            PlannerInfo {
+                name: "panics-at-13".into(),
+                description: String::new(),
+                needs: PlannerNeeds::default(),
+                model: None,
+                batches: true,
+            }
+        }
+
+        fn plan(&self, input: &PlanInput) -> Result<Trajectory, PlanError> {
+            assert!(input.status.velocity[0] != 13.0, "poisoned scene");
+            ConstantVelocity.plan(input)
+        }
+    }
+
+    fn input(v: f32) -> PlanInput {
+        PlanInput {
+            status: EgoStatus { command: DrivingCommand::Straight, velocity: [v, 0.0], acceleration: [0.0, 0.0] },
+            features: None,
+            scoring: None,
+        }
+    }
+
+    fn submit(pool: &PlannerPool, v: f32) -> oneshot::Receiver<Result<JobOutput, ServiceError>> {
+        let (tx, rx) = oneshot::channel();
+        let now = Instant::now();
+        pool.submit(Job { input: input(v), deadline: now + Duration::from_secs(10), enqueued: now, reply: tx })
+            .unwrap();
+        rx
+    }
+
+    #[tokio::test]
+    async fn a_panic_fails_only_its_batch_and_the_worker_carries_on() {
+        let metrics = Metrics::new(&["panics-at-13".to_string()]);
+        let cfg = PoolConfig {
+            workers: 1,
+            threads_per_worker: 1,
+            max_batch_size: 4,
+            max_batch_delay: Duration::from_millis(100),
+            max_queue_size: 16,
+        };
+        let pool = PlannerPool::start(Arc::new(PanicsAt13), cfg, metrics.clone()).unwrap();
+        // One batch holding the poisoned scene and a good one: both fail with INTERNAL.
+        let (a, b) = (submit(&pool, 13.0), submit(&pool, 5.0));
+        for rx in [a, b] {
+            match rx.await.unwrap() {
+                Err(ServiceError::Internal(msg)) => assert!(msg.contains("panicked"), "{msg}"),
+                other => panic!("expected INTERNAL, got {other:?}"),
+            }
+        }
+        assert_eq!(metrics.worker_restarts.with_label_values(&["panics-at-13"]).get(), 1);
+        // The next batch runs normally on the same pool.
+        let out = submit(&pool, 4.0).await.unwrap().expect("the worker carried on");
+        assert!((out.trajectory.poses[7][0] - 16.0).abs() < 1e-6);
+        assert_eq!(metrics.batches.with_label_values(&["panics-at-13", "panic"]).get(), 1);
+        assert_eq!(metrics.batches.with_label_values(&["panics-at-13", "ok"]).get(), 1);
+    }
+
+    #[tokio::test]
+    async fn abort_answers_queued_work_unavailable() {
+        let metrics = Metrics::new(&["panics-at-13".to_string()]);
+        let cfg = PoolConfig {
+            workers: 1,
+            threads_per_worker: 1,
+            max_batch_size: 1,
+            max_batch_delay: Duration::ZERO,
+            max_queue_size: 16,
+        };
+        let pool = PlannerPool::start(Arc::new(PanicsAt13), cfg, metrics).unwrap();
+        pool.abort();
+        let rx = submit_or_refused(&pool);
+        if let Some(rx) = rx {
+            assert!(matches!(rx.await.unwrap(), Err(ServiceError::Unavailable { .. })));
+        }
+    }
+
+    /// After `abort` a submit is either refused at once or answered UNAVAILABLE; never lost.
+    fn submit_or_refused(pool: &PlannerPool) -> Option<oneshot::Receiver<Result<JobOutput, ServiceError>>> {
+        let (tx, rx) = oneshot::channel();
+        let now = Instant::now();
+        match pool.submit(Job { input: input(1.0), deadline: now + Duration::from_secs(10), enqueued: now, reply: tx }) {
+            Ok(()) => Some(rx),
+            Err(ServiceError::Unavailable { .. }) => None,
+            Err(e) => panic!("unexpected {e:?}"),
+        }
+    }
+}
