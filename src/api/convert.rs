@@ -470,23 +470,7 @@ fn positive(value: f64, path: String, v: &mut Violations) -> bool {
 }
 
 fn ego_state(e: &pb::EgoState, path: &str, v: &mut Violations) -> EgoState {
-    let fields = [
-        ("x", e.x),
-        ("y", e.y),
-        ("heading", e.heading),
-        ("vx", e.vx),
-        ("vy", e.vy),
-        ("ax", e.ax),
-        ("ay", e.ay),
-        ("steering_angle", e.steering_angle),
-        ("steering_rate", e.steering_rate),
-        ("angular_velocity", e.angular_velocity),
-        ("angular_acceleration", e.angular_acceleration),
-    ];
-    for (name, value) in fields {
-        v.check_finite(format!("{path}.{name}"), value);
-    }
-    EgoState {
+    let ego = EgoState {
         x: e.x,
         y: e.y,
         heading: e.heading,
@@ -498,7 +482,11 @@ fn ego_state(e: &pb::EgoState, path: &str, v: &mut Violations) -> EgoState {
         steering_rate: e.steering_rate,
         angular_velocity: e.angular_velocity,
         angular_acceleration: e.angular_acceleration,
+    };
+    for (name, value) in ego.named_fields() {
+        v.check_finite(format!("{path}.{name}"), value);
     }
+    ego
 }
 
 fn agent(a: &pb::Agent, path: &str, v: &mut Violations) -> Option<Agent> {

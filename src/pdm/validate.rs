@@ -30,19 +30,7 @@ fn check_ring(v: &mut Violations, field: impl Fn() -> String, ring: &[[f64; 2]])
 pub fn validate(scene: &ScoringScene, plan: Option<&Trajectory>) -> Vec<FieldViolation> {
     let mut v = Violations::new();
     let e = &scene.ego;
-    for (name, x) in [
-        ("x", e.x),
-        ("y", e.y),
-        ("heading", e.heading),
-        ("vx", e.vx),
-        ("vy", e.vy),
-        ("ax", e.ax),
-        ("ay", e.ay),
-        ("steering_angle", e.steering_angle),
-        ("steering_rate", e.steering_rate),
-        ("angular_velocity", e.angular_velocity),
-        ("angular_acceleration", e.angular_acceleration),
-    ] {
+    for (name, x) in e.named_fields() {
         v.check_finite(format!("ego_state.{name}"), x);
     }
     for (i, p) in scene.polygons.iter().enumerate() {

@@ -31,6 +31,25 @@ pub struct EgoState {
     pub angular_acceleration: f64,
 }
 
+impl EgoState {
+    /// Every field with its name, for checks that treat them alike (all must be finite).
+    pub fn named_fields(&self) -> [(&'static str, f64); 11] {
+        [
+            ("x", self.x),
+            ("y", self.y),
+            ("heading", self.heading),
+            ("vx", self.vx),
+            ("vy", self.vy),
+            ("ax", self.ax),
+            ("ay", self.ay),
+            ("steering_angle", self.steering_angle),
+            ("steering_rate", self.steering_rate),
+            ("angular_velocity", self.angular_velocity),
+            ("angular_acceleration", self.angular_acceleration),
+        ]
+    }
+}
+
 /// A pose: x (m), y (m), heading (rad).
 pub type Pose = [f64; 3];
 

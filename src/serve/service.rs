@@ -291,8 +291,13 @@ impl Service {
 
     /// Plans one scene (and scores it when asked).
     pub async fn plan(&self, req: pb::PlanRequest, ctx: CallContext) -> Result<pb::PlanResponse, ServiceError> {
+        self.counting_cancellation(self.plan_inner(req, ctx)).await
+    }
+
+    /// Runs a request's future, counting it as cancelled if it is dropped before it finishes.
+    async fn counting_cancellation<T>(&self, fut: impl std::future::Future<Output = T>) -> T {
         let mut guard = CancelGuard { metrics: self.inner.metrics.clone(), done: false };
-        let result = self.plan_inner(req, ctx).await;
+        let result = fut.await;
         guard.done = true;
         result
     }
@@ -386,10 +391,7 @@ impl Service {
 
     /// Scores a given trajectory on a scene.
     pub async fn score(&self, req: pb::ScoreRequest, ctx: CallContext) -> Result<pb::ScoreResponse, ServiceError> {
-        let mut guard = CancelGuard { metrics: self.inner.metrics.clone(), done: false };
-        let result = self.score_inner(req, ctx).await;
-        guard.done = true;
-        result
+        self.counting_cancellation(self.score_inner(req, ctx)).await
     }
 
     async fn score_inner(&self, req: pb::ScoreRequest, ctx: CallContext) -> Result<pb::ScoreResponse, ServiceError> {
