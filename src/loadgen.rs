@@ -95,7 +95,13 @@ impl Percentiles {
         }
         v.sort_by(f64::total_cmp);
         let at = |q: f64| v[((v.len() as f64 - 1.0) * q).round() as usize];
-        Self { p50: at(0.5), p90: at(0.9), p99: at(0.99), max: v[v.len() - 1], mean: v.iter().sum::<f64>() / v.len() as f64 }
+        Self {
+            p50: at(0.5),
+            p90: at(0.9),
+            p99: at(0.99),
+            max: v[v.len() - 1],
+            mean: v.iter().sum::<f64>() / v.len() as f64,
+        }
     }
 }
 
@@ -116,9 +122,8 @@ impl Client {
     async fn new(cfg: &LoadConfig) -> anyhow::Result<Self> {
         Ok(match cfg.protocol {
             Protocol::Grpc => {
-                let channel = tonic::transport::Channel::from_shared(format!("http://{}", cfg.target))?
-                    .connect()
-                    .await?;
+                let channel =
+                    tonic::transport::Channel::from_shared(format!("http://{}", cfg.target))?.connect().await?;
                 Client::Grpc(
                     PlannerServiceClient::new(channel)
                         .max_decoding_message_size(256 << 20)
@@ -152,7 +157,9 @@ impl Client {
                     .body(json.as_ref().clone())
                     .send()
                     .await
-                    .map_err(|e| if e.is_timeout() { "CLIENT_TIMEOUT".to_string() } else { "CONNECTION".to_string() })?;
+                    .map_err(
+                        |e| if e.is_timeout() { "CLIENT_TIMEOUT".to_string() } else { "CONNECTION".to_string() },
+                    )?;
                 let ok = resp.status().is_success();
                 let status = resp.status().as_u16();
                 let body: serde_json::Value = resp.json().await.map_err(|_| format!("HTTP_{status}"))?;
@@ -174,12 +181,18 @@ pub async fn run(cfg: &LoadConfig, request: pb::PlanRequest) -> anyhow::Result<L
     let start = Instant::now();
     let end = start + Duration::from_secs_f64(cfg.duration_s.max(0.0));
     let timeout = Duration::from_millis(cfg.timeout_ms);
-    let budget = Arc::new(std::sync::atomic::AtomicUsize::new(if cfg.max_requests == 0 { usize::MAX } else { cfg.max_requests }));
+    let budget = Arc::new(std::sync::atomic::AtomicUsize::new(if cfg.max_requests == 0 {
+        usize::MAX
+    } else {
+        cfg.max_requests
+    }));
     let take = {
         let budget = budget.clone();
         move || {
             budget
-                .fetch_update(std::sync::atomic::Ordering::SeqCst, std::sync::atomic::Ordering::SeqCst, |b| b.checked_sub(1))
+                .fetch_update(std::sync::atomic::Ordering::SeqCst, std::sync::atomic::Ordering::SeqCst, |b| {
+                    b.checked_sub(1)
+                })
                 .is_ok()
         }
     };

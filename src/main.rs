@@ -125,8 +125,7 @@ fn plan_case(case: &std::path::Path, planner: Option<&str>) -> anyhow::Result<Ex
 }
 
 fn score_case(case: &std::path::Path, debug: bool) -> anyhow::Result<ExitCode> {
-    let (scene, trajectory) =
-        drama::pdm::case::load(case).map_err(|e| anyhow::anyhow!("{}: {e}", case.display()))?;
+    let (scene, trajectory) = drama::pdm::case::load(case).map_err(|e| anyhow::anyhow!("{}: {e}", case.display()))?;
     match drama::pdm::score(&scene, &trajectory) {
         Ok(r) => {
             let v = if debug { r.to_debug_json() } else { r.to_json() };
@@ -212,7 +211,9 @@ fn model(what: ModelCommand) -> anyhow::Result<ExitCode> {
     let out = match what {
         ModelCommand::Info { variant } => cli::info(&variant)?,
         ModelCommand::Init { variant, out, seed } => cli::init(&variant, seed, &out)?,
-        ModelCommand::Run { variant, weights, input, output } => cli::run(&variant, weights.as_deref(), &input, &output)?,
+        ModelCommand::Run { variant, weights, input, output } => {
+            cli::run(&variant, weights.as_deref(), &input, &output)?
+        }
     };
     println!("{}", serde_json::to_string_pretty(&out)?);
     Ok(ExitCode::SUCCESS)
@@ -229,10 +230,9 @@ fn features(request: PathBuf, output: PathBuf, png: Option<PathBuf>, ground: boo
         let allow_missing = req.options.as_ref().is_some_and(|o| o.allow_missing_cameras);
         let needs = PlannerNeeds { sensors: true, scoring: false, lidar_ground_plane: ground };
         let valid = convert::plan_request(req, &Limits::default(), |n| Ok((n.to_string(), needs)))?;
-        let cfg = FeatureConfig { lidar_ground_plane: ground, allow_missing_cameras: allow_missing, ..Default::default() };
-        FeatureBuilder::new(cfg)
-            .build(&valid.sensors)
-            .map_err(|v| v.into_iter().map(|f| f.prefixed("scene")).collect())
+        let cfg =
+            FeatureConfig { lidar_ground_plane: ground, allow_missing_cameras: allow_missing, ..Default::default() };
+        FeatureBuilder::new(cfg).build(&valid.sensors).map_err(|v| v.into_iter().map(|f| f.prefixed("scene")).collect())
     });
     let feats = match parsed {
         Ok(f) => f,
@@ -344,7 +344,11 @@ fn plan(request: PathBuf, planner: Option<String>, cfg: ServeConfig) -> anyhow::
     })
 }
 
-fn loadgen(request: Option<PathBuf>, planner: Option<String>, load: drama::loadgen::LoadConfig) -> anyhow::Result<ExitCode> {
+fn loadgen(
+    request: Option<PathBuf>,
+    planner: Option<String>,
+    load: drama::loadgen::LoadConfig,
+) -> anyhow::Result<ExitCode> {
     let mut req = match request {
         Some(path) => {
             let body = std::fs::read(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
@@ -394,7 +398,8 @@ fn main() -> ExitCode {
         Command::Bench { what } => bench(what),
         Command::Model { what } => model(what),
         Command::Synth { out, case, planner, full_size } => {
-            let opts = if full_size { drama::synth::SynthOptions::benchmark() } else { drama::synth::SynthOptions::compact() };
+            let opts =
+                if full_size { drama::synth::SynthOptions::benchmark() } else { drama::synth::SynthOptions::compact() };
             drama::synth::plan_request(&opts, case.as_deref(), &planner).and_then(|req| {
                 std::fs::write(&out, serde_json::to_string_pretty(&req)?)?;
                 eprintln!("wrote {} ({} bytes)", out.display(), std::fs::metadata(&out)?.len());

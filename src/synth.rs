@@ -52,7 +52,8 @@ fn frame(seed: u32, noise_amplitude: i32) -> Vec<u8> {
         for x in 0..w {
             let i = (y * w + x) as u32;
             let n = hash(i, seed);
-            let noise = if noise_amplitude == 0 { 0 } else { (n % (2 * noise_amplitude as u32)) as i32 - noise_amplitude };
+            let noise =
+                if noise_amplitude == 0 { 0 } else { (n % (2 * noise_amplitude as u32)) as i32 - noise_amplitude };
             let block = hash((x / 48 + 97 * (y / 36)) as u32, seed ^ 0x5bd1) as i32;
             let (r, g, b) = if y < 420 {
                 (110 + y as i32 / 6, 150 + y as i32 / 8, 220 - y as i32 / 10)
@@ -94,7 +95,6 @@ pub fn sweep(n: usize) -> LidarPointCloud {
     }
     LidarPointCloud { data: Bytes::from(data), stride_floats: 6, xyz_offsets: [0, 1, 2] }
 }
-
 
 /// Three 1920×1080 JPEG cameras (cam_l0, cam_f0, cam_r0) and a sweep of 6-float points.
 pub fn sensor_scene(opts: &SynthOptions) -> SensorScene {
@@ -138,10 +138,6 @@ pub fn plan_request(opts: &SynthOptions, case: Option<&Path>, planner: &str) -> 
             lidar,
             scoring: scoring.clone(),
         }),
-        options: Some(pb::PlanOptions {
-            planner: planner.into(),
-            score: scoring.is_some(),
-            ..Default::default()
-        }),
+        options: Some(pb::PlanOptions { planner: planner.into(), score: scoring.is_some(), ..Default::default() }),
     })
 }

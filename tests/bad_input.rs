@@ -34,7 +34,11 @@ fn scoring() -> pb::ScoringContext {
     };
     pb::ScoringContext {
         ego_state: Some(pb::EgoState { vx: 5.0, ..Default::default() }),
-        polygons: vec![pb::MapPolygon { token: "lane".into(), layer: pb::MapLayer::Lane as i32, exterior: square(-10.0) }],
+        polygons: vec![pb::MapPolygon {
+            token: "lane".into(),
+            layer: pb::MapLayer::Lane as i32,
+            exterior: square(-10.0),
+        }],
         route: Some(pb::Route {
             centerline: (0..20).map(|i| pb::Pose2 { x: f64::from(i), y: 0.0, heading: 0.0 }).collect(),
             route_lane_ids: vec!["lane".into()],
@@ -61,70 +65,160 @@ fn with_scoring(r: &mut pb::PlanRequest) -> &mut pb::ScoringContext {
 const CASES: &[(&str, Mutate, &str)] = &[
     ("no scene", |r| r.scene = None, "scene"),
     ("no ego", |r| scene(r).ego = None, "scene.ego"),
-    ("NaN velocity", |r| scene(r).ego.as_mut().unwrap().velocity.as_mut().unwrap().x = f64::NAN, "scene.ego.velocity.x"),
-    ("infinite acceleration", |r| scene(r).ego.as_mut().unwrap().acceleration.as_mut().unwrap().y = f64::INFINITY, "scene.ego.acceleration.y"),
+    (
+        "NaN velocity",
+        |r| scene(r).ego.as_mut().unwrap().velocity.as_mut().unwrap().x = f64::NAN,
+        "scene.ego.velocity.x",
+    ),
+    (
+        "infinite acceleration",
+        |r| scene(r).ego.as_mut().unwrap().acceleration.as_mut().unwrap().y = f64::INFINITY,
+        "scene.ego.acceleration.y",
+    ),
     ("no velocity", |r| scene(r).ego.as_mut().unwrap().velocity = None, "scene.ego.velocity"),
     ("unspecified command", |r| scene(r).ego.as_mut().unwrap().driving_command = 0, "scene.ego.driving_command"),
     ("unknown command value", |r| scene(r).ego.as_mut().unwrap().driving_command = 99, "scene.ego.driving_command"),
-    ("unknown planner", |r| r.options = Some(pb::PlanOptions { planner: "nope".into(), ..Default::default() }), "options.planner"),
+    (
+        "unknown planner",
+        |r| r.options = Some(pb::PlanOptions { planner: "nope".into(), ..Default::default() }),
+        "options.planner",
+    ),
     ("request id too long", |r| r.request_id = "x".repeat(300), "request_id"),
-    ("camera unspecified", |r| scene(r).cameras.push(camera(pb::CameraId::Unspecified, pb::ImageEncoding::Jpeg, &[0xFF, 0xD8, 0xFF])), "scene.cameras[0].camera"),
-    ("duplicate camera", |r| {
-        let c = camera(pb::CameraId::CamF0, pb::ImageEncoding::Jpeg, &[0xFF, 0xD8, 0xFF, 0]);
-        scene(r).cameras.extend([c.clone(), c]);
-    }, "scene.cameras[1].camera"),
-    ("not a JPEG", |r| scene(r).cameras.push(camera(pb::CameraId::CamF0, pb::ImageEncoding::Jpeg, b"GIF89a")), "scene.cameras[0].data"),
-    ("not a PNG", |r| scene(r).cameras.push(camera(pb::CameraId::CamL0, pb::ImageEncoding::Png, &[0xFF, 0xD8, 0xFF])), "scene.cameras[0].data"),
-    ("empty image", |r| scene(r).cameras.push(camera(pb::CameraId::CamF0, pb::ImageEncoding::Jpeg, b"")), "scene.cameras[0].data"),
-    ("unspecified encoding", |r| scene(r).cameras.push(camera(pb::CameraId::CamF0, pb::ImageEncoding::Unspecified, b"abc")), "scene.cameras[0].encoding"),
-    ("raw RGB without size", |r| scene(r).cameras.push(camera(pb::CameraId::CamF0, pb::ImageEncoding::RawRgb8, &[0; 12])), "scene.cameras[0].width"),
-    ("raw RGB wrong length", |r| {
-        let mut c = camera(pb::CameraId::CamF0, pb::ImageEncoding::RawRgb8, &[0; 11]);
-        c.width = 2;
-        c.height = 2;
-        scene(r).cameras.push(c);
-    }, "scene.cameras[0].data"),
-    ("image too large", |r| {
-        let mut c = camera(pb::CameraId::CamF0, pb::ImageEncoding::Jpeg, &[0xFF, 0xD8, 0xFF]);
-        c.width = 100_000;
-        c.height = 100_000;
-        scene(r).cameras.push(c);
-    }, "scene.cameras[0].width"),
-    ("LiDAR length mismatch", |r| {
-        let mut l = lidar(10, 4);
-        l.num_points = 11;
-        scene(r).lidar = Some(l);
-    }, "scene.lidar.points"),
-    ("LiDAR layout without Z", |r| {
-        let mut l = lidar(10, 2);
-        l.layout = vec![pb::LidarChannel::X as i32, pb::LidarChannel::Y as i32];
-        scene(r).lidar = Some(l);
-    }, "scene.lidar.layout"),
-    ("LiDAR duplicate channel", |r| {
-        let mut l = lidar(10, 4);
-        l.layout = vec![1, 2, 3, 1];
-        scene(r).lidar = Some(l);
-    }, "scene.lidar.layout[3]"),
+    (
+        "camera unspecified",
+        |r| scene(r).cameras.push(camera(pb::CameraId::Unspecified, pb::ImageEncoding::Jpeg, &[0xFF, 0xD8, 0xFF])),
+        "scene.cameras[0].camera",
+    ),
+    (
+        "duplicate camera",
+        |r| {
+            let c = camera(pb::CameraId::CamF0, pb::ImageEncoding::Jpeg, &[0xFF, 0xD8, 0xFF, 0]);
+            scene(r).cameras.extend([c.clone(), c]);
+        },
+        "scene.cameras[1].camera",
+    ),
+    (
+        "not a JPEG",
+        |r| scene(r).cameras.push(camera(pb::CameraId::CamF0, pb::ImageEncoding::Jpeg, b"GIF89a")),
+        "scene.cameras[0].data",
+    ),
+    (
+        "not a PNG",
+        |r| scene(r).cameras.push(camera(pb::CameraId::CamL0, pb::ImageEncoding::Png, &[0xFF, 0xD8, 0xFF])),
+        "scene.cameras[0].data",
+    ),
+    (
+        "empty image",
+        |r| scene(r).cameras.push(camera(pb::CameraId::CamF0, pb::ImageEncoding::Jpeg, b"")),
+        "scene.cameras[0].data",
+    ),
+    (
+        "unspecified encoding",
+        |r| scene(r).cameras.push(camera(pb::CameraId::CamF0, pb::ImageEncoding::Unspecified, b"abc")),
+        "scene.cameras[0].encoding",
+    ),
+    (
+        "raw RGB without size",
+        |r| scene(r).cameras.push(camera(pb::CameraId::CamF0, pb::ImageEncoding::RawRgb8, &[0; 12])),
+        "scene.cameras[0].width",
+    ),
+    (
+        "raw RGB wrong length",
+        |r| {
+            let mut c = camera(pb::CameraId::CamF0, pb::ImageEncoding::RawRgb8, &[0; 11]);
+            c.width = 2;
+            c.height = 2;
+            scene(r).cameras.push(c);
+        },
+        "scene.cameras[0].data",
+    ),
+    (
+        "image too large",
+        |r| {
+            let mut c = camera(pb::CameraId::CamF0, pb::ImageEncoding::Jpeg, &[0xFF, 0xD8, 0xFF]);
+            c.width = 100_000;
+            c.height = 100_000;
+            scene(r).cameras.push(c);
+        },
+        "scene.cameras[0].width",
+    ),
+    (
+        "LiDAR length mismatch",
+        |r| {
+            let mut l = lidar(10, 4);
+            l.num_points = 11;
+            scene(r).lidar = Some(l);
+        },
+        "scene.lidar.points",
+    ),
+    (
+        "LiDAR layout without Z",
+        |r| {
+            let mut l = lidar(10, 2);
+            l.layout = vec![pb::LidarChannel::X as i32, pb::LidarChannel::Y as i32];
+            scene(r).lidar = Some(l);
+        },
+        "scene.lidar.layout",
+    ),
+    (
+        "LiDAR duplicate channel",
+        |r| {
+            let mut l = lidar(10, 4);
+            l.layout = vec![1, 2, 3, 1];
+            scene(r).lidar = Some(l);
+        },
+        "scene.lidar.layout[3]",
+    ),
     ("LiDAR too many points", |r| scene(r).lidar = Some(lidar(2_000, 4)), "scene.lidar.num_points"),
-    ("score without scoring context", |r| r.options = Some(pb::PlanOptions { score: true, ..Default::default() }), "scene.scoring"),
+    (
+        "score without scoring context",
+        |r| r.options = Some(pb::PlanOptions { score: true, ..Default::default() }),
+        "scene.scoring",
+    ),
     ("scoring without ego state", |r| with_scoring(r).ego_state = None, "scene.scoring.ego_state"),
-    ("scoring NaN ego state", |r| with_scoring(r).ego_state.as_mut().unwrap().heading = f64::NAN, "scene.scoring.ego_state.heading"),
-    ("polygon with two points", |r| with_scoring(r).polygons[0].exterior.truncate(2), "scene.scoring.polygons[0].exterior"),
+    (
+        "scoring NaN ego state",
+        |r| with_scoring(r).ego_state.as_mut().unwrap().heading = f64::NAN,
+        "scene.scoring.ego_state.heading",
+    ),
+    (
+        "polygon with two points",
+        |r| with_scoring(r).polygons[0].exterior.truncate(2),
+        "scene.scoring.polygons[0].exterior",
+    ),
     ("polygon without layer", |r| with_scoring(r).polygons[0].layer = 0, "scene.scoring.polygons[0].layer"),
     ("unknown layer", |r| with_scoring(r).polygons[0].layer = 42, "scene.scoring.polygons[0].layer"),
-    ("route with one point", |r| with_scoring(r).route.as_mut().unwrap().centerline.truncate(1), "scene.scoring.route.centerline"),
+    (
+        "route with one point",
+        |r| with_scoring(r).route.as_mut().unwrap().centerline.truncate(1),
+        "scene.scoring.route.centerline",
+    ),
     ("no route", |r| with_scoring(r).route = None, "scene.scoring.route"),
-    ("negative speed limit", |r| with_scoring(r).route.as_mut().unwrap().speed_limit_mps = Some(-1.0), "scene.scoring.route.speed_limit_mps"),
-    ("agent with 10 keyframes", |r| with_scoring(r).agents[0].keyframes.truncate(10), "scene.scoring.agents[0].keyframes"),
+    (
+        "negative speed limit",
+        |r| with_scoring(r).route.as_mut().unwrap().speed_limit_mps = Some(-1.0),
+        "scene.scoring.route.speed_limit_mps",
+    ),
+    (
+        "agent with 10 keyframes",
+        |r| with_scoring(r).agents[0].keyframes.truncate(10),
+        "scene.scoring.agents[0].keyframes",
+    ),
     ("agent without type", |r| with_scoring(r).agents[0].r#type = 0, "scene.scoring.agents[0].type"),
     ("agent with zero width", |r| with_scoring(r).agents[0].width = 0.0, "scene.scoring.agents[0].width"),
-    ("agent NaN keyframe", |r| with_scoring(r).agents[0].keyframes[3].x = f64::NAN, "scene.scoring.agents[0].keyframes[3].x"),
-    ("reference with 40 states", |r| {
-        with_scoring(r).reference = Some(pb::ReferenceTrajectory {
-            states: vec![pb::TimedPose::default(); 40],
-            keep_first_state: false,
-        })
-    }, "scene.scoring.reference.states"),
+    (
+        "agent NaN keyframe",
+        |r| with_scoring(r).agents[0].keyframes[3].x = f64::NAN,
+        "scene.scoring.agents[0].keyframes[3].x",
+    ),
+    (
+        "reference with 40 states",
+        |r| {
+            with_scoring(r).reference =
+                Some(pb::ReferenceTrajectory { states: vec![pb::TimedPose::default(); 40], keep_first_state: false })
+        },
+        "scene.scoring.reference.states",
+    ),
 ];
 
 /// The JSON of `req`, whose enum at `field` holds a number without a name: printed with a valid value, then
@@ -214,7 +308,9 @@ async fn all_violations_are_reported_at_once() {
     }
     let status = grpc(&running).await.plan(req.clone()).await.unwrap_err();
     let fields = grpc_fields(&status);
-    for f in ["scene.ego.velocity.x", "scene.cameras[0].data", "scene.lidar.points", "scene.scoring.agents[0].keyframes"] {
+    for f in
+        ["scene.ego.velocity.x", "scene.cameras[0].data", "scene.lidar.points", "scene.scoring.agents[0].keyframes"]
+    {
         assert!(fields.iter().any(|x| x == f), "missing {f} in {fields:?}");
     }
     let (_, body) = post_json(&running, "/v1/plan", &req).await;
@@ -247,7 +343,13 @@ async fn malformed_json_gets_the_same_error_shape() {
         assert_eq!(json["error"]["code"], "INVALID_ARGUMENT", "{body}");
         assert_eq!(http_fields(&json), vec![field.to_string()], "{body}: {json}");
     }
-    let resp = http().post(url(&running, "/v1/plan")).header("x-request-timeout-ms", "soon").json(&base()).send().await.unwrap();
+    let resp = http()
+        .post(url(&running, "/v1/plan"))
+        .header("x-request-timeout-ms", "soon")
+        .json(&base())
+        .send()
+        .await
+        .unwrap();
     assert_eq!(resp.status(), 400);
     running.shutdown();
     running.wait().await.unwrap();
@@ -259,10 +361,7 @@ async fn bad_score_requests_name_their_fields() {
     let mut client = grpc(&running).await;
     let cases: Vec<(pb::ScoreRequest, &str)> = vec![
         (pb::ScoreRequest::default(), "scene"),
-        (
-            pb::ScoreRequest { scene: Some(pb::SceneBundle::default()), ..Default::default() },
-            "scene.scoring",
-        ),
+        (pb::ScoreRequest { scene: Some(pb::SceneBundle::default()), ..Default::default() }, "scene.scoring"),
         (
             pb::ScoreRequest {
                 scene: Some(pb::SceneBundle { scoring: Some(scoring()), ..Default::default() }),
@@ -275,7 +374,9 @@ async fn bad_score_requests_name_their_fields() {
             pb::ScoreRequest {
                 scene: Some(pb::SceneBundle { scoring: Some(scoring()), ..Default::default() }),
                 trajectory: Some(pb::Trajectory {
-                    poses: (0..8).map(|i| pb::Pose2 { x: if i == 2 { f64::NAN } else { 1.0 }, y: 0.0, heading: 0.0 }).collect(),
+                    poses: (0..8)
+                        .map(|i| pb::Pose2 { x: if i == 2 { f64::NAN } else { 1.0 }, y: 0.0, heading: 0.0 })
+                        .collect(),
                 }),
                 ..Default::default()
             },

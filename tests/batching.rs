@@ -81,7 +81,13 @@ async fn concurrent_requests_are_batched_and_split_back_exactly() {
                 client.plan(r).await.unwrap().into_inner()
             } else {
                 let body = to_json(&r);
-                let resp = http().post(running_http).header("content-type", "application/json").body(body).send().await.unwrap();
+                let resp = http()
+                    .post(running_http)
+                    .header("content-type", "application/json")
+                    .body(body)
+                    .send()
+                    .await
+                    .unwrap();
                 assert_eq!(resp.status(), 200);
                 serde_json::from_value(resp.json().await.unwrap()).unwrap()
             }
@@ -125,9 +131,14 @@ async fn a_full_queue_is_refused_with_429_and_nothing_else_fails() {
         let url = url(&running, "/v1/plan");
         tasks.push(tokio::spawn(async move {
             if i % 2 == 0 {
-                client.plan(r).await.map(|_| ()).map_err(|s| (s.code(), s.metadata().contains_key("grpc-retry-pushback-ms")))
+                client
+                    .plan(r)
+                    .await
+                    .map(|_| ())
+                    .map_err(|s| (s.code(), s.metadata().contains_key("grpc-retry-pushback-ms")))
             } else {
-                let resp = http().post(url).header("content-type", "application/json").body(to_json(&r)).send().await.unwrap();
+                let resp =
+                    http().post(url).header("content-type", "application/json").body(to_json(&r)).send().await.unwrap();
                 match resp.status().as_u16() {
                     200 => Ok(()),
                     429 => Err((Code::ResourceExhausted, resp.headers().contains_key("retry-after"))),
@@ -177,7 +188,13 @@ async fn deadlines_are_honoured_without_running_expired_work() {
     let http_url = url(&running, "/v1/plan");
     let body = to_json(&reqs[5]);
     let by_header = tokio::spawn(async move {
-        http().post(http_url).header("content-type", "application/json").header("x-request-timeout-ms", "150").body(body).send().await
+        http()
+            .post(http_url)
+            .header("content-type", "application/json")
+            .header("x-request-timeout-ms", "150")
+            .body(body)
+            .send()
+            .await
     });
     let mut field = reqs[5].clone();
     field.options.as_mut().unwrap().timeout_ms = 150;

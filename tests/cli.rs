@@ -15,20 +15,34 @@ use drama::api::pb;
 
 const BIN: &str = env!("CARGO_BIN_EXE_drama");
 
-/// Starts `drama serve` on ephemeral loopback ports; returns the child and its HTTP and gRPC addresses once it
-/// logs that it is ready.
-fn spawn_server(extra: &[&str]) -> (Child, SocketAddr, SocketAddr) {
+/// A server process that is killed if the test ends without having waited for it.
+struct Server(Child);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+/// Starts `drama serve` on ephemeral loopback ports; returns the process and its HTTP and gRPC addresses once
+/// it logs that it is ready.
+fn spawn_server(extra: &[&str]) -> (Server, SocketAddr, SocketAddr) {
     let model = if extra.contains(&"--model-variant") { &[][..] } else { &["--model-variant", "none"][..] };
-    let mut child = Command::new(BIN)
-        .args(["serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--log-json"])
-        .args(model)
-        .args(extra)
-        .env_remove("RUST_LOG")
-        .stderr(Stdio::piped())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("drama serve starts");
-    let stderr = child.stderr.take().unwrap();
+    let mut child = Server(
+        Command::new(BIN)
+            .args(["serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--log-json"])
+            .args(model)
+            .args(extra)
+            .env_remove("RUST_LOG")
+            .stderr(Stdio::piped())
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("drama serve starts"),
+    );
+    let stderr = child.0.stderr.take().unwrap();
     let (tx, rx) = mpsc::channel();
     std::thread::spawn(move || {
         for line in BufReader::new(stderr).lines().map_while(Result::ok) {
@@ -49,13 +63,14 @@ fn spawn_server(extra: &[&str]) -> (Child, SocketAddr, SocketAddr) {
     }
 }
 
-fn sigterm(child: &Child) {
+fn sigterm(child: &Server) {
     // SAFETY: kill(2) with a pid we own and a valid signal number.
-    let rc = unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let rc = unsafe { libc::kill(child.0.id() as i32, libc::SIGTERM) };
     assert_eq!(rc, 0);
 }
 
-fn wait_with_timeout(child: &mut Child, secs: u64) -> std::process::ExitStatus {
+fn wait_with_timeout(child: &mut Server, secs: u64) -> std::process::ExitStatus {
+    let child = &mut child.0;
     for _ in 0..secs * 20 {
         if let Some(status) = child.try_wait().unwrap() {
             return status;
@@ -72,7 +87,8 @@ async fn serve_exits_zero_on_sigterm_after_draining() {
     let client = http();
     let ready = client.get(format!("http://{http_addr}/readyz")).send().await.unwrap();
     assert_eq!(ready.status(), 200);
-    let channel = tonic::transport::Channel::from_shared(format!("http://{grpc_addr}")).unwrap().connect().await.unwrap();
+    let channel =
+        tonic::transport::Channel::from_shared(format!("http://{grpc_addr}")).unwrap().connect().await.unwrap();
     let mut grpc = pb::planner_service_client::PlannerServiceClient::new(channel);
     grpc.plan(plan_request(2.0, 0.0)).await.unwrap();
 
@@ -106,7 +122,8 @@ async fn sigterm_under_load_loses_no_accepted_request() {
         "4",
     ]);
     let request = drama::synth::plan_request(&drama::synth::SynthOptions::compact(), None, "drama").unwrap();
-    let channel = tonic::transport::Channel::from_shared(format!("http://{grpc_addr}")).unwrap().connect().await.unwrap();
+    let channel =
+        tonic::transport::Channel::from_shared(format!("http://{grpc_addr}")).unwrap().connect().await.unwrap();
     let client = pb::planner_service_client::PlannerServiceClient::new(channel);
     let start = Instant::now();
     let stop_at = start + Duration::from_secs(20);
@@ -143,7 +160,10 @@ async fn sigterm_under_load_loses_no_accepted_request() {
                 Ok(()) => ok += 1,
                 // Sent while the server still accepted work: must have been answered with a plan.
                 Err(e) if sent < sigterm_at + grace - Duration::from_millis(200) => {
-                    panic!("a request sent {:?} after SIGTERM failed: {e:?}", sent.saturating_duration_since(sigterm_at))
+                    panic!(
+                        "a request sent {:?} after SIGTERM failed: {e:?}",
+                        sent.saturating_duration_since(sigterm_at)
+                    )
                 }
                 // After the grace period: refused by the server (UNAVAILABLE) or never delivered because the
                 // connection was closing (the client's "operation was canceled").
@@ -182,7 +202,9 @@ fn plan_command_runs_a_request_file() {
 fn serve_help_documents_every_knob() {
     let out = Command::new(BIN).args(["serve", "--help"]).output().unwrap();
     let help = String::from_utf8(out.stdout).unwrap();
-    for flag in ["--http-addr", "--grpc-addr", "--max-request-bytes", "--max-batch-size", "--workers", "DRAMA_HTTP_ADDR"] {
+    for flag in
+        ["--http-addr", "--grpc-addr", "--max-request-bytes", "--max-batch-size", "--workers", "DRAMA_HTTP_ADDR"]
+    {
         assert!(help.contains(flag), "{flag} missing from serve --help");
     }
 }

@@ -88,11 +88,8 @@ fn score_debug_adds_the_simulated_states() {
 fn pdm_closed_command_reproduces_every_case() {
     for path in cases("pdm-closed-cases") {
         let case = read(&path);
-        let out = Command::new(BIN)
-            .args(["plan", "--planner", "pdm-closed", "--navsim-case"])
-            .arg(&path)
-            .output()
-            .unwrap();
+        let out =
+            Command::new(BIN).args(["plan", "--planner", "pdm-closed", "--navsim-case"]).arg(&path).output().unwrap();
         assert!(out.status.success(), "{}: {}", path.display(), String::from_utf8_lossy(&out.stderr));
         let got: Value = serde_json::from_slice(&out.stdout).unwrap();
         let chosen = &case["pdm_closed"]["chosen"];

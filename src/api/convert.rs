@@ -12,13 +12,10 @@ use crate::planner::PlannerNeeds;
 use crate::scene::{
     Violations,
     scoring::{
-        AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, GraphArea, GraphLane, GraphRoadblock,
-        LaneGraph, MapLayer, MapPolygon, PLAN_POSES, Pose, ReferenceTrajectory, Route, ScoringScene,
-        Trajectory,
+        AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, GraphArea, GraphLane, GraphRoadblock, LaneGraph,
+        MapLayer, MapPolygon, PLAN_POSES, Pose, ReferenceTrajectory, Route, ScoringScene, Trajectory,
     },
-    sensors::{
-        CameraId, CameraImage, DrivingCommand, EgoStatus, ImageEncoding, LidarPointCloud, SensorScene,
-    },
+    sensors::{CameraId, CameraImage, DrivingCommand, EgoStatus, ImageEncoding, LidarPointCloud, SensorScene},
 };
 
 /// Rows of a reference trajectory: 4 s at 10 Hz, both ends included.
@@ -215,10 +212,7 @@ fn ego_status(ego: Option<&pb::EgoStatus>, path: &str, v: &mut Violations) -> Op
         Ok(pb::DrivingCommand::Right) => Some(DrivingCommand::Right),
         Ok(pb::DrivingCommand::Unknown) => Some(DrivingCommand::Unknown),
         Ok(pb::DrivingCommand::Unspecified) => {
-            v.push(
-                format!("{path}.driving_command"),
-                "required: LEFT, STRAIGHT, RIGHT, or UNKNOWN when there is none",
-            );
+            v.push(format!("{path}.driving_command"), "required: LEFT, STRAIGHT, RIGHT, or UNKNOWN when there is none");
             None
         }
         Err(_) => {
@@ -368,20 +362,14 @@ fn lidar(l: &pb::LidarPointCloud, limits: &Limits, v: &mut Violations) -> Option
     let stride = layout.len();
     let n = l.num_points as usize;
     if n > limits.max_lidar_points {
-        v.push(
-            format!("{path}.num_points"),
-            format!("at most {} points, got {n}", limits.max_lidar_points),
-        );
+        v.push(format!("{path}.num_points"), format!("at most {} points, got {n}", limits.max_lidar_points));
         ok = false;
     }
     let expected = n as u64 * stride as u64 * 4;
     if l.points.len() as u64 != expected {
         v.push(
             format!("{path}.points"),
-            format!(
-                "{n} points of {stride} float32 need {expected} bytes, got {} bytes",
-                l.points.len()
-            ),
+            format!("{n} points of {stride} float32 need {expected} bytes, got {} bytes", l.points.len()),
         );
         ok = false;
     }
@@ -565,8 +553,7 @@ fn lane_graph(g: &pb::LaneGraph, path: &str, v: &mut Violations) -> LaneGraph {
         .enumerate()
         .filter_map(|(i, r)| {
             let p = format!("{path}.roadblocks[{i}]");
-            let layer =
-                layer(r.layer, &format!("{p}.layer"), &[MapLayer::Roadblock, MapLayer::RoadblockConnector], v);
+            let layer = layer(r.layer, &format!("{p}.layer"), &[MapLayer::Roadblock, MapLayer::RoadblockConnector], v);
             Some(GraphRoadblock {
                 id: r.id.clone(),
                 layer: layer?,
@@ -671,10 +658,7 @@ pub fn scoring_context(
     let reference = s.reference.as_ref().map(|r| {
         let rp = format!("{path}.reference.states");
         if r.states.len() != REFERENCE_STATES {
-            v.push(
-                &rp,
-                format!("exactly {REFERENCE_STATES} states (t = 0, 0.1, ..., 4 s), got {}", r.states.len()),
-            );
+            v.push(&rp, format!("exactly {REFERENCE_STATES} states (t = 0, 0.1, ..., 4 s), got {}", r.states.len()));
         }
         let states = r
             .states
@@ -708,9 +692,7 @@ pub fn trajectory(t: &pb::Trajectory, path: &str, v: &mut Violations) -> Option<
 
 /// The wire form of a plan.
 pub fn trajectory_to_pb(t: &Trajectory) -> pb::Trajectory {
-    pb::Trajectory {
-        poses: t.poses.iter().map(|p| pb::Pose2 { x: p[0], y: p[1], heading: p[2] }).collect(),
-    }
+    pb::Trajectory { poses: t.poses.iter().map(|p| pb::Pose2 { x: p[0], y: p[1], heading: p[2] }).collect() }
 }
 
 // Domain → wire, for clients built on this crate (loadgen, examples, tests): the inverse of the checks above.
@@ -794,14 +776,9 @@ pub fn scoring_to_pb(s: &ScoringScene) -> pb::ScoringContext {
                     .keyframes
                     .iter()
                     .map(|k| match k {
-                        Some(k) => pb::AgentKeyframe {
-                            observed: true,
-                            x: k.x,
-                            y: k.y,
-                            heading: k.heading,
-                            vx: k.vx,
-                            vy: k.vy,
-                        },
+                        Some(k) => {
+                            pb::AgentKeyframe { observed: true, x: k.x, y: k.y, heading: k.heading, vx: k.vx, vy: k.vy }
+                        }
                         None => pb::AgentKeyframe::default(),
                     })
                     .collect(),

@@ -57,20 +57,12 @@ fn mamba_macs(d_model: usize, mc: &MambaConfig, t: usize) -> f64 {
 /// Multiply-accumulates per sample, by part.
 pub fn macs_breakdown(cfg: &ModelConfig) -> Vec<(&'static str, f64)> {
     let mut parts = Vec::new();
-    parts.push((
-        "image_resnet",
-        resnet_macs(cfg, 3, cfg.camera_height, cfg.camera_width),
-    ));
-    parts.push((
-        "lidar_resnet",
-        resnet_macs(cfg, cfg.lidar_channels, cfg.lidar_height, cfg.lidar_width),
-    ));
+    parts.push(("image_resnet", resnet_macs(cfg, 3, cfg.camera_height, cfg.camera_width)));
+    parts.push(("lidar_resnet", resnet_macs(cfg, cfg.lidar_channels, cfg.lidar_height, cfg.lidar_width)));
     if let Some(msc) = &cfg.msc {
         let c = cfg.resnet_channels[0];
-        let per_px =
-            (c * msc.kernels.iter().map(|k| k * k).sum::<usize>() + 2 * c * msc.mlp_hidden) as f64;
-        let px = (cfg.camera_height / 4 * cfg.camera_width / 4
-            + cfg.lidar_height / 4 * cfg.lidar_width / 4) as f64;
+        let per_px = (c * msc.kernels.iter().map(|k| k * k).sum::<usize>() + 2 * c * msc.mlp_hidden) as f64;
+        let px = (cfg.camera_height / 4 * cfg.camera_width / 4 + cfg.lidar_height / 4 * cfg.lidar_width / 4) as f64;
         parts.push(("msc", per_px * px));
     }
     let t = cfg.n_fusion_tokens();
@@ -81,8 +73,7 @@ pub fn macs_breakdown(cfg: &ModelConfig) -> Vec<(&'static str, f64)> {
         chan += (2 * tl * c * c) as f64;
         fusion += match cfg.fusion {
             FusionKind::Gpt => {
-                cfg.gpt_n_layer as f64
-                    * ((4 * t * c * c + 2 * t * t * c + 2 * t * c * cfg.gpt_block_exp * c) as f64)
+                cfg.gpt_n_layer as f64 * ((4 * t * c * c + 2 * t * t * c + 2 * t * c * cfg.gpt_block_exp * c) as f64)
             }
             FusionKind::Mamba => mamba_macs(c, &cfg.fusion_mamba, t),
         };
@@ -91,21 +82,13 @@ pub fn macs_breakdown(cfg: &ModelConfig) -> Vec<(&'static str, f64)> {
     parts.push(("channel_convs", chan));
     let ch = cfg.bev_features_channels;
     let (h8, w8) = (cfg.lidar_height / 32, cfg.lidar_width / 32);
-    let (h4, w4) = (
-        cfg.lidar_height / cfg.bev_down_sample_factor,
-        cfg.lidar_width / cfg.bev_down_sample_factor,
-    );
+    let (h4, w4) = (cfg.lidar_height / cfg.bev_down_sample_factor, cfg.lidar_width / cfg.bev_down_sample_factor);
     let up = cfg.bev_upsample_factor;
     parts.push((
         "fpn",
-        (h8 * w8 * cfg.resnet_channels[3] * ch
-            + h8 * up * w8 * up * ch * ch * 9
-            + h4 * w4 * ch * ch * 9) as f64,
+        (h8 * w8 * cfg.resnet_channels[3] * ch + h8 * up * w8 * up * ch * ch * 9 + h4 * w4 * ch * ch * 9) as f64,
     ));
-    parts.push((
-        "bev_head",
-        (h4 * w4 * ch * ch * 9 + h4 * w4 * ch * cfg.num_bev_classes) as f64,
-    ));
+    parts.push(("bev_head", (h4 * w4 * ch * ch * 9 + h4 * w4 * ch * cfg.num_bev_classes) as f64));
     let d = cfg.tf_d_model;
     let q = cfg.n_queries();
     let tk = cfg.n_bev_tokens() + 1;
@@ -120,10 +103,7 @@ pub fn macs_breakdown(cfg: &ModelConfig) -> Vec<(&'static str, f64)> {
     parts.push(("decoder", dec));
     let f = cfg.tf_d_ffn;
     let nb = cfg.num_bounding_boxes;
-    parts.push((
-        "heads",
-        (d * f + f * cfg.num_poses * 3 + nb * (d * f + f * 5 + d)) as f64,
-    ));
+    parts.push(("heads", (d * f + f * cfg.num_poses * 3 + nb * (d * f + f * 5 + d)) as f64));
     parts
 }
 
@@ -132,12 +112,7 @@ pub fn flops_per_sample(cfg: &ModelConfig) -> f64 {
     2.0 * macs_breakdown(cfg).iter().map(|(_, m)| m).sum::<f64>()
 }
 
-fn random_inputs(
-    cfg: &ModelConfig,
-    b: usize,
-    seed: u64,
-    dev: &Device,
-) -> Result<(Tensor, Tensor, Tensor)> {
+fn random_inputs(cfg: &ModelConfig, b: usize, seed: u64, dev: &Device) -> Result<(Tensor, Tensor, Tensor)> {
     let mut rng = Prng::new(seed);
     let mut u = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.uniform() as f32).collect() };
     let cam = Tensor::from_vec(
@@ -157,11 +132,7 @@ fn random_inputs(
 /// Runs each variant at each batch size: one warm-up, then `iterations` timed forwards (eval,
 /// BN folded, seeded init). Reports ms per sample (median and mean), achieved GFLOP/s from
 /// [`flops_per_sample`], and a per-part time breakdown of one extra forward.
-pub fn run(
-    variants: &[String],
-    batch_sizes: &[usize],
-    iterations: usize,
-) -> Result<serde_json::Value> {
+pub fn run(variants: &[String], batch_sizes: &[usize], iterations: usize) -> Result<serde_json::Value> {
     let dev = Device::Cpu;
     let iterations = iterations.max(1);
     let mut results = Vec::new();

@@ -36,11 +36,7 @@ pub fn init(variant: &str, seed: u64, out_path: &Path) -> Result<serde_json::Val
 }
 
 /// [`init`] for an explicit configuration.
-pub fn init_with_config(
-    cfg: &ModelConfig,
-    seed: u64,
-    out_path: &Path,
-) -> Result<serde_json::Value> {
+pub fn init_with_config(cfg: &ModelConfig, seed: u64, out_path: &Path) -> Result<serde_json::Value> {
     let variant = cfg.variant.as_str();
     let t = weights::init(cfg, seed)?;
     weights::save(&t, out_path)?;
@@ -59,12 +55,7 @@ pub fn init_with_config(
 /// `[B,8]` from a safetensors file, runs the network (BN folded) and writes `trajectory`,
 /// `agent_states`, `agent_labels`, `bev_semantic_map`. Without weights the seeded
 /// initialisation with [`DEFAULT_SEED`] is used.
-pub fn run(
-    variant: &str,
-    weights_path: Option<&Path>,
-    input: &Path,
-    output: &Path,
-) -> Result<serde_json::Value> {
+pub fn run(variant: &str, weights_path: Option<&Path>, input: &Path, output: &Path) -> Result<serde_json::Value> {
     run_with_config(&ModelConfig::variant(variant)?, weights_path, input, output)
 }
 

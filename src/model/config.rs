@@ -29,26 +29,12 @@ impl MambaConfig {
     /// DRAMA's fusion Mamba: `Mamba2(d_state=64, d_conv=4, expand=2, headdim=8)` (ngroups 1),
     /// scanned in chunks of 64 (see [`MambaConfig::chunk_size`]).
     pub fn drama_fusion() -> Self {
-        Self {
-            d_state: 64,
-            d_conv: 4,
-            expand: 2,
-            headdim: 8,
-            ngroups: 1,
-            chunk_size: 64,
-        }
+        Self { d_state: 64, d_conv: 4, expand: 2, headdim: 8, ngroups: 1, chunk_size: 64 }
     }
     /// DRAMA's decoder Mamba: `Mamba2(d_model=256, d_state=64, d_conv=4, expand=2, headdim=16)`
     /// (31 queries: one chunk).
     pub fn drama_decoder() -> Self {
-        Self {
-            d_state: 64,
-            d_conv: 4,
-            expand: 2,
-            headdim: 16,
-            ngroups: 1,
-            chunk_size: 64,
-        }
+        Self { d_state: 64, d_conv: 4, expand: 2, headdim: 16, ngroups: 1, chunk_size: 64 }
     }
 }
 
@@ -166,15 +152,7 @@ pub struct ModelConfig {
     pub status_dim: usize,
 }
 
-const VARIANTS: &[&str] = &[
-    "transfuser",
-    "t-msc",
-    "t-mf",
-    "t-fsd",
-    "t-mt",
-    "drama",
-    "drama-msc",
-];
+const VARIANTS: &[&str] = &["transfuser", "t-msc", "t-mf", "t-fsd", "t-mt", "drama", "drama-msc"];
 
 impl ModelConfig {
     /// NAVSIM TransFuser at full size.
@@ -219,18 +197,12 @@ impl ModelConfig {
 
     /// The reconstructed MSC (see `msc.rs`): kernels 5/7/9, MLP hidden 704.
     pub fn default_msc() -> MscConfig {
-        MscConfig {
-            kernels: vec![5, 7, 9],
-            mlp_hidden: 704,
-        }
+        MscConfig { kernels: vec![5, 7, 9], mlp_hidden: 704 }
     }
 
     /// Official FSD rates (bev 0.1, status 0.5).
     pub fn default_fsd() -> FsdConfig {
-        FsdConfig {
-            bev_dropout: 0.1,
-            status_dropout: 0.5,
-        }
+        FsdConfig { bev_dropout: 0.1, status_dropout: 0.5 }
     }
 
     /// Applies a variant's switches (MSC / MF / FSD / MT) to `self`, keeping sizes.
@@ -243,24 +215,13 @@ impl ModelConfig {
             "t-mt" => (false, false, false, true),
             "drama" => (false, true, true, true),
             "drama-msc" => (true, true, true, true),
-            other => bail!(
-                "unknown model variant {other:?}; known: {}",
-                VARIANTS.join(", ")
-            ),
+            other => bail!("unknown model variant {other:?}; known: {}", VARIANTS.join(", ")),
         };
         self.variant = name.to_string();
         self.msc = msc.then(Self::default_msc);
-        self.fusion = if mf {
-            FusionKind::Mamba
-        } else {
-            FusionKind::Gpt
-        };
+        self.fusion = if mf { FusionKind::Mamba } else { FusionKind::Gpt };
         self.fsd = fsd.then(Self::default_fsd);
-        self.decoder = if mt {
-            DecoderKind::MambaTransformer
-        } else {
-            DecoderKind::Transformer
-        };
+        self.decoder = if mt { DecoderKind::MambaTransformer } else { DecoderKind::Transformer };
         Ok(self)
     }
 
@@ -293,22 +254,8 @@ impl ModelConfig {
         c.tf_d_model = 32;
         c.tf_d_ffn = 64;
         c.tf_num_head = 4;
-        c.fusion_mamba = MambaConfig {
-            d_state: 8,
-            d_conv: 4,
-            expand: 2,
-            headdim: 4,
-            ngroups: 1,
-            chunk_size: 8,
-        };
-        c.decoder_mamba = MambaConfig {
-            d_state: 8,
-            d_conv: 4,
-            expand: 2,
-            headdim: 8,
-            ngroups: 1,
-            chunk_size: 16,
-        };
+        c.fusion_mamba = MambaConfig { d_state: 8, d_conv: 4, expand: 2, headdim: 4, ngroups: 1, chunk_size: 8 };
+        c.decoder_mamba = MambaConfig { d_state: 8, d_conv: 4, expand: 2, headdim: 8, ngroups: 1, chunk_size: 16 };
         let mut c = c.with_variant(name)?;
         if let Some(m) = &mut c.msc {
             m.mlp_hidden = 32;
@@ -338,13 +285,8 @@ impl ModelConfig {
 
     /// Checks the divisibility constraints the architecture relies on.
     pub fn validate(&self) -> Result<()> {
-        let chk = |ok: bool, what: &str| -> Result<()> {
-            if ok {
-                Ok(())
-            } else {
-                bail!("invalid model config: {what}")
-            }
-        };
+        let chk =
+            |ok: bool, what: &str| -> Result<()> { if ok { Ok(()) } else { bail!("invalid model config: {what}") } };
         chk(
             self.camera_height.is_multiple_of(32) && self.camera_width.is_multiple_of(32),
             "camera size must be a multiple of 32",
@@ -366,22 +308,15 @@ impl ModelConfig {
                 "LiDAR stage sizes must be multiples of the LiDAR anchors",
             )?;
             let c = self.resnet_channels[s];
-            chk(
-                c.is_multiple_of(self.gpt_n_head),
-                "GPT heads must divide the stage width",
-            )?;
+            chk(c.is_multiple_of(self.gpt_n_head), "GPT heads must divide the stage width")?;
             chk(
                 (c * self.fusion_mamba.expand).is_multiple_of(self.fusion_mamba.headdim),
                 "fusion headdim must divide d_inner",
             )?;
         }
+        chk(self.tf_d_model.is_multiple_of(self.tf_num_head), "decoder heads must divide d_model")?;
         chk(
-            self.tf_d_model.is_multiple_of(self.tf_num_head),
-            "decoder heads must divide d_model",
-        )?;
-        chk(
-            (self.tf_d_model * self.decoder_mamba.expand)
-                .is_multiple_of(self.decoder_mamba.headdim),
+            (self.tf_d_model * self.decoder_mamba.expand).is_multiple_of(self.decoder_mamba.headdim),
             "decoder headdim must divide d_inner",
         )?;
         Ok(())

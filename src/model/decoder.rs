@@ -34,11 +34,7 @@ impl MultiheadAttention {
     pub fn new(d: usize, n_head: usize, vb: VarBuilder) -> Result<Self> {
         // torch: xavier_uniform_ on in_proj_weight, zero biases.
         let xb = (6.0 / (d + 3 * d) as f64).sqrt();
-        let w = vb.get_with_hints(
-            (3 * d, d),
-            "in_proj_weight",
-            Init::Uniform { lo: -xb, up: xb },
-        )?;
+        let w = vb.get_with_hints((3 * d, d), "in_proj_weight", Init::Uniform { lo: -xb, up: xb })?;
         let b = vb.get_with_hints(3 * d, "in_proj_bias", Init::Const(0.0))?;
         let out_proj = Linear::new(d, d, true, vb.pp("out_proj"))?;
         Ok(Self {
@@ -55,33 +51,20 @@ impl MultiheadAttention {
 
     fn proj(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
         let (bs, t, d) = x.dims3()?;
-        x.reshape((bs * t, d))?
-            .matmul(&w.t()?)?
-            .broadcast_add(b)?
-            .reshape((bs, t, ()))
+        x.reshape((bs * t, d))?.matmul(&w.t()?)?.broadcast_add(b)?.reshape((bs, t, ()))
     }
 
     /// Self-attention (one packed projection).
     pub fn forward_self(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let d = x.dim(2)?;
         let qkv = Self::proj(x, &self.w_qkv, &self.b_qkv)?;
-        let (q, k, v) = (
-            qkv.narrow(2, 0, d)?,
-            qkv.narrow(2, d, d)?,
-            qkv.narrow(2, 2 * d, d)?,
-        );
+        let (q, k, v) = (qkv.narrow(2, 0, d)?, qkv.narrow(2, d, d)?, qkv.narrow(2, 2 * d, d)?);
         let y = attention(&q, &k, &v, self.n_head, None, 0.0, train)?;
         self.out_proj.forward(&y)
     }
 
     /// Cross-attention of `x` on `mem`, with an optional additive key mask `[B, 1, 1, Tk]`.
-    pub fn forward_cross(
-        &self,
-        x: &Tensor,
-        mem: &Tensor,
-        mask: Option<&Tensor>,
-        train: bool,
-    ) -> Result<Tensor> {
+    pub fn forward_cross(&self, x: &Tensor, mem: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
         let d = x.dim(2)?;
         let q = Self::proj(x, &self.w_q, &self.b_q)?;
         let kv = Self::proj(mem, &self.w_kv, &self.b_kv)?;
@@ -114,16 +97,12 @@ impl DecoderLayer {
     fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.tf_d_model;
         let mixer = match cfg.decoder {
-            DecoderKind::Transformer => SelfMixer::Attn(MultiheadAttention::new(
-                d,
-                cfg.tf_num_head,
-                vb.pp("self_attn"),
-            )?),
-            DecoderKind::MambaTransformer => SelfMixer::Mamba(Box::new(Mamba2::new(
-                d,
-                &cfg.decoder_mamba,
-                vb.pp("_mamba2"),
-            )?)),
+            DecoderKind::Transformer => {
+                SelfMixer::Attn(MultiheadAttention::new(d, cfg.tf_num_head, vb.pp("self_attn"))?)
+            }
+            DecoderKind::MambaTransformer => {
+                SelfMixer::Mamba(Box::new(Mamba2::new(d, &cfg.decoder_mamba, vb.pp("_mamba2"))?))
+            }
         };
         Ok(Self {
             mixer,
@@ -136,22 +115,13 @@ impl DecoderLayer {
         })
     }
 
-    fn forward(
-        &self,
-        x: &Tensor,
-        mem: &Tensor,
-        mask: Option<&Tensor>,
-        train: bool,
-    ) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, mem: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
         let m = match &self.mixer {
             SelfMixer::Attn(a) => a.forward_self(x, train)?,
             SelfMixer::Mamba(mb) => mb.forward_t(x, train)?,
         };
         let x = self.norm1.forward_t(&(x + m)?, train)?;
-        let x = self.norm2.forward_t(
-            &(&x + self.cross.forward_cross(&x, mem, mask, train)?)?,
-            train,
-        )?;
+        let x = self.norm2.forward_t(&(&x + self.cross.forward_cross(&x, mem, mask, train)?)?, train)?;
         let f = self.linear2.forward(&self.linear1.forward(&x)?.relu()?)?;
         self.norm3.forward_t(&(x + f)?, train)
     }
@@ -167,24 +137,14 @@ pub struct Decoder {
 impl Decoder {
     /// Loads `layers.{0..n}` under `vb` (`_tf_decoder`).
     pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
-        let layers = (0..cfg.tf_num_layers)
-            .map(|i| DecoderLayer::new(cfg, vb.pp("layers").pp(i)))
-            .collect::<Result<_>>()?;
-        Ok(Self {
-            layers,
-            fsd: cfg.fsd.clone(),
-        })
+        let layers =
+            (0..cfg.tf_num_layers).map(|i| DecoderLayer::new(cfg, vb.pp("layers").pp(i))).collect::<Result<_>>()?;
+        Ok(Self { layers, fsd: cfg.fsd.clone() })
     }
 
     /// The FSD key mask `[B, 1, 1, T]` (0 or −∞) for `t_bev` BEV tokens plus the status token,
     /// drawn only when `train` and FSD is configured.
-    pub fn fsd_mask(
-        &self,
-        b: usize,
-        t_bev: usize,
-        train: bool,
-        dev: &candle_core::Device,
-    ) -> Result<Option<Tensor>> {
+    pub fn fsd_mask(&self, b: usize, t_bev: usize, train: bool, dev: &candle_core::Device) -> Result<Option<Tensor>> {
         let Some(fsd) = (if train { self.fsd.as_ref() } else { None }) else {
             return Ok(None);
         };
@@ -193,23 +153,12 @@ impl Decoder {
         let masked = Tensor::cat(&[bev, st], 1)?; // u8, 1 = masked
         let ninf = Tensor::full(f32::NEG_INFINITY, (b, t_bev + 1), dev)?;
         let zero = Tensor::zeros((b, t_bev + 1), DType::F32, dev)?;
-        Ok(Some(masked.where_cond(&ninf, &zero)?.reshape((
-            b,
-            1,
-            1,
-            t_bev + 1,
-        ))?))
+        Ok(Some(masked.where_cond(&ninf, &zero)?.reshape((b, 1, 1, t_bev + 1))?))
     }
 
     /// Runs the layers on `query` `[B, Q, D]` with memory `mem` `[B, T, D]` (dropout is 0 in
     /// the official config, so `train` only selects differentiable kernels).
-    pub fn forward(
-        &self,
-        query: &Tensor,
-        mem: &Tensor,
-        mask: Option<&Tensor>,
-        train: bool,
-    ) -> Result<Tensor> {
+    pub fn forward(&self, query: &Tensor, mem: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
         let mut x = query.clone();
         for l in &self.layers {
             x = l.forward(&x, mem, mask, train)?;

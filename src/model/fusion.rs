@@ -7,9 +7,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::model::config::{FusionKind, ModelConfig};
-use crate::model::layers::{
-    Conv2d, LayerNorm, Linear, attention, dropout, layer_norm, resize_bilinear,
-};
+use crate::model::layers::{Conv2d, LayerNorm, Linear, attention, dropout, layer_norm, resize_bilinear};
 use crate::model::mamba2::Mamba2;
 
 /// TransFuser's `SelfAttention`: separate `key`, `query`, `value` and `proj` Linears.
@@ -99,48 +97,20 @@ pub struct FusionStage {
 impl FusionStage {
     /// Stage `i` with image width `c_img` and LiDAR width `c_lidar`. `vb` is the backbone's
     /// builder (`_backbone`).
-    pub fn new(
-        i: usize,
-        c_img: usize,
-        c_lidar: usize,
-        cfg: &ModelConfig,
-        vb: &VarBuilder,
-    ) -> Result<Self> {
+    pub fn new(i: usize, c_img: usize, c_lidar: usize, cfg: &ModelConfig, vb: &VarBuilder) -> Result<Self> {
         let vt = vb.pp("transformers").pp(i);
         let t = cfg.n_fusion_tokens();
         let c = c_img;
         let pos_emb = vt.get_with_hints((1, t, c), "pos_emb", Init::Const(0.0))?;
         let mixer = match cfg.fusion {
             FusionKind::Gpt => Mixer::Gpt(
-                (0..cfg.gpt_n_layer)
-                    .map(|j| GptBlock::new(c, cfg, vt.pp("blocks").pp(j)))
-                    .collect::<Result<_>>()?,
+                (0..cfg.gpt_n_layer).map(|j| GptBlock::new(c, cfg, vt.pp("blocks").pp(j))).collect::<Result<_>>()?,
             ),
-            FusionKind::Mamba => Mixer::Mamba(Box::new(Mamba2::new(
-                c,
-                &cfg.fusion_mamba,
-                vt.pp("blocks"),
-            )?)),
+            FusionKind::Mamba => Mixer::Mamba(Box::new(Mamba2::new(c, &cfg.fusion_mamba, vt.pp("blocks"))?)),
         };
         let ln_f = layer_norm(c, 1e-5, vt.pp("ln_f"))?;
-        let lidar_to_img = Conv2d::new(
-            c_lidar,
-            c_img,
-            1,
-            1,
-            0,
-            true,
-            vb.pp("lidar_channel_to_img").pp(i),
-        )?;
-        let img_to_lidar = Conv2d::new(
-            c_img,
-            c_lidar,
-            1,
-            1,
-            0,
-            true,
-            vb.pp("img_channel_to_lidar").pp(i),
-        )?;
+        let lidar_to_img = Conv2d::new(c_lidar, c_img, 1, 1, 0, true, vb.pp("lidar_channel_to_img").pp(i))?;
+        let img_to_lidar = Conv2d::new(c_img, c_lidar, 1, 1, 0, true, vb.pp("img_channel_to_lidar").pp(i))?;
         Ok(Self {
             pos_emb,
             mixer,
@@ -154,12 +124,7 @@ impl FusionStage {
     }
 
     /// Fuses `image` `[B, C, Hi, Wi]` and `lidar` `[B, Cl, Hl, Wl]`; returns both updated.
-    pub fn forward_t(
-        &self,
-        image: &Tensor,
-        lidar: &Tensor,
-        train: bool,
-    ) -> Result<(Tensor, Tensor)> {
+    pub fn forward_t(&self, image: &Tensor, lidar: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
         let (b, c, hi, wi) = image.dims4()?;
         let (_, _, hl, wl) = lidar.dims4()?;
         let (iv, ih) = self.img_anchors;
@@ -172,11 +137,7 @@ impl FusionStage {
         let img_tok = img_emb.permute((0, 2, 3, 1))?.reshape((b, ti, c))?;
         let lidar_tok = lidar_emb.permute((0, 2, 3, 1))?.reshape((b, tl, c))?;
         let tokens = Tensor::cat(&[img_tok, lidar_tok], 1)?;
-        let mut x = dropout(
-            &tokens.broadcast_add(&self.pos_emb)?,
-            self.embd_pdrop,
-            train,
-        )?;
+        let mut x = dropout(&tokens.broadcast_add(&self.pos_emb)?, self.embd_pdrop, train)?;
         match &self.mixer {
             Mixer::Gpt(blocks) => {
                 for blk in blocks {
@@ -186,16 +147,8 @@ impl FusionStage {
             Mixer::Mamba(m) => x = m.forward_t(&x, train)?,
         }
         let x = self.ln_f.forward_t(&x, train)?;
-        let img_out = x
-            .narrow(1, 0, ti)?
-            .reshape((b, iv, ih, c))?
-            .permute((0, 3, 1, 2))?
-            .contiguous()?;
-        let lidar_out = x
-            .narrow(1, ti, tl)?
-            .reshape((b, lv, lh, c))?
-            .permute((0, 3, 1, 2))?
-            .contiguous()?;
+        let img_out = x.narrow(1, 0, ti)?.reshape((b, iv, ih, c))?.permute((0, 3, 1, 2))?.contiguous()?;
+        let lidar_out = x.narrow(1, ti, tl)?.reshape((b, lv, lh, c))?.permute((0, 3, 1, 2))?.contiguous()?;
         let lidar_out = self.img_to_lidar.forward(&lidar_out)?;
         let img_up = resize_bilinear(&img_out, hi, wi)?;
         let lidar_up = resize_bilinear(&lidar_out, hl, wl)?;
@@ -233,10 +186,7 @@ impl Fpn {
             up_conv5: Conv2d::new(ch, ch, 3, 1, 1, true, vb.pp("up_conv5"))?,
             up_conv4: Conv2d::new(ch, ch, 3, 1, 1, true, vb.pp("up_conv4"))?,
             up_factor: cfg.bev_upsample_factor,
-            out_hw: (
-                cfg.lidar_height / cfg.bev_down_sample_factor,
-                cfg.lidar_width / cfg.bev_down_sample_factor,
-            ),
+            out_hw: (cfg.lidar_height / cfg.bev_down_sample_factor, cfg.lidar_width / cfg.bev_down_sample_factor),
         })
     }
 
@@ -244,16 +194,7 @@ impl Fpn {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let p5 = self.c5_conv.forward(x)?.relu()?;
         let (_, _, h, w) = p5.dims4()?;
-        let p4 = self
-            .up_conv5
-            .forward(&resize_bilinear(
-                &p5,
-                h * self.up_factor,
-                w * self.up_factor,
-            )?)?
-            .relu()?;
-        self.up_conv4
-            .forward(&resize_bilinear(&p4, self.out_hw.0, self.out_hw.1)?)?
-            .relu()
+        let p4 = self.up_conv5.forward(&resize_bilinear(&p5, h * self.up_factor, w * self.up_factor)?)?.relu()?;
+        self.up_conv4.forward(&resize_bilinear(&p4, self.out_hw.0, self.out_hw.1)?)?.relu()
     }
 }

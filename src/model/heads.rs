@@ -31,10 +31,7 @@ impl TrajectoryHead {
     /// `[B, 1, D]` → `[B, poses, 3]`.
     pub fn forward(&self, q: &Tensor) -> Result<Tensor> {
         let b = q.dim(0)?;
-        let y = self
-            .l2
-            .forward(&self.l0.forward(q)?.relu()?)?
-            .reshape((b, self.num_poses, 3))?;
+        let y = self.l2.forward(&self.l0.forward(q)?.relu()?)?.reshape((b, self.num_poses, 3))?;
         let xy = y.narrow(2, 0, 2)?;
         let heading = (y.narrow(2, 2, 1)?.tanh()? * std::f64::consts::PI)?;
         Tensor::cat(&[xy, heading], 2)

@@ -27,11 +27,7 @@ impl Linear {
     /// Loads `weight` (`[out, in]`) and, when `bias` is set, `bias` (`[out]`) under `vb`.
     pub fn new(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get_with_hints((out_dim, in_dim), "weight", torch_default(in_dim))?;
-        let bias = if bias {
-            Some(vb.get_with_hints(out_dim, "bias", torch_default(in_dim))?)
-        } else {
-            None
-        };
+        let bias = if bias { Some(vb.get_with_hints(out_dim, "bias", torch_default(in_dim))?) } else { None };
         Ok(Self { weight, bias })
     }
 
@@ -72,19 +68,12 @@ impl LayerNorm {
     /// (differentiable) form, because the fused op has no backward pass.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         if !train {
-            return candle_nn::ops::layer_norm(
-                &x.contiguous()?,
-                &self.weight,
-                &self.bias,
-                self.eps as f32,
-            );
+            return candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32);
         }
         let mean = x.mean_keepdim(D::Minus1)?;
         let xc = x.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        xc.broadcast_div(&(var + self.eps)?.sqrt()?)?
-            .broadcast_mul(&self.weight)?
-            .broadcast_add(&self.bias)
+        xc.broadcast_div(&(var + self.eps)?.sqrt()?)?.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
     }
 }
 
@@ -141,9 +130,7 @@ impl BatchNorm2d {
 
     /// Per-channel (scale, shift) such that eval-mode BN is `x * scale + shift`.
     pub fn scale_shift(&self) -> Result<(Tensor, Tensor)> {
-        let scale = self
-            .weight
-            .broadcast_div(&(&self.running_var + self.eps)?.sqrt()?)?;
+        let scale = self.weight.broadcast_div(&(&self.running_var + self.eps)?.sqrt()?)?;
         let shift = (&self.bias - self.running_mean.broadcast_mul(&scale)?)?;
         Ok((scale, shift))
     }
@@ -155,20 +142,14 @@ impl BatchNorm2d {
         if train {
             let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
             let xc = x.broadcast_sub(&mean)?;
-            let var = xc
-                .sqr()?
-                .mean_keepdim(0)?
-                .mean_keepdim(2)?
-                .mean_keepdim(3)?;
+            let var = xc.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
             let xn = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-            xn.broadcast_mul(&self.weight.reshape(shape)?)?
-                .broadcast_add(&self.bias.reshape(shape)?)
+            xn.broadcast_mul(&self.weight.reshape(shape)?)?.broadcast_add(&self.bias.reshape(shape)?)
         } else {
             let xn = x
                 .broadcast_sub(&self.running_mean.reshape(shape)?)?
                 .broadcast_div(&(self.running_var.reshape(shape)? + self.eps)?.sqrt()?)?;
-            xn.broadcast_mul(&self.weight.reshape(shape)?)?
-                .broadcast_add(&self.bias.reshape(shape)?)
+            xn.broadcast_mul(&self.weight.reshape(shape)?)?.broadcast_add(&self.bias.reshape(shape)?)
         }
     }
 }
@@ -196,32 +177,13 @@ impl Conv2d {
     ) -> Result<Self> {
         let fan_in = cin * k * k;
         let weight = vb.get_with_hints((cout, cin, k, k), "weight", torch_default(fan_in))?;
-        let bias = if bias {
-            Some(vb.get_with_hints(cout, "bias", torch_default(fan_in))?)
-        } else {
-            None
-        };
-        Ok(Self {
-            weight,
-            bias,
-            stride,
-            padding,
-        })
+        let bias = if bias { Some(vb.get_with_hints(cout, "bias", torch_default(fan_in))?) } else { None };
+        Ok(Self { weight, bias, stride, padding })
     }
 
     /// Builds from explicit tensors.
-    pub fn from_tensors(
-        weight: Tensor,
-        bias: Option<Tensor>,
-        stride: usize,
-        padding: usize,
-    ) -> Self {
-        Self {
-            weight,
-            bias,
-            stride,
-            padding,
-        }
+    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>, stride: usize, padding: usize) -> Self {
+        Self { weight, bias, stride, padding }
     }
 }
 
@@ -234,9 +196,7 @@ impl Module for Conv2d {
             let cout = self.weight.dim(0)?;
             let wm = self.weight.reshape((cout, c))?;
             let xf = x.reshape((b, c, h * w))?;
-            wm.broadcast_left(b)?
-                .matmul(&xf)?
-                .reshape((b, cout, h, w))?
+            wm.broadcast_left(b)?.matmul(&xf)?.reshape((b, cout, h, w))?
         } else {
             x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?
         };
@@ -273,14 +233,8 @@ impl ConvBn {
         let fan_out = cout * k * k;
         // timm's ResNet initialiser: kaiming-normal, fan_out, ReLU gain.
         let std = (2.0 / fan_out as f64).sqrt();
-        let weight = vb.pp(conv_name).get_with_hints(
-            (cout, cin, k, k),
-            "weight",
-            Init::Randn {
-                mean: 0.0,
-                stdev: std,
-            },
-        )?;
+        let weight =
+            vb.pp(conv_name).get_with_hints((cout, cin, k, k), "weight", Init::Randn { mean: 0.0, stdev: std })?;
         let conv = Conv2d::from_tensors(weight, None, stride, padding);
         let bn = BatchNorm2d::new(cout, vb.pp(bn_name))?;
         match mode {
@@ -288,12 +242,7 @@ impl ConvBn {
             BatchNormMode::Folded => {
                 let (scale, shift) = bn.scale_shift()?;
                 let w = conv.weight.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?;
-                Ok(Self::Folded(Conv2d::from_tensors(
-                    w,
-                    Some(shift),
-                    stride,
-                    padding,
-                )))
+                Ok(Self::Folded(Conv2d::from_tensors(w, Some(shift), stride, padding)))
             }
         }
     }
@@ -304,9 +253,7 @@ impl ConvBn {
             Self::Unfolded(c, bn) => bn.forward_t(&c.forward(x)?, train),
             Self::Folded(c) => {
                 if train {
-                    candle_core::bail!(
-                        "a model built with folded BatchNorm cannot run in training mode"
-                    )
+                    candle_core::bail!("a model built with folded BatchNorm cannot run in training mode")
                 }
                 c.forward(x)
             }
@@ -342,18 +289,14 @@ pub fn resize_bilinear(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
     let dev = x.device();
     let x = if wi != w {
         let rw = bilinear_matrix(wi, w, dev)?.t()?; // [wi, w]
-        x.reshape((b * c * hi, wi))?
-            .matmul(&rw)?
-            .reshape((b, c, hi, w))?
+        x.reshape((b * c * hi, wi))?.matmul(&rw)?.reshape((b, c, hi, w))?
     } else {
         x.clone()
     };
     if hi != h {
         let rh = bilinear_matrix(hi, h, dev)?; // [h, hi]
         // [h, hi] x [B*C, hi, w]
-        rh.broadcast_left(b * c)?
-            .matmul(&x.reshape((b * c, hi, w))?)?
-            .reshape((b, c, h, w))
+        rh.broadcast_left(b * c)?.matmul(&x.reshape((b * c, hi, w))?)?.reshape((b, c, h, w))
     } else {
         Ok(x)
     }
@@ -392,29 +335,17 @@ pub(crate) fn attention(
     let (b, tq, c) = q.dims3()?;
     let tk = k.dim(1)?;
     let hd = c / n_head;
-    let q = q
-        .reshape((b, tq, n_head, hd))?
-        .transpose(1, 2)?
-        .contiguous()?;
-    let k = k
-        .reshape((b, tk, n_head, hd))?
-        .transpose(1, 2)?
-        .contiguous()?;
-    let v = v
-        .reshape((b, tk, n_head, hd))?
-        .transpose(1, 2)?
-        .contiguous()?;
+    let q = q.reshape((b, tq, n_head, hd))?.transpose(1, 2)?.contiguous()?;
+    let k = k.reshape((b, tk, n_head, hd))?.transpose(1, 2)?.contiguous()?;
+    let v = v.reshape((b, tk, n_head, hd))?.transpose(1, 2)?.contiguous()?;
     let scale = 1.0 / (hd as f64).sqrt();
     let mut att = (q.matmul(&k.t()?)? * scale)?;
     if let Some(m) = mask_bias {
         att = att.broadcast_add(m)?;
     }
     // The fused softmax has no backward pass: use the composed one when training.
-    let mut att = if train {
-        candle_nn::ops::softmax(&att, D::Minus1)?
-    } else {
-        candle_nn::ops::softmax_last_dim(&att)?
-    };
+    let mut att =
+        if train { candle_nn::ops::softmax(&att, D::Minus1)? } else { candle_nn::ops::softmax_last_dim(&att)? };
     if train && dropout_p > 0.0 {
         att = candle_nn::ops::dropout(&att, dropout_p)?;
     }
@@ -424,11 +355,7 @@ pub(crate) fn attention(
 
 /// Dropout that is the identity outside training.
 pub(crate) fn dropout(x: &Tensor, p: f32, train: bool) -> Result<Tensor> {
-    if train && p > 0.0 {
-        candle_nn::ops::dropout(x, p)
-    } else {
-        Ok(x.clone())
-    }
+    if train && p > 0.0 { candle_nn::ops::dropout(x, p) } else { Ok(x.clone()) }
 }
 
 /// 3×3 / stride 2 / padding 1 max-pool on a non-negative input (it follows a ReLU, so zero
@@ -444,18 +371,12 @@ pub(crate) fn maxpool_3x3_s2(x: &Tensor, train: bool) -> Result<Tensor> {
     // Pad to an even size so that strided selection is a reshape + narrow.
     let hp = 2 * ho + 2;
     let wp = 2 * wo + 2;
-    let xp = xp
-        .pad_with_zeros(2, 0, hp - (h + 2))?
-        .pad_with_zeros(3, 0, wp - (w + 2))?;
+    let xp = xp.pad_with_zeros(2, 0, hp - (h + 2))?.pad_with_zeros(3, 0, wp - (w + 2))?;
     let mut out: Option<Tensor> = None;
     for dy in 0..3 {
         for dx in 0..3 {
             let s = xp.narrow(2, dy, 2 * ho)?.narrow(3, dx, 2 * wo)?;
-            let s = s
-                .reshape((b, c, ho, 2, wo, 2))?
-                .narrow(3, 0, 1)?
-                .narrow(5, 0, 1)?
-                .reshape((b, c, ho, wo))?;
+            let s = s.reshape((b, c, ho, 2, wo, 2))?.narrow(3, 0, 1)?.narrow(5, 0, 1)?.reshape((b, c, ho, wo))?;
             out = Some(match out {
                 None => s,
                 Some(o) => o.maximum(&s)?,
@@ -468,9 +389,5 @@ pub(crate) fn maxpool_3x3_s2(x: &Tensor, train: bool) -> Result<Tensor> {
 /// Sum over the last dim helper for f32 checks in tests.
 #[allow(dead_code)]
 pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
-    (a.to_dtype(DType::F32)? - b.to_dtype(DType::F32)?)?
-        .abs()?
-        .flatten_all()?
-        .max(D::Minus1)?
-        .to_scalar::<f32>()
+    (a.to_dtype(DType::F32)? - b.to_dtype(DType::F32)?)?.abs()?.flatten_all()?.max(D::Minus1)?.to_scalar::<f32>()
 }

@@ -89,16 +89,9 @@ impl Mamba2 {
         let dims = Mamba2Dims::new(d_model, cfg);
         let in_proj = Linear::new(d_model, dims.in_proj_dim(), false, vb.pp("in_proj"))?;
         let cb = 1.0 / (dims.d_conv as f64).sqrt();
-        let conv_w = vb.get_with_hints(
-            (dims.conv_dim, 1, dims.d_conv),
-            "conv1d.weight",
-            Init::Uniform { lo: -cb, up: cb },
-        )?;
-        let conv_b = vb.get_with_hints(
-            dims.conv_dim,
-            "conv1d.bias",
-            Init::Uniform { lo: -cb, up: cb },
-        )?;
+        let conv_w =
+            vb.get_with_hints((dims.conv_dim, 1, dims.d_conv), "conv1d.weight", Init::Uniform { lo: -cb, up: cb })?;
+        let conv_b = vb.get_with_hints(dims.conv_dim, "conv1d.bias", Init::Uniform { lo: -cb, up: cb })?;
         let dt_bias = vb.get_with_hints(dims.nheads, "dt_bias", Init::Const(-4.0))?;
         let a_log = vb.get_with_hints(dims.nheads, "A_log", Init::Const(1.0))?;
         let d = vb.get_with_hints(dims.nheads, "D", Init::Const(1.0))?;
@@ -107,17 +100,7 @@ impl Mamba2 {
         // [conv_dim, 1, K] -> [K, conv_dim]: each row is one broadcastable tap. A transpose
         // view only; no arithmetic happens at build time.
         let conv_w = conv_w.squeeze(1)?.t()?;
-        Ok(Self {
-            dims,
-            in_proj,
-            conv_w,
-            conv_b,
-            dt_bias,
-            a_log,
-            d,
-            norm_w,
-            out_proj,
-        })
+        Ok(Self { dims, in_proj, conv_w, conv_b, dt_bias, a_log, d, norm_w, out_proj })
     }
 
     /// The module's sizes.
@@ -143,16 +126,7 @@ impl Mamba2 {
     }
 
     fn forward_impl(&self, u: &Tensor, reference: bool, train: bool) -> Result<Tensor> {
-        let Mamba2Dims {
-            d_inner,
-            nheads,
-            headdim,
-            d_state,
-            ngroups,
-            conv_dim,
-            d_conv,
-            ..
-        } = self.dims;
+        let Mamba2Dims { d_inner, nheads, headdim, d_state, ngroups, conv_dim, d_conv, .. } = self.dims;
         let (b, l, _) = u.dims3()?;
         let zxbcdt = self.in_proj.forward(u)?;
         let z = zxbcdt.narrow(2, 0, d_inner)?;
@@ -168,15 +142,9 @@ impl Mamba2 {
         }
         let xbc = candle_nn::ops::silu(&acc.broadcast_add(&self.conv_b)?)?;
 
-        let x = xbc
-            .narrow(2, 0, d_inner)?
-            .reshape((b, l, nheads, headdim))?;
-        let bm = xbc
-            .narrow(2, d_inner, ngroups * d_state)?
-            .reshape((b, l, ngroups, d_state))?;
-        let cm = xbc
-            .narrow(2, d_inner + ngroups * d_state, ngroups * d_state)?
-            .reshape((b, l, ngroups, d_state))?;
+        let x = xbc.narrow(2, 0, d_inner)?.reshape((b, l, nheads, headdim))?;
+        let bm = xbc.narrow(2, d_inner, ngroups * d_state)?.reshape((b, l, ngroups, d_state))?;
+        let cm = xbc.narrow(2, d_inner + ngroups * d_state, ngroups * d_state)?.reshape((b, l, ngroups, d_state))?;
         let dt = softplus(&dt.broadcast_add(&self.dt_bias)?)?;
         let a = self.a_log.exp()?.neg()?;
 
@@ -197,9 +165,7 @@ impl Mamba2 {
             let g = d_inner / ngroups;
             let yg = y.reshape((b, l, ngroups, g))?;
             let ms = yg.sqr()?.mean_keepdim(D::Minus1)?;
-            let yn = yg
-                .broadcast_div(&(ms + 1e-5)?.sqrt()?)?
-                .reshape((b, l, d_inner))?;
+            let yn = yg.broadcast_div(&(ms + 1e-5)?.sqrt()?)?.reshape((b, l, d_inner))?;
             yn.broadcast_mul(&self.norm_w)?
         };
         self.out_proj.forward(&y)
@@ -247,52 +213,31 @@ pub fn ssd_chunked(
 
     // Xd = x·dt: [b, c, h, q, p]
     let xd = x.broadcast_mul(&dt.unsqueeze(3)?)?;
-    let xd = xd
-        .reshape((b, c, q, h, p))?
-        .permute((0, 1, 3, 2, 4))?
-        .contiguous()?;
+    let xd = xd.reshape((b, c, q, h, p))?.permute((0, 1, 3, 2, 4))?.contiguous()?;
     // a = A·dt: [b, c, h, q]; cumulative sum along q in f64.
     let av = dt.broadcast_mul(&a.reshape((1, 1, h))?)?;
-    let av = av
-        .reshape((b, c, q, h))?
-        .permute((0, 1, 3, 2))?
-        .contiguous()?;
+    let av = av.reshape((b, c, q, h))?.permute((0, 1, 3, 2))?.contiguous()?;
     let acum = av.to_dtype(DType::F64)?.cumsum(3)?; // [b, c, h, q]
     let acum_last = acum.narrow(3, q - 1, 1)?; // [b, c, h, 1]
 
     // B, C per chunk: [b, c, g, q, n]
-    let bc = bm
-        .reshape((b, c, q, g, n))?
-        .permute((0, 1, 3, 2, 4))?
-        .contiguous()?;
-    let cc = cm
-        .reshape((b, c, q, g, n))?
-        .permute((0, 1, 3, 2, 4))?
-        .contiguous()?;
+    let bc = bm.reshape((b, c, q, g, n))?.permute((0, 1, 3, 2, 4))?.contiguous()?;
+    let cc = cm.reshape((b, c, q, g, n))?.permute((0, 1, 3, 2, 4))?.contiguous()?;
 
     // 1. Intra-chunk: Lmask[i, j] = exp(acum_i − acum_j) for i ≥ j, else 0.
-    let diff = acum
-        .unsqueeze(4)?
-        .broadcast_sub(&acum.unsqueeze(3)?)?
-        .to_dtype(dtype)?; // [b, c, h, q(i), q(j)]
+    let diff = acum.unsqueeze(4)?.broadcast_sub(&acum.unsqueeze(3)?)?.to_dtype(dtype)?; // [b, c, h, q(i), q(j)]
     let upper = causal_neg_inf(q, dtype, dev)?;
     let lmask = diff.broadcast_add(&upper)?.exp()?;
     // G = C·Bᵀ per group: [b, c, g, q, q]
     let gmat = bmm(&cc, &bc.transpose(3, 4)?)?;
-    let m = lmask
-        .reshape((b, c, g, hg, q, q))?
-        .broadcast_mul(&gmat.unsqueeze(3)?)?
-        .reshape((b, c, h, q, q))?;
+    let m = lmask.reshape((b, c, g, hg, q, q))?.broadcast_mul(&gmat.unsqueeze(3)?)?.reshape((b, c, h, q, q))?;
     let y_diag = bmm(&m, &xd)?; // [b, c, h, q, p]
 
     // 2. Chunk-local end states: state = Σ_j w_j · Xd_jᵀ ⊗ B_j, w_j = exp(acum_last − acum_j).
     let w = acum_last.broadcast_sub(&acum)?.to_dtype(dtype)?.exp()?; // [b, c, h, q]
     let xw = xd.broadcast_mul(&w.unsqueeze(4)?)?; // [b, c, h, q, p]
     // Stack the heads of a group so one matmul per (b, c, g): [b, c, g, hg·p, q] x [b, c, g, q, n]
-    let xw = xw
-        .reshape((b, c, g, hg, q, p))?
-        .permute((0, 1, 2, 3, 5, 4))?
-        .reshape((b, c, g, hg * p, q))?;
+    let xw = xw.reshape((b, c, g, hg, q, p))?.permute((0, 1, 2, 3, 5, 4))?.reshape((b, c, g, hg * p, q))?;
     let states = bmm(&xw, &bc)?.reshape((b, c, h, p, n))?;
 
     // 3. Inter-chunk recurrence: S_in(0) = 0, S_in(k+1) = exp(acum_last(k))·S_in(k) + state(k).
@@ -308,15 +253,9 @@ pub fn ssd_chunked(
 
     // 4. State -> output: Y_off[i] = exp(acum_i) · C_i · S_inᵀ, one matmul per (b, c, g):
     //    [b, c, g, q, n] x [b, c, g, n, hg·p]
-    let st = s_in
-        .reshape((b, c, g, hg, p, n))?
-        .permute((0, 1, 2, 5, 3, 4))?
-        .reshape((b, c, g, n, hg * p))?;
+    let st = s_in.reshape((b, c, g, hg, p, n))?.permute((0, 1, 2, 5, 3, 4))?.reshape((b, c, g, n, hg * p))?;
     let y_off = bmm(&cc, &st)?; // [b, c, g, q, hg·p]
-    let y_off = y_off
-        .reshape((b, c, g, q, hg, p))?
-        .permute((0, 1, 2, 4, 3, 5))?
-        .reshape((b, c, h, q, p))?;
+    let y_off = y_off.reshape((b, c, g, q, hg, p))?.permute((0, 1, 2, 4, 3, 5))?.reshape((b, c, h, q, p))?;
     let y_off = y_off.broadcast_mul(&acum.to_dtype(dtype)?.exp()?.unsqueeze(4)?)?;
 
     let y = (y_diag + y_off)?; // [b, c, h, q, p]
@@ -344,15 +283,7 @@ fn bmm(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 
 /// `[q, q]` additive mask: 0 on and below the diagonal, −∞ above it.
 fn causal_neg_inf(q: usize, dtype: DType, dev: &candle_core::Device) -> Result<Tensor> {
-    let v: Vec<f32> = (0..q * q)
-        .map(|k| {
-            if k % q > k / q {
-                f32::NEG_INFINITY
-            } else {
-                0.0
-            }
-        })
-        .collect();
+    let v: Vec<f32> = (0..q * q).map(|k| if k % q > k / q { f32::NEG_INFINITY } else { 0.0 }).collect();
     Tensor::from_vec(v, (q, q), dev)?.to_dtype(dtype)
 }
 
@@ -360,19 +291,11 @@ fn causal_neg_inf(q: usize, dtype: DType, dev: &candle_core::Device) -> Result<T
 /// state `S ∈ ℝ^{P×N}` starting at 0: `S ← exp(dt·A)·S + dt·(x ⊗ B)`, `y = S·C`.
 /// Same shapes as [`ssd_chunked`]; returns f64 tensors `y` `[b, L, h, p]` and the final state
 /// `[b, h, p, n]`.
-pub fn ssd_sequential(
-    x: &Tensor,
-    dt: &Tensor,
-    a: &Tensor,
-    bm: &Tensor,
-    cm: &Tensor,
-) -> Result<(Tensor, Tensor)> {
+pub fn ssd_sequential(x: &Tensor, dt: &Tensor, a: &Tensor, bm: &Tensor, cm: &Tensor) -> Result<(Tensor, Tensor)> {
     let (nb, l, h, p) = x.dims4()?;
     let (_, _, g, n) = bm.dims4()?;
     let hg = h / g;
-    let f = |t: &Tensor| -> Result<Vec<f64>> {
-        t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()
-    };
+    let f = |t: &Tensor| -> Result<Vec<f64>> { t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>() };
     let (xv, dtv, av, bv, cv) = (f(x)?, f(dt)?, f(a)?, f(bm)?, f(cm)?);
     let mut y = vec![0f64; nb * l * h * p];
     let mut fin = vec![0f64; nb * h * p * n];
@@ -400,10 +323,7 @@ pub fn ssd_sequential(
         }
     }
     let dev = x.device();
-    Ok((
-        Tensor::from_vec(y, (nb, l, h, p), dev)?,
-        Tensor::from_vec(fin, (nb, h, p, n), dev)?,
-    ))
+    Ok((Tensor::from_vec(y, (nb, l, h, p), dev)?, Tensor::from_vec(fin, (nb, h, p, n), dev)?))
 }
 
 #[cfg(test)]
@@ -423,9 +343,7 @@ mod tests {
         let mut rng = Prng::new(seed);
         let x = randn(&mut rng, &[b, l, h, p], 0.0, 1.0);
         let dt = softplus(&randn(&mut rng, &[b, l, h], -4.0, 1.0)).unwrap();
-        let a: Vec<f32> = (0..h)
-            .map(|_| -(rng.uniform() * 2.77).exp() as f32)
-            .collect();
+        let a: Vec<f32> = (0..h).map(|_| -(rng.uniform() * 2.77).exp() as f32).collect();
         let a = Tensor::from_vec(a, h, &Device::Cpu).unwrap();
         let bm = randn(&mut rng, &[b, l, 1, n], 0.0, 1.0);
         let cm = randn(&mut rng, &[b, l, 1, n], 0.0, 1.0);
@@ -433,24 +351,13 @@ mod tests {
         let (yr, sr) = ssd_sequential(&x, &dt, &a, &bm, &cm).unwrap();
         let yr = yr.to_dtype(DType::F32).unwrap();
         let sr = sr.to_dtype(DType::F32).unwrap();
-        let scale = yr
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let scale = yr.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
         let err = crate::model::layers::max_abs_diff(&y, &yr).unwrap();
         let serr = crate::model::layers::max_abs_diff(&s, &sr).unwrap();
         eprintln!(
             "SSD L={l} H={h} P={p} N={n} Q={q} B={b}: max |y| {scale:.3}, max abs err y {err:.2e}, final state {serr:.2e}"
         );
-        assert!(
-            err <= 2e-5 * scale.max(1.0),
-            "L={l} H={h} P={p} N={n} Q={q}: max err {err} (|y| max {scale})"
-        );
+        assert!(err <= 2e-5 * scale.max(1.0), "L={l} H={h} P={p} N={n} Q={q}: max err {err} (|y| max {scale})");
         assert!(serr <= 2e-5 * scale.max(1.0), "final state err {serr}");
     }
 
@@ -474,14 +381,7 @@ mod tests {
 
     #[test]
     fn mamba2_module_chunked_equals_reference() {
-        let cfg = MambaConfig {
-            d_state: 16,
-            d_conv: 4,
-            expand: 2,
-            headdim: 8,
-            ngroups: 1,
-            chunk_size: 16,
-        };
+        let cfg = MambaConfig { d_state: 16, d_conv: 4, expand: 2, headdim: 8, ngroups: 1, chunk_size: 16 };
         let tensors = crate::model::weights::init_mamba_for_test(32, &cfg, 7).unwrap();
         let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
         let m = Mamba2::new(32, &cfg, vb).unwrap();
@@ -492,20 +392,10 @@ mod tests {
         let err = crate::model::layers::max_abs_diff(&y, &yr).unwrap();
         assert!(err < 1e-4, "module err {err}");
         // Causality: changing a later token must not change earlier outputs.
-        let u2 = Tensor::cat(
-            &[
-                u.narrow(1, 0, 30).unwrap(),
-                (u.narrow(1, 30, 15).unwrap() * 3.0).unwrap(),
-            ],
-            1,
-        )
-        .unwrap();
+        let u2 = Tensor::cat(&[u.narrow(1, 0, 30).unwrap(), (u.narrow(1, 30, 15).unwrap() * 3.0).unwrap()], 1).unwrap();
         let y2 = m.forward(&u2).unwrap();
-        let e2 = crate::model::layers::max_abs_diff(
-            &y.narrow(1, 0, 30).unwrap(),
-            &y2.narrow(1, 0, 30).unwrap(),
-        )
-        .unwrap();
+        let e2 =
+            crate::model::layers::max_abs_diff(&y.narrow(1, 0, 30).unwrap(), &y2.narrow(1, 0, 30).unwrap()).unwrap();
         assert!(e2 < 1e-6, "not causal: {e2}");
     }
 
@@ -515,14 +405,7 @@ mod tests {
         // modules, chunked vs recurrence, including the official chunk length 256.
         for (d, cfg, l) in [
             (512usize, MambaConfig::drama_fusion(), 320usize),
-            (
-                512,
-                MambaConfig {
-                    chunk_size: 256,
-                    ..MambaConfig::drama_fusion()
-                },
-                320,
-            ),
+            (512, MambaConfig { chunk_size: 256, ..MambaConfig::drama_fusion() }, 320),
             (256, MambaConfig::drama_decoder(), 31),
         ] {
             let tensors = crate::model::weights::init_mamba_for_test(d, &cfg, 3).unwrap();
@@ -532,30 +415,16 @@ mod tests {
             let u = randn(&mut rng, &[1, l, d], 0.0, 1.0);
             let y = m.forward(&u).unwrap();
             let yr = m.forward_reference(&u).unwrap();
-            let scale = yr
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let scale = yr.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
             let err = crate::model::layers::max_abs_diff(&y, &yr).unwrap();
-            eprintln!(
-                "Mamba2 d={d} L={l} Q={}: max |y| {scale:.3}, max abs err {err:.2e}",
-                cfg.chunk_size
-            );
+            eprintln!("Mamba2 d={d} L={l} Q={}: max |y| {scale:.3}, max abs err {err:.2e}", cfg.chunk_size);
             assert!(err <= 2e-5 * scale.max(1.0), "d={d} L={l}: {err}");
         }
     }
 
     #[test]
     fn mamba2_parameter_counts() {
-        assert_eq!(
-            Mamba2Dims::new(256, &MambaConfig::drama_decoder()).parameter_count(),
-            437_984
-        );
+        assert_eq!(Mamba2Dims::new(256, &MambaConfig::drama_decoder()).parameter_count(), 437_984);
         // Fusion: 6.25C² + 140.75C + 640
         for c in [64usize, 128, 256, 512] {
             let n = Mamba2Dims::new(c, &MambaConfig::drama_fusion()).parameter_count();

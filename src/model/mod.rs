@@ -87,18 +87,10 @@ impl DramaModel {
     /// Builds the network with the given BatchNorm handling ([`BatchNormMode::Folded`] folds
     /// BN into the convolutions: inference only, faster).
     pub fn new_with_bn(cfg: &ModelConfig, vb: VarBuilder, bn_mode: BatchNormMode) -> Result<Self> {
-        cfg.validate()
-            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        cfg.validate().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let vbb = vb.pp("_backbone");
         let ch = cfg.resnet_channels;
-        let image_encoder = ResNet::new(
-            3,
-            cfg.stem_channels,
-            cfg.resnet_layers,
-            ch,
-            vbb.pp("image_encoder"),
-            bn_mode,
-        )?;
+        let image_encoder = ResNet::new(3, cfg.stem_channels, cfg.resnet_layers, ch, vbb.pp("image_encoder"), bn_mode)?;
         let lidar_encoder = ResNet::new(
             cfg.lidar_channels,
             cfg.stem_channels,
@@ -108,30 +100,17 @@ impl DramaModel {
             bn_mode,
         )?;
         let (image_msc, lidar_msc) = match &cfg.msc {
-            Some(m) => (
-                Some(Msc::new(ch[0], m, vbb.pp("image_msc"))?),
-                Some(Msc::new(ch[0], m, vbb.pp("lidar_msc"))?),
-            ),
+            Some(m) => (Some(Msc::new(ch[0], m, vbb.pp("image_msc"))?), Some(Msc::new(ch[0], m, vbb.pp("lidar_msc"))?)),
             None => (None, None),
         };
-        let fusion = (0..4)
-            .map(|i| FusionStage::new(i, ch[i], ch[i], cfg, &vbb))
-            .collect::<Result<Vec<_>>>()?;
+        let fusion = (0..4).map(|i| FusionStage::new(i, ch[i], ch[i], cfg, &vbb)).collect::<Result<Vec<_>>>()?;
         let fpn = Fpn::new(cfg, &vbb)?;
         let d = cfg.tf_d_model;
         let bev_downscale = Conv2d::new(ch[3], d, 1, 1, 0, true, vb.pp("_bev_downscale"))?;
         let status_encoding = Linear::new(cfg.status_dim, d, true, vb.pp("_status_encoding"))?;
-        let randn = Init::Randn {
-            mean: 0.0,
-            stdev: 1.0,
-        };
-        let keyval_embedding = vb.get_with_hints(
-            (cfg.n_bev_tokens() + 1, d),
-            "_keyval_embedding.weight",
-            randn,
-        )?;
-        let query_embedding =
-            vb.get_with_hints((cfg.n_queries(), d), "_query_embedding.weight", randn)?;
+        let randn = Init::Randn { mean: 0.0, stdev: 1.0 };
+        let keyval_embedding = vb.get_with_hints((cfg.n_bev_tokens() + 1, d), "_keyval_embedding.weight", randn)?;
+        let query_embedding = vb.get_with_hints((cfg.n_queries(), d), "_query_embedding.weight", randn)?;
         let decoder = Decoder::new(cfg, vb.pp("_tf_decoder"))?;
         Ok(Self {
             cfg: cfg.clone(),
@@ -170,13 +149,7 @@ impl DramaModel {
 
     /// Forward in training (`train = true`: dropout, FSD masks, BN batch statistics) or eval
     /// mode.
-    pub fn forward_t(
-        &self,
-        camera: &Tensor,
-        lidar: &Tensor,
-        status: &Tensor,
-        train: bool,
-    ) -> Result<ModelOutput> {
+    pub fn forward_t(&self, camera: &Tensor, lidar: &Tensor, status: &Tensor, train: bool) -> Result<ModelOutput> {
         self.forward_impl(camera, lidar, status, train, None)
     }
 
@@ -216,11 +189,7 @@ impl DramaModel {
             )
         }
         if sd != c.status_dim {
-            candle_core::bail!(
-                "status_feature must be [B, {}], got {:?}",
-                c.status_dim,
-                status.dims()
-            )
+            candle_core::bail!("status_feature must be [B, {}], got {:?}", c.status_dim, status.dims())
         }
         if bl != b || bs != b {
             candle_core::bail!("batch sizes differ: camera {b}, lidar {bl}, status {bs}")
@@ -278,37 +247,18 @@ impl DramaModel {
         let bev_up = self.fpn.forward(&lid)?;
         lap("fpn", &mut timings);
         let d = self.cfg.tf_d_model;
-        let bev = self
-            .bev_downscale
-            .forward(&lid)?
-            .flatten_from(2)?
-            .transpose(1, 2)?; // [B, 64, D]
+        let bev = self.bev_downscale.forward(&lid)?.flatten_from(2)?.transpose(1, 2)?; // [B, 64, D]
         let st = self.status_encoding.forward(status)?.unsqueeze(1)?; // [B, 1, D]
         let keyval = Tensor::cat(&[bev, st], 1)?.broadcast_add(&self.keyval_embedding)?;
-        let query = self
-            .query_embedding
-            .unsqueeze(0)?
-            .broadcast_as((b, self.cfg.n_queries(), d))?
-            .contiguous()?;
-        let mask = self
-            .decoder
-            .fsd_mask(b, self.cfg.n_bev_tokens(), train, camera.device())?;
-        let q = self
-            .decoder
-            .forward(&query, &keyval, mask.as_ref(), train)?;
+        let query = self.query_embedding.unsqueeze(0)?.broadcast_as((b, self.cfg.n_queries(), d))?.contiguous()?;
+        let mask = self.decoder.fsd_mask(b, self.cfg.n_bev_tokens(), train, camera.device())?;
+        let q = self.decoder.forward(&query, &keyval, mask.as_ref(), train)?;
         lap("decoder", &mut timings);
         let bev_semantic_map = self.bev_semantic_head.forward(&bev_up)?;
         let trajectory = self.trajectory_head.forward(&q.narrow(1, 0, 1)?)?;
-        let (agent_states, agent_labels) =
-            self.agent_head
-                .forward(&q.narrow(1, 1, self.cfg.num_bounding_boxes)?)?;
+        let (agent_states, agent_labels) = self.agent_head.forward(&q.narrow(1, 1, self.cfg.num_bounding_boxes)?)?;
         lap("heads", &mut timings);
-        Ok(ModelOutput {
-            trajectory,
-            agent_states,
-            agent_labels,
-            bev_semantic_map,
-        })
+        Ok(ModelOutput { trajectory, agent_states, agent_labels, bev_semantic_map })
     }
 }
 

@@ -48,10 +48,7 @@ impl Msc {
             let w = vbk.get_with_hints((c, 1, k, k), "weight", torch_default(k * k))?;
             let b = vbk.get_with_hints(c, "bias", torch_default(k * k))?;
             let pad = (kmax - k) / 2;
-            let w = w
-                .squeeze(1)?
-                .pad_with_zeros(1, pad, pad)?
-                .pad_with_zeros(2, pad, pad)?;
+            let w = w.squeeze(1)?.pad_with_zeros(1, pad, pad)?.pad_with_zeros(2, pad, pad)?;
             kernel = Some(match kernel {
                 None => w,
                 Some(s) => (s + w)?,
@@ -63,13 +60,7 @@ impl Msc {
         }
         let mlp1 = Conv2d::new(c, cfg.mlp_hidden, 1, 1, 0, true, vb.pp("mlp.0"))?;
         let mlp2 = Conv2d::new(cfg.mlp_hidden, c, 1, 1, 0, true, vb.pp("mlp.2"))?;
-        Ok(Self {
-            kernel: kernel.unwrap(),
-            bias: bias.unwrap(),
-            kmax,
-            mlp1,
-            mlp2,
-        })
+        Ok(Self { kernel: kernel.unwrap(), bias: bias.unwrap(), kmax, mlp1, mlp2 })
     }
 
     /// `x + MLP(Σ_k dw_k(x))` on `[B, C, H, W]`.
@@ -92,9 +83,7 @@ impl Msc {
                 });
             }
         }
-        let y = acc
-            .unwrap()
-            .broadcast_add(&self.bias.reshape((1, c, 1, 1))?)?;
+        let y = acc.unwrap().broadcast_add(&self.bias.reshape((1, c, 1, 1))?)?;
         let y = self.mlp2.forward(&self.mlp1.forward(&y)?.relu()?)?;
         x + y
     }

@@ -17,36 +17,16 @@ pub struct BasicBlock {
 }
 
 impl BasicBlock {
-    fn new(
-        cin: usize,
-        cout: usize,
-        stride: usize,
-        vb: VarBuilder,
-        mode: BatchNormMode,
-    ) -> Result<Self> {
+    fn new(cin: usize, cout: usize, stride: usize, vb: VarBuilder, mode: BatchNormMode) -> Result<Self> {
         let conv1 = ConvBn::new(cin, cout, 3, stride, 1, &vb, "conv1", "bn1", mode)?;
         let conv2 = ConvBn::new(cout, cout, 3, 1, 1, &vb, "conv2", "bn2", mode)?;
         let downsample = if stride != 1 || cin != cout {
             // timm default: 1x1 conv (stride) + BN, as `downsample.0` / `downsample.1`.
-            Some(ConvBn::new(
-                cin,
-                cout,
-                1,
-                stride,
-                0,
-                &vb,
-                "downsample.0",
-                "downsample.1",
-                mode,
-            )?)
+            Some(ConvBn::new(cin, cout, 1, stride, 0, &vb, "downsample.0", "downsample.1", mode)?)
         } else {
             None
         };
-        Ok(Self {
-            conv1,
-            conv2,
-            downsample,
-        })
+        Ok(Self { conv1, conv2, downsample })
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
@@ -86,11 +66,7 @@ impl ResNet {
             let stride = if s == 0 { 1 } else { 2 };
             let mut stage = Vec::with_capacity(blocks[s]);
             for i in 0..blocks[s] {
-                let (ci, st) = if i == 0 {
-                    (cin, stride)
-                } else {
-                    (channels[s], 1)
-                };
+                let (ci, st) = if i == 0 { (cin, stride) } else { (channels[s], 1) };
                 stage.push(BasicBlock::new(ci, channels[s], st, vbl.pp(i), mode)?);
             }
             cin = channels[s];
@@ -106,11 +82,7 @@ impl ResNet {
 
     /// Stage `i` (0-based): stage 0 is maxpool 3×3/2 then layer1, stages 1..3 are layer2..4.
     pub fn stage(&self, i: usize, x: &Tensor, train: bool) -> Result<Tensor> {
-        let mut x = if i == 0 {
-            maxpool_3x3_s2(x, train)?
-        } else {
-            x.clone()
-        };
+        let mut x = if i == 0 { maxpool_3x3_s2(x, train)? } else { x.clone() };
         for b in &self.layers[i] {
             x = b.forward_t(&x, train)?;
         }

@@ -61,9 +61,7 @@ fn live_tensors(cfg: &ModelConfig, seed: u64) -> HashMap<String, Tensor> {
         let n = v.elem_count();
         let r = |rng: &mut Prng, lo: f64, hi: f64| -> Tensor {
             Tensor::from_vec(
-                (0..n)
-                    .map(|_| (lo + (hi - lo) * rng.uniform()) as f32)
-                    .collect::<Vec<_>>(),
+                (0..n).map(|_| (lo + (hi - lo) * rng.uniform()) as f32).collect::<Vec<_>>(),
                 v.dims(),
                 &Device::Cpu,
             )
@@ -73,8 +71,7 @@ fn live_tensors(cfg: &ModelConfig, seed: u64) -> HashMap<String, Tensor> {
             *v = r(&mut rng, -0.2, 0.2);
         } else if k.ends_with(".running_var") {
             *v = r(&mut rng, 0.5, 2.0);
-        } else if k.ends_with(".bn2.weight")
-            || (k.contains("_encoder.") && k.contains("bn") && k.ends_with(".weight"))
+        } else if k.ends_with(".bn2.weight") || (k.contains("_encoder.") && k.contains("bn") && k.ends_with(".weight"))
         {
             *v = r(&mut rng, 0.3, 1.2);
         } else if k.contains(".pos_emb") {
@@ -126,10 +123,7 @@ fn small_forward_shapes_all_variants() {
             .unwrap()
             .to_vec1::<f32>()
             .unwrap();
-        assert!(
-            h.iter()
-                .all(|x| *x <= std::f32::consts::PI && x.is_finite())
-        );
+        assert!(h.iter().all(|x| *x <= std::f32::consts::PI && x.is_finite()));
         let xy = o
             .agent_states
             .narrow(2, 0, 2)
@@ -156,11 +150,7 @@ fn batch_consistency() {
         let all = m.forward(&c, &l, &s).unwrap();
         for i in [0usize, 3, 7] {
             let one = m
-                .forward(
-                    &c.narrow(0, i, 1).unwrap(),
-                    &l.narrow(0, i, 1).unwrap(),
-                    &s.narrow(0, i, 1).unwrap(),
-                )
+                .forward(&c.narrow(0, i, 1).unwrap(), &l.narrow(0, i, 1).unwrap(), &s.narrow(0, i, 1).unwrap())
                 .unwrap();
             let sl = |x: &Tensor| x.narrow(0, i, 1).unwrap();
             let sub = ModelOutput {
@@ -193,16 +183,10 @@ fn determinism_same_seed_same_output() {
     }
     assert!(differs, "different seeds must give different weights");
     let (x, l, s) = inputs(&cfg, 2, 7);
-    let o1 = build(&cfg, &a, BatchNormMode::Folded)
-        .forward(&x, &l, &s)
-        .unwrap();
-    let o2 = build(&cfg, &b, BatchNormMode::Folded)
-        .forward(&x, &l, &s)
-        .unwrap();
+    let o1 = build(&cfg, &a, BatchNormMode::Folded).forward(&x, &l, &s).unwrap();
+    let o2 = build(&cfg, &b, BatchNormMode::Folded).forward(&x, &l, &s).unwrap();
     outputs_close(&o1, &o2, 0.0);
-    let o3 = build(&cfg, &a, BatchNormMode::Folded)
-        .forward(&x, &l, &s)
-        .unwrap();
+    let o3 = build(&cfg, &a, BatchNormMode::Folded).forward(&x, &l, &s).unwrap();
     outputs_close(&o1, &o3, 0.0);
 }
 
@@ -212,17 +196,11 @@ fn bn_folded_equals_unfolded_eval() {
         let cfg = ModelConfig::small(v).unwrap();
         let t = live_tensors(&cfg, 3);
         let (c, l, s) = inputs(&cfg, 2, 8);
-        let a = build(&cfg, &t, BatchNormMode::Unfolded)
-            .forward(&c, &l, &s)
-            .unwrap();
-        let b = build(&cfg, &t, BatchNormMode::Folded)
-            .forward(&c, &l, &s)
-            .unwrap();
+        let a = build(&cfg, &t, BatchNormMode::Unfolded).forward(&c, &l, &s).unwrap();
+        let b = build(&cfg, &t, BatchNormMode::Folded).forward(&c, &l, &s).unwrap();
         outputs_close(&a, &b, 2e-4);
         // Eval-mode forward_t equals forward.
-        let e = build(&cfg, &t, BatchNormMode::Unfolded)
-            .forward_t(&c, &l, &s, false)
-            .unwrap();
+        let e = build(&cfg, &t, BatchNormMode::Unfolded).forward_t(&c, &l, &s, false).unwrap();
         outputs_close(&a, &e, 0.0);
     }
 }
@@ -234,32 +212,15 @@ fn fsd_is_noop_in_eval_and_active_in_training() {
     let t = live_tensors(&cfg, 4);
     let (c, l, s) = inputs(&cfg, 4, 9);
     // Same weights, FSD on vs off: identical at inference (FSD has no parameters).
-    let a = build(&cfg, &t, BatchNormMode::Unfolded)
-        .forward(&c, &l, &s)
-        .unwrap();
-    let b = build(&base, &t, BatchNormMode::Unfolded)
-        .forward(&c, &l, &s)
-        .unwrap();
+    let a = build(&cfg, &t, BatchNormMode::Unfolded).forward(&c, &l, &s).unwrap();
+    let b = build(&base, &t, BatchNormMode::Unfolded).forward(&c, &l, &s).unwrap();
     outputs_close(&a, &b, 0.0);
     let m = build(&cfg, &t, BatchNormMode::Unfolded);
-    let mask = m
-        .decoder
-        .fsd_mask(64, 64, true, &Device::Cpu)
-        .unwrap()
-        .unwrap();
+    let mask = m.decoder.fsd_mask(64, 64, true, &Device::Cpu).unwrap().unwrap();
     let v = mask.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let masked = v.iter().filter(|x| x.is_infinite()).count();
-    assert!(
-        masked > 0 && masked < v.len() / 2,
-        "masked {masked} of {}",
-        v.len()
-    );
-    assert!(
-        m.decoder
-            .fsd_mask(4, 64, false, &Device::Cpu)
-            .unwrap()
-            .is_none()
-    );
+    assert!(masked > 0 && masked < v.len() / 2, "masked {masked} of {}", v.len());
+    assert!(m.decoder.fsd_mask(4, 64, false, &Device::Cpu).unwrap().is_none());
     // Training-mode forward runs (dropout, FSD, batch-stat BN) and stays finite.
     let o = m.forward_t(&c, &l, &s, true).unwrap();
     let sum = o.trajectory.sum_all().unwrap().to_scalar::<f32>().unwrap();
@@ -283,10 +244,7 @@ fn save_load_roundtrip_exact() {
         if v.dtype() == DType::F32 {
             let a = v.flatten_all().unwrap().to_vec1::<f32>().unwrap();
             let b = w.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            assert!(
-                a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
-                "{k}"
-            );
+            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "{k}");
         }
     }
     // Save again from the loaded map: byte-identical file.
@@ -298,9 +256,7 @@ fn save_load_roundtrip_exact() {
     assert_eq!(loaded.sha256.len(), 64);
     let (c, l, s) = inputs(&cfg, 1, 3);
     let o1 = loaded.model.forward(&c, &l, &s).unwrap();
-    let o2 = build(&cfg, &t, BatchNormMode::Folded)
-        .forward(&c, &l, &s)
-        .unwrap();
+    let o2 = build(&cfg, &t, BatchNormMode::Folded).forward(&c, &l, &s).unwrap();
     outputs_close(&o1, &o2, 0.0);
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -308,9 +264,7 @@ fn save_load_roundtrip_exact() {
 /// A checkpoint laid out as the official Lightning one: `agent._transfuser_model.` prefix,
 /// int64 `num_batches_tracked` buffers, official key names.
 fn official_style(t: &HashMap<String, Tensor>) -> HashMap<String, Tensor> {
-    t.iter()
-        .map(|(k, v)| (format!("agent._transfuser_model.{k}"), v.clone()))
-        .collect()
+    t.iter().map(|(k, v)| (format!("agent._transfuser_model.{k}"), v.clone())).collect()
 }
 
 #[test]
@@ -338,10 +292,7 @@ fn loads_official_key_names_and_reports_clear_errors() {
     ] {
         assert!(t.contains_key(k), "missing official key {k}");
     }
-    assert_eq!(
-        t["_backbone.lidar_encoder.bn1.num_batches_tracked"].dtype(),
-        DType::I64
-    );
+    assert_eq!(t["_backbone.lidar_encoder.bn1.num_batches_tracked"].dtype(), DType::I64);
     let dir = std::env::temp_dir().join(format!("drama-model-ckpt-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let p = dir.join("official.safetensors");
@@ -349,9 +300,7 @@ fn loads_official_key_names_and_reports_clear_errors() {
     let loaded = weights::load(&cfg, &p, &Device::Cpu).unwrap();
     let (c, l, s) = inputs(&cfg, 1, 4);
     let o1 = loaded.model.forward(&c, &l, &s).unwrap();
-    let o2 = build(&cfg, &t, BatchNormMode::Unfolded)
-        .forward(&c, &l, &s)
-        .unwrap();
+    let o2 = build(&cfg, &t, BatchNormMode::Unfolded).forward(&c, &l, &s).unwrap();
     outputs_close(&o1, &o2, 2e-4);
 
     let err_of = |m: HashMap<String, Tensor>| -> WeightsMismatch {
@@ -368,14 +317,8 @@ fn loads_official_key_names_and_reports_clear_errors() {
     let mut m = official_style(&t);
     m.remove("agent._transfuser_model._tf_decoder.layers.1.linear1.weight");
     let e = err_of(m);
-    assert_eq!(
-        e.missing,
-        vec!["_tf_decoder.layers.1.linear1.weight".to_string()]
-    );
-    assert!(
-        e.to_string()
-            .contains("_tf_decoder.layers.1.linear1.weight")
-    );
+    assert_eq!(e.missing, vec!["_tf_decoder.layers.1.linear1.weight".to_string()]);
+    assert!(e.to_string().contains("_tf_decoder.layers.1.linear1.weight"));
     // Mis-shaped.
     let mut m = official_style(&t);
     m.insert(
@@ -385,10 +328,7 @@ fn loads_official_key_names_and_reports_clear_errors() {
     let e = err_of(m);
     assert_eq!(e.mis_shaped.len(), 1);
     assert_eq!(e.mis_shaped[0].0, "_status_encoding.weight");
-    assert!(
-        e.to_string().contains("expected [32, 8], found [32, 7]"),
-        "{e}"
-    );
+    assert!(e.to_string().contains("expected [32, 8], found [32, 7]"), "{e}");
     // Unexpected (but unused buffers are fine).
     let mut m = official_style(&t);
     m.insert(
@@ -405,16 +345,8 @@ fn loads_official_key_names_and_reports_clear_errors() {
     // A checkpoint of another variant names its problems too.
     let tf = weights::init(&ModelConfig::small("transfuser").unwrap(), 1).unwrap();
     let e = err_of(official_style(&tf));
-    assert!(
-        e.missing
-            .iter()
-            .any(|k| k.ends_with("blocks.in_proj.weight"))
-    );
-    assert!(
-        e.unexpected
-            .iter()
-            .any(|k| k.ends_with("self_attn.in_proj_weight"))
-    );
+    assert!(e.missing.iter().any(|k| k.ends_with("blocks.in_proj.weight")));
+    assert!(e.unexpected.iter().any(|k| k.ends_with("self_attn.in_proj_weight")));
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -424,54 +356,26 @@ fn init_matches_official_initialisers() {
     let t = weights::init(&cfg, 5).unwrap();
     let v = |k: &str| t[k].flatten_all().unwrap().to_vec1::<f32>().unwrap();
     // zero_init_last, BN 1/0, running stats 0/1.
-    assert!(
-        v("_backbone.image_encoder.layer1.0.bn2.weight")
-            .iter()
-            .all(|x| *x == 0.0)
-    );
-    assert!(
-        v("_backbone.image_encoder.layer1.0.bn1.weight")
-            .iter()
-            .all(|x| *x == 1.0)
-    );
-    assert!(
-        v("_backbone.image_encoder.bn1.running_var")
-            .iter()
-            .all(|x| *x == 1.0)
-    );
+    assert!(v("_backbone.image_encoder.layer1.0.bn2.weight").iter().all(|x| *x == 0.0));
+    assert!(v("_backbone.image_encoder.layer1.0.bn1.weight").iter().all(|x| *x == 1.0));
+    assert!(v("_backbone.image_encoder.bn1.running_var").iter().all(|x| *x == 1.0));
     // Mamba: D = 1, A = -exp(A_log) in [-16, -1], softplus(dt_bias) in [1e-3, 1e-1].
-    assert!(
-        v("_backbone.transformers.1.blocks.D")
-            .iter()
-            .all(|x| *x == 1.0)
-    );
-    assert!(
-        v("_backbone.transformers.1.blocks.A_log")
-            .iter()
-            .all(|x| x.exp() >= 1.0 && x.exp() <= 16.0)
-    );
+    assert!(v("_backbone.transformers.1.blocks.D").iter().all(|x| *x == 1.0));
+    assert!(v("_backbone.transformers.1.blocks.A_log").iter().all(|x| x.exp() >= 1.0 && x.exp() <= 16.0));
     for x in v("_tf_decoder.layers.0._mamba2.dt_bias") {
         let dt = (x.exp() as f64).ln_1p();
         assert!((1e-3 * 0.999..=0.1 * 1.001).contains(&dt), "dt {dt}");
     }
     // Decoder layers are deep copies of one layer.
     assert_eq!(
-        max_abs_diff(
-            &t["_tf_decoder.layers.0.linear1.weight"],
-            &t["_tf_decoder.layers.2.linear1.weight"]
-        )
-        .unwrap(),
+        max_abs_diff(&t["_tf_decoder.layers.0.linear1.weight"], &t["_tf_decoder.layers.2.linear1.weight"]).unwrap(),
         0.0
     );
     // GPT/Mamba fusion Linears re-initialised N(0, 0.02); pos_emb zero.
     let w = v("_backbone.transformers.3.blocks.in_proj.weight");
     let std = (w.iter().map(|x| (*x as f64).powi(2)).sum::<f64>() / w.len() as f64).sqrt();
     assert!((std - 0.02).abs() < 0.002, "std {std}");
-    assert!(
-        v("_backbone.transformers.0.pos_emb")
-            .iter()
-            .all(|x| *x == 0.0)
-    );
+    assert!(v("_backbone.transformers.0.pos_emb").iter().all(|x| *x == 0.0));
 }
 
 #[test]
@@ -489,9 +393,7 @@ fn varmap_from_init_builds_model() {
     let m = DramaModel::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
     let (c, l, s) = inputs(&cfg, 1, 2);
     let a = m.forward(&c, &l, &s).unwrap();
-    let b = build(&cfg, &t, BatchNormMode::Unfolded)
-        .forward(&c, &l, &s)
-        .unwrap();
+    let b = build(&cfg, &t, BatchNormMode::Unfolded).forward(&c, &l, &s).unwrap();
     outputs_close(&a, &b, 0.0);
 }
 
@@ -508,23 +410,13 @@ fn vb_from_recorder_matches_init_names() {
 fn bilinear_matches_pytorch_reference() {
     // torch.nn.functional.interpolate(arange(4.).view(1,1,1,4), size=(1,8), mode="bilinear",
     // align_corners=False) = [0, .25, .75, 1.25, 1.75, 2.25, 2.75, 3].
-    let x = Tensor::arange(0f32, 4f32, &Device::Cpu)
-        .unwrap()
-        .reshape((1, 1, 1, 4))
-        .unwrap();
-    let y = crate::model::layers::resize_bilinear(&x, 1, 8)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
+    let x = Tensor::arange(0f32, 4f32, &Device::Cpu).unwrap().reshape((1, 1, 1, 4)).unwrap();
+    let y = crate::model::layers::resize_bilinear(&x, 1, 8).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert_eq!(y, vec![0.0, 0.25, 0.75, 1.25, 1.75, 2.25, 2.75, 3.0]);
     // And agrees with candle's own op on a 2-D upsample.
     let mut rng = Prng::new(1);
     let x = Tensor::from_vec(
-        (0..2 * 3 * 5 * 7)
-            .map(|_| rng.normal() as f32)
-            .collect::<Vec<_>>(),
+        (0..2 * 3 * 5 * 7).map(|_| rng.normal() as f32).collect::<Vec<_>>(),
         (2, 3, 5, 7),
         &Device::Cpu,
     )
@@ -538,9 +430,7 @@ fn bilinear_matches_pytorch_reference() {
 fn maxpool_train_path_equals_eval_path() {
     let mut rng = Prng::new(2);
     let x = Tensor::from_vec(
-        (0..2 * 3 * 9 * 12)
-            .map(|_| rng.uniform() as f32)
-            .collect::<Vec<_>>(),
+        (0..2 * 3 * 9 * 12).map(|_| rng.uniform() as f32).collect::<Vec<_>>(),
         (2, 3, 9, 12),
         &Device::Cpu,
     )
@@ -554,24 +444,17 @@ fn maxpool_train_path_equals_eval_path() {
 #[test]
 fn softplus_accurate() {
     let x = Tensor::new(&[-30f32, -10.0, -4.0, 0.0, 3.0, 25.0], &Device::Cpu).unwrap();
-    let y = crate::model::layers::softplus(&x)
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
+    let y = crate::model::layers::softplus(&x).unwrap().to_vec1::<f32>().unwrap();
     for (xi, yi) in [-30f64, -10.0, -4.0, 0.0, 3.0, 25.0].iter().zip(y) {
         let r = if *xi > 20.0 { *xi } else { xi.exp().ln_1p() };
-        assert!(
-            ((yi as f64) - r).abs() <= 1e-6 * r.abs().max(1e-30) + 1e-12,
-            "{xi}: {yi} vs {r}"
-        );
+        assert!(((yi as f64) - r).abs() <= 1e-6 * r.abs().max(1e-30) + 1e-12, "{xi}: {yi} vs {r}");
     }
 }
 
 #[test]
 fn flops_match_spec_table() {
     // Spec §4: TransFuser ≈ 54.8 GFLOP, DRAMA ≈ 50.6 GFLOP per sample.
-    let tf =
-        crate::model::bench::flops_per_sample(&ModelConfig::variant("transfuser").unwrap()) / 1e9;
+    let tf = crate::model::bench::flops_per_sample(&ModelConfig::variant("transfuser").unwrap()) / 1e9;
     let dr = crate::model::bench::flops_per_sample(&ModelConfig::variant("drama").unwrap()) / 1e9;
     assert!((tf - 54.8).abs() < 1.0, "transfuser {tf}");
     assert!((dr - 50.6).abs() < 1.0, "drama {dr}");
@@ -601,11 +484,7 @@ fn crc32(data: &[u8]) -> u32 {
     for &b in data {
         crc ^= b as u32;
         for _ in 0..8 {
-            crc = if crc & 1 != 0 {
-                (crc >> 1) ^ 0xEDB8_8320
-            } else {
-                crc >> 1
-            };
+            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
         }
     }
     !crc
@@ -723,11 +602,7 @@ impl Pickle {
 /// Writes `tensors` as `torch.save(obj)` would, with `obj` a Lightning checkpoint
 /// (`{"epoch": .., "state_dict": OrderedDict(...), "global_step": ..}`) when `lightning`, else
 /// a plain state_dict.
-fn write_torch_checkpoint(
-    path: &std::path::Path,
-    tensors: &HashMap<String, Tensor>,
-    lightning: bool,
-) {
+fn write_torch_checkpoint(path: &std::path::Path, tensors: &HashMap<String, Tensor>, lightning: bool) {
     let mut names: Vec<&String> = tensors.keys().collect();
     names.sort();
     let mut p = Pickle(vec![0x80, 0x02]);
@@ -749,22 +624,12 @@ fn write_torch_checkpoint(
         p.tensor(&key, &tensors[*n]);
         let t = &tensors[*n];
         let bytes: Vec<u8> = match t.dtype() {
-            DType::F32 => t
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
-                .iter()
-                .flat_map(|x| x.to_le_bytes())
-                .collect(),
-            DType::I64 => t
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<i64>()
-                .unwrap()
-                .iter()
-                .flat_map(|x| x.to_le_bytes())
-                .collect(),
+            DType::F32 => {
+                t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().flat_map(|x| x.to_le_bytes()).collect()
+            }
+            DType::I64 => {
+                t.flatten_all().unwrap().to_vec1::<i64>().unwrap().iter().flat_map(|x| x.to_le_bytes()).collect()
+            }
             _ => unreachable!(),
         };
         files.push((format!("archive/data/{key}"), bytes));
@@ -789,18 +654,13 @@ fn loads_pytorch_lightning_checkpoint() {
     let dir = std::env::temp_dir().join(format!("drama-model-pth-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let (c, l, s) = inputs(&cfg, 1, 4);
-    let reference = build(&cfg, &t, BatchNormMode::Unfolded)
-        .forward(&c, &l, &s)
-        .unwrap();
+    let reference = build(&cfg, &t, BatchNormMode::Unfolded).forward(&c, &l, &s).unwrap();
     // Lightning .ckpt with the agent prefix and int64 num_batches_tracked buffers.
     let ckpt = dir.join("epoch=29.ckpt");
     write_torch_checkpoint(&ckpt, &official_style(&t), true);
     let back = weights::read_tensors(&ckpt).unwrap();
     assert_eq!(back.len(), t.len());
-    assert_eq!(
-        back["_backbone.image_encoder.bn1.num_batches_tracked"].dtype(),
-        DType::I64
-    );
+    assert_eq!(back["_backbone.image_encoder.bn1.num_batches_tracked"].dtype(), DType::I64);
     for (k, v) in &t {
         if v.dtype() == DType::F32 {
             assert_eq!(max_abs_diff(v, &back[k]).unwrap(), 0.0, "{k}");
@@ -818,14 +678,8 @@ fn loads_pytorch_lightning_checkpoint() {
     bad.remove("agent._transfuser_model._backbone.fpn_missing.weight");
     bad.remove("agent._transfuser_model._backbone.c5_conv.bias");
     write_torch_checkpoint(&ckpt, &bad, true);
-    let e = format!(
-        "{:#}",
-        weights::load(&cfg, &ckpt, &Device::Cpu).unwrap_err()
-    );
-    assert!(
-        e.contains("1 missing tensor(s): _backbone.c5_conv.bias"),
-        "{e}"
-    );
+    let e = format!("{:#}", weights::load(&cfg, &ckpt, &Device::Cpu).unwrap_err());
+    assert!(e.contains("1 missing tensor(s): _backbone.c5_conv.bias"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -846,8 +700,7 @@ fn training_forward_is_differentiable() {
             ts.insert(k.clone(), var.as_tensor().clone());
             vars.insert(k.clone(), var);
         }
-        let m =
-            DramaModel::new(&cfg, VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu)).unwrap();
+        let m = DramaModel::new(&cfg, VarBuilder::from_tensors(ts, DType::F32, &Device::Cpu)).unwrap();
         let (c, l, s) = inputs(&cfg, 2, 1);
         let o = m.forward_t(&c, &l, &s, true).unwrap();
         let loss = (o.trajectory.sqr().unwrap().sum_all().unwrap()
@@ -867,10 +720,7 @@ fn training_forward_is_differentiable() {
             }
         }
         without.sort();
-        assert!(
-            without.is_empty(),
-            "{v}: parameters without gradient: {without:?}"
-        );
+        assert!(without.is_empty(), "{v}: parameters without gradient: {without:?}");
     }
 }
 
@@ -899,16 +749,12 @@ fn cli_init_and_run_small() {
     assert_eq!(o["bev_semantic_map"].dims(), &[2, 7, 32, 64]);
     // Same as running the model on the seed-7 init directly.
     let t = weights::init(&cfg, 7).unwrap();
-    let d = build(&cfg, &t, BatchNormMode::Folded)
-        .forward(&c, &l, &s)
-        .unwrap();
+    let d = build(&cfg, &t, BatchNormMode::Folded).forward(&c, &l, &s).unwrap();
     assert_eq!(max_abs_diff(&d.trajectory, &o["trajectory"]).unwrap(), 0.0);
     // Missing input tensor: clear error.
     m.remove("status_feature");
     weights::save(&m, &inp).unwrap();
-    let e = crate::model::cli::run_with_config(&cfg, None, &inp, &out)
-        .unwrap_err()
-        .to_string();
+    let e = crate::model::cli::run_with_config(&cfg, None, &inp, &out).unwrap_err().to_string();
     assert!(e.contains("status_feature"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -35,10 +35,7 @@ pub struct Prng {
 impl Prng {
     /// New generator from a seed.
     pub fn new(seed: u64) -> Self {
-        Self {
-            state: seed,
-            spare: None,
-        }
+        Self { state: seed, spare: None }
     }
 
     /// Next 64 random bits.
@@ -97,18 +94,10 @@ impl SimpleBackend for Recorder {
         dtype: DType,
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
-        self.seen
-            .lock()
-            .unwrap()
-            .push((name.to_string(), s.dims().to_vec()));
+        self.seen.lock().unwrap().push((name.to_string(), s.dims().to_vec()));
         Tensor::zeros((), dtype, dev)?.broadcast_as(s)
     }
-    fn get_unchecked(
-        &self,
-        name: &str,
-        _dtype: DType,
-        _dev: &Device,
-    ) -> candle_core::Result<Tensor> {
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
         candle_core::bail!("recorder: unchecked get of {name}")
     }
     fn contains_tensor(&self, _name: &str) -> bool {
@@ -129,26 +118,15 @@ pub struct TensorSpec {
 
 /// BatchNorm buffers are state but not parameters; `num_batches_tracked` is not even read.
 fn is_buffer(name: &str) -> bool {
-    name.ends_with(".running_mean")
-        || name.ends_with(".running_var")
-        || name.ends_with(".num_batches_tracked")
+    name.ends_with(".running_mean") || name.ends_with(".running_var") || name.ends_with(".num_batches_tracked")
 }
 
 /// Every tensor the model reads, in construction order, with shapes.
 pub fn tensor_specs(cfg: &ModelConfig) -> Result<Vec<TensorSpec>> {
-    let rec = std::sync::Arc::new(Recorder {
-        seen: Mutex::new(Vec::new()),
-    });
+    let rec = std::sync::Arc::new(Recorder { seen: Mutex::new(Vec::new()) });
     struct Shared(std::sync::Arc<Recorder>);
     impl SimpleBackend for Shared {
-        fn get(
-            &self,
-            s: Shape,
-            n: &str,
-            h: candle_nn::Init,
-            d: DType,
-            dev: &Device,
-        ) -> candle_core::Result<Tensor> {
+        fn get(&self, s: Shape, n: &str, h: candle_nn::Init, d: DType, dev: &Device) -> candle_core::Result<Tensor> {
             self.0.get(s, n, h, d, dev)
         }
         fn get_unchecked(&self, n: &str, d: DType, dev: &Device) -> candle_core::Result<Tensor> {
@@ -168,11 +146,7 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Result<Vec<TensorSpec>> {
             continue;
         }
         idx.insert(name.clone(), out.len());
-        out.push(TensorSpec {
-            is_parameter: !is_buffer(&name),
-            name,
-            shape,
-        });
+        out.push(TensorSpec { is_parameter: !is_buffer(&name), name, shape });
     }
     Ok(out)
 }
@@ -180,11 +154,7 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Result<Vec<TensorSpec>> {
 /// Exact number of learnable parameters of `cfg` (BatchNorm running statistics excluded, as
 /// in PyTorch's `sum(p.numel() for p in model.parameters())`).
 pub fn parameter_count(cfg: &ModelConfig) -> Result<u64> {
-    Ok(tensor_specs(cfg)?
-        .iter()
-        .filter(|s| s.is_parameter)
-        .map(|s| s.shape.iter().product::<usize>() as u64)
-        .sum())
+    Ok(tensor_specs(cfg)?.iter().filter(|s| s.is_parameter).map(|s| s.shape.iter().product::<usize>() as u64).sum())
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -210,10 +180,7 @@ fn rule_for(name: &str, shape: &[usize], specs: &HashMap<&str, &[usize]>) -> Ini
     let default_bound = |weight_shape: &[usize]| 1.0 / (fan_in(weight_shape) as f64).sqrt();
     let bias_of = |n: &str| -> InitRule {
         // PyTorch default bias: U(±1/√fan_in of the matching weight).
-        let w = n
-            .strip_suffix("bias")
-            .map(|p| format!("{p}weight"))
-            .unwrap_or_default();
+        let w = n.strip_suffix("bias").map(|p| format!("{p}weight")).unwrap_or_default();
         match specs.get(w.as_str()) {
             Some(ws) => InitRule::Uniform(default_bound(ws)),
             None => InitRule::Const(0.0),
@@ -233,21 +200,15 @@ fn rule_for(name: &str, shape: &[usize], specs: &HashMap<&str, &[usize]>) -> Ini
         "D" => return InitRule::Const(1.0),
         _ => {}
     }
-    if name.ends_with("norm.weight")
-        && (name.contains(".blocks.norm") || name.contains("._mamba2.norm"))
-    {
+    if name.ends_with("norm.weight") && (name.contains(".blocks.norm") || name.contains("._mamba2.norm")) {
         return InitRule::Const(1.0);
     }
     if name.contains(".conv1d.") {
         // Default Conv1d init, fan_in = 1·d_conv (depthwise).
-        let k = specs
-            .get(name.replace(".bias", ".weight").as_str())
-            .map(|s| s[2])
-            .unwrap_or(4);
+        let k = specs.get(name.replace(".bias", ".weight").as_str()).map(|s| s[2]).unwrap_or(4);
         return InitRule::Uniform(1.0 / (k as f64).sqrt());
     }
-    if name.starts_with("_backbone.image_encoder.") || name.starts_with("_backbone.lidar_encoder.")
-    {
+    if name.starts_with("_backbone.image_encoder.") || name.starts_with("_backbone.lidar_encoder.") {
         // timm ResNet: kaiming-normal(fan_out, relu) convs, BN weight 1 / bias 0, and
         // zero_init_last: every BasicBlock's bn2.weight = 0.
         if shape.len() == 4 {
@@ -287,11 +248,7 @@ fn rule_for(name: &str, shape: &[usize], specs: &HashMap<&str, &[usize]>) -> Ini
         return InitRule::Const(if leaf == "weight" { 1.0 } else { 0.0 });
     }
     // Everything else is a PyTorch default nn.Linear / nn.Conv2d.
-    if leaf == "bias" {
-        bias_of(name)
-    } else {
-        InitRule::Uniform(default_bound(shape))
-    }
+    if leaf == "bias" { bias_of(name) } else { InitRule::Uniform(default_bound(shape)) }
 }
 
 /// The name whose random stream a tensor uses. `nn.TransformerDecoder` deep-copies its layer,
@@ -309,9 +266,7 @@ fn gen_values(rule: InitRule, n: usize, rng: &mut Prng) -> Vec<f32> {
     match rule {
         InitRule::Const(c) => vec![c as f32; n],
         InitRule::Normal(s) => (0..n).map(|_| (s * rng.normal()) as f32).collect(),
-        InitRule::Uniform(b) => (0..n)
-            .map(|_| (b * (2.0 * rng.uniform() - 1.0)) as f32)
-            .collect(),
+        InitRule::Uniform(b) => (0..n).map(|_| (b * (2.0 * rng.uniform() - 1.0)) as f32).collect(),
         InitRule::DtBias => (0..n)
             .map(|_| {
                 let (lo, hi) = (1e-3f64.ln(), 1e-1f64.ln());
@@ -319,9 +274,7 @@ fn gen_values(rule: InitRule, n: usize, rng: &mut Prng) -> Vec<f32> {
                 (dt + (-(-dt).exp_m1()).ln()) as f32
             })
             .collect(),
-        InitRule::ALog => (0..n)
-            .map(|_| (1.0 + 15.0 * rng.uniform()).ln() as f32)
-            .collect(),
+        InitRule::ALog => (0..n).map(|_| (1.0 + 15.0 * rng.uniform()).ln() as f32).collect(),
     }
 }
 
@@ -334,25 +287,16 @@ fn gen_values(rule: InitRule, n: usize, rng: &mut Prng) -> Vec<f32> {
 /// TransFuser starts it from ImageNet weights, which are not available here.
 pub fn init(cfg: &ModelConfig, seed: u64) -> Result<HashMap<String, Tensor>> {
     let specs = tensor_specs(cfg)?;
-    let shapes: HashMap<&str, &[usize]> = specs
-        .iter()
-        .map(|s| (s.name.as_str(), s.shape.as_slice()))
-        .collect();
+    let shapes: HashMap<&str, &[usize]> = specs.iter().map(|s| (s.name.as_str(), s.shape.as_slice())).collect();
     let mut out = HashMap::with_capacity(specs.len() * 5 / 4);
     for s in &specs {
         let rule = rule_for(&s.name, &s.shape, &shapes);
         let n: usize = s.shape.iter().product();
         let mut rng = Prng::new(seed ^ fnv1a(&stream_name(&s.name)).rotate_left(17));
         let v = gen_values(rule, n, &mut rng);
-        out.insert(
-            s.name.clone(),
-            Tensor::from_vec(v, s.shape.as_slice(), &Device::Cpu)?,
-        );
+        out.insert(s.name.clone(), Tensor::from_vec(v, s.shape.as_slice(), &Device::Cpu)?);
         if let Some(p) = s.name.strip_suffix(".running_mean") {
-            out.insert(
-                format!("{p}.num_batches_tracked"),
-                Tensor::new(0i64, &Device::Cpu)?,
-            );
+            out.insert(format!("{p}.num_batches_tracked"), Tensor::new(0i64, &Device::Cpu)?);
         }
     }
     Ok(out)
@@ -393,8 +337,7 @@ pub fn init_mamba_for_test(
 /// Writes `tensors` to a safetensors file (exact: values, dtypes and shapes round-trip).
 pub fn save(tensors: &HashMap<String, Tensor>, path: impl AsRef<Path>) -> Result<()> {
     let path = path.as_ref();
-    candle_core::safetensors::save(tensors, path)
-        .with_context(|| format!("writing weights to {}", path.display()))
+    candle_core::safetensors::save(tensors, path).with_context(|| format!("writing weights to {}", path.display()))
 }
 
 /// Reads every tensor of a safetensors file or a PyTorch / Lightning checkpoint (zip pickle;
@@ -405,8 +348,7 @@ pub fn read_tensors(path: impl AsRef<Path>) -> Result<HashMap<String, Tensor>> {
     let mut magic = [0u8; 4];
     {
         use std::io::Read;
-        let mut f = std::fs::File::open(path)
-            .with_context(|| format!("opening weights file {}", path.display()))?;
+        let mut f = std::fs::File::open(path).with_context(|| format!("opening weights file {}", path.display()))?;
         let _ = f.read(&mut magic)?;
     }
     let raw: Vec<(String, Tensor)> = if &magic == b"PK\x03\x04" {
@@ -425,11 +367,7 @@ pub fn read_tensors(path: impl AsRef<Path>) -> Result<HashMap<String, Tensor>> {
     };
     let mut out = HashMap::with_capacity(raw.len());
     for (k, t) in raw {
-        let k = CHECKPOINT_PREFIXES
-            .iter()
-            .find_map(|p| k.strip_prefix(p))
-            .map(str::to_string)
-            .unwrap_or(k);
+        let k = CHECKPOINT_PREFIXES.iter().find_map(|p| k.strip_prefix(p)).map(str::to_string).unwrap_or(k);
         out.insert(k, t);
     }
     Ok(out)
@@ -461,28 +399,15 @@ impl std::fmt::Display for WeightsMismatch {
             s
         };
         if !self.missing.is_empty() {
-            write!(
-                f,
-                "; {} missing tensor(s): {}",
-                self.missing.len(),
-                list(&self.missing)
-            )?;
+            write!(f, "; {} missing tensor(s): {}", self.missing.len(), list(&self.missing))?;
         }
         if !self.mis_shaped.is_empty() {
-            let v: Vec<String> = self
-                .mis_shaped
-                .iter()
-                .map(|(n, e, g)| format!("{n} (expected {e:?}, found {g:?})"))
-                .collect();
+            let v: Vec<String> =
+                self.mis_shaped.iter().map(|(n, e, g)| format!("{n} (expected {e:?}, found {g:?})")).collect();
             write!(f, "; {} mis-shaped tensor(s): {}", v.len(), list(&v))?;
         }
         if !self.unexpected.is_empty() {
-            write!(
-                f,
-                "; {} unexpected tensor(s): {}",
-                self.unexpected.len(),
-                list(&self.unexpected)
-            )?;
+            write!(f, "; {} unexpected tensor(s): {}", self.unexpected.len(), list(&self.unexpected))?;
         }
         Ok(())
     }
@@ -493,17 +418,13 @@ impl std::error::Error for WeightsMismatch {}
 /// Checks `tensors` against the inventory of `cfg`; `Err(WeightsMismatch)` lists every problem.
 pub fn check_tensors(cfg: &ModelConfig, tensors: &HashMap<String, Tensor>) -> Result<()> {
     let specs = tensor_specs(cfg)?;
-    let mut m = WeightsMismatch {
-        variant: cfg.variant.clone(),
-        ..Default::default()
-    };
+    let mut m = WeightsMismatch { variant: cfg.variant.clone(), ..Default::default() };
     let known: BTreeMap<&str, &TensorSpec> = specs.iter().map(|s| (s.name.as_str(), s)).collect();
     for s in &specs {
         match tensors.get(&s.name) {
             None => m.missing.push(s.name.clone()),
             Some(t) if t.dims() != s.shape.as_slice() => {
-                m.mis_shaped
-                    .push((s.name.clone(), s.shape.clone(), t.dims().to_vec()))
+                m.mis_shaped.push((s.name.clone(), s.shape.clone(), t.dims().to_vec()))
             }
             _ => {}
         }
@@ -515,11 +436,7 @@ pub fn check_tensors(cfg: &ModelConfig, tensors: &HashMap<String, Tensor>) -> Re
         .collect();
     unexpected.sort();
     m.unexpected = unexpected;
-    if m.missing.is_empty() && m.mis_shaped.is_empty() && m.unexpected.is_empty() {
-        Ok(())
-    } else {
-        Err(anyhow!(m))
-    }
+    if m.missing.is_empty() && m.mis_shaped.is_empty() && m.unexpected.is_empty() { Ok(()) } else { Err(anyhow!(m)) }
 }
 
 /// Builds a model from a name → tensor map (checked first), converting to f32 on `device`.

@@ -37,10 +37,7 @@ impl ModelPlanner {
             cfg.lidar_height,
             cfg.lidar_width
         );
-        anyhow::ensure!(
-            matches!(cfg.lidar_channels, 1 | 2),
-            "lidar_channels must be 1, or 2 with the ground plane"
-        );
+        anyhow::ensure!(matches!(cfg.lidar_channels, 1 | 2), "lidar_channels must be 1, or 2 with the ground plane");
         let device = Device::Cpu;
         let parameters = weights::parameter_count(&cfg)?;
         let (model, weights_source, weights_sha256) = match weights_path {
@@ -133,11 +130,9 @@ fn tensors_sha256(tensors: &std::collections::HashMap<String, Tensor>) -> anyhow
         let flat = t.flatten_all()?;
         match t.dtype() {
             candle_core::DType::I64 => flat.to_vec1::<i64>()?.iter().for_each(|v| h.update(v.to_le_bytes())),
-            _ => flat
-                .to_dtype(candle_core::DType::F32)?
-                .to_vec1::<f32>()?
-                .iter()
-                .for_each(|v| h.update(v.to_le_bytes())),
+            _ => {
+                flat.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?.iter().for_each(|v| h.update(v.to_le_bytes()))
+            }
         }
     }
     Ok(hex::encode(h.finalize()))
@@ -147,10 +142,7 @@ impl Planner for ModelPlanner {
     fn info(&self) -> PlannerInfo {
         PlannerInfo {
             name: self.desc.variant.clone(),
-            description: format!(
-                "{} network in candle ({} parameters)",
-                self.desc.variant, self.desc.parameters
-            ),
+            description: format!("{} network in candle ({} parameters)", self.desc.variant, self.desc.parameters),
             needs: PlannerNeeds { sensors: true, scoring: false, lidar_ground_plane: self.lidar_channels() == 2 },
             model: Some(self.desc.clone()),
             batches: true,

@@ -15,8 +15,7 @@ impl Planner for PdmClosed {
     fn info(&self) -> PlannerInfo {
         PlannerInfo {
             name: "pdm-closed".into(),
-            description: "NAVSIM's PDM-Closed: IDM proposals on the route centerline, chosen by the PDM scorer"
-                .into(),
+            description: "NAVSIM's PDM-Closed: IDM proposals on the route centerline, chosen by the PDM scorer".into(),
             needs: PlannerNeeds { scoring: true, ..Default::default() },
             model: None,
             batches: false,
@@ -24,10 +23,8 @@ impl Planner for PdmClosed {
     }
 
     fn plan(&self, input: &PlanInput) -> Result<Trajectory, PlanError> {
-        let scene = input
-            .scoring
-            .as_deref()
-            .ok_or_else(|| PlanError::Unplannable("pdm-closed needs scene.scoring".into()))?;
+        let scene =
+            input.scoring.as_deref().ok_or_else(|| PlanError::Unplannable("pdm-closed needs scene.scoring".into()))?;
         match pdm::closed::plan(scene) {
             Ok(p) => Ok(Trajectory { poses: p.poses }),
             Err(PdmError::NoRoute(why)) => Err(PlanError::Unplannable(why)),

@@ -111,10 +111,7 @@ impl MapLayer {
 
     /// Whether NAVSIM's drivable-area check counts this layer.
     pub fn is_drivable(self) -> bool {
-        matches!(
-            self,
-            Self::Roadblock | Self::Lane | Self::LaneConnector | Self::Intersection | Self::CarparkArea
-        )
+        matches!(self, Self::Roadblock | Self::Lane | Self::LaneConnector | Self::Intersection | Self::CarparkArea)
     }
 }
 

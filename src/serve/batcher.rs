@@ -419,7 +419,8 @@ mod tests {
     fn submit_or_refused(pool: &PlannerPool) -> Option<oneshot::Receiver<Result<JobOutput, ServiceError>>> {
         let (tx, rx) = oneshot::channel();
         let now = Instant::now();
-        match pool.submit(Job { input: input(1.0), deadline: now + Duration::from_secs(10), enqueued: now, reply: tx }) {
+        match pool.submit(Job { input: input(1.0), deadline: now + Duration::from_secs(10), enqueued: now, reply: tx })
+        {
             Ok(()) => Some(rx),
             Err(ServiceError::Unavailable { .. }) => None,
             Err(e) => panic!("unexpected {e:?}"),

@@ -133,10 +133,7 @@ impl PlannerService for GrpcPlanner {
         result.map(Response::new).map_err(|e| e.to_status())
     }
 
-    async fn get_model_info(
-        &self,
-        _req: Request<pb::GetModelInfoRequest>,
-    ) -> Result<Response<pb::ModelInfo>, Status> {
+    async fn get_model_info(&self, _req: Request<pb::GetModelInfoRequest>) -> Result<Response<pb::ModelInfo>, Status> {
         let start = Instant::now();
         let info = self.svc.model_info();
         self.record::<()>("model_info", start, &Ok(()));

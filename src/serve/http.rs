@@ -118,17 +118,12 @@ where
 }
 
 async fn plan(State(svc): State<Service>, headers: HeaderMap, body: Result<Bytes, BytesRejection>) -> Response {
-    handle(svc, "plan", headers, body, |svc, req: pb::PlanRequest, ctx| async move {
-        svc.plan(req, ctx).await
-    })
-    .await
+    handle(svc, "plan", headers, body, |svc, req: pb::PlanRequest, ctx| async move { svc.plan(req, ctx).await }).await
 }
 
 async fn score(State(svc): State<Service>, headers: HeaderMap, body: Result<Bytes, BytesRejection>) -> Response {
-    handle(svc, "score", headers, body, |svc, req: pb::ScoreRequest, ctx| async move {
-        svc.score(req, ctx).await
-    })
-    .await
+    handle(svc, "score", headers, body, |svc, req: pb::ScoreRequest, ctx| async move { svc.score(req, ctx).await })
+        .await
 }
 
 async fn model_info(State(svc): State<Service>) -> Response {
@@ -178,9 +173,5 @@ async fn not_found(uri: axum::http::Uri) -> Response {
 }
 
 async fn method_not_allowed(method: axum::http::Method, uri: axum::http::Uri) -> Response {
-    plain_error(
-        StatusCode::METHOD_NOT_ALLOWED,
-        "UNIMPLEMENTED",
-        format!("{method} is not supported on {}", uri.path()),
-    )
+    plain_error(StatusCode::METHOD_NOT_ALLOWED, "UNIMPLEMENTED", format!("{method} is not supported on {}", uri.path()))
 }

@@ -14,9 +14,7 @@ use crate::{
 /// Puts the scorer's paths (relative to the scoring message, or `trajectory.*` for the plan) where they are
 /// in a request: `scene.scoring.route.centerline`, `trajectory.poses[2]`.
 fn request_paths(v: Vec<FieldViolation>) -> Vec<FieldViolation> {
-    v.into_iter()
-        .map(|f| if f.field.starts_with("trajectory") { f } else { f.prefixed("scene.scoring") })
-        .collect()
+    v.into_iter().map(|f| if f.field.starts_with("trajectory") { f } else { f.prefixed("scene.scoring") }).collect()
 }
 
 /// The scorer's semantic checks of a scene (and a plan), with request paths; empty when all is well.

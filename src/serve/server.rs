@@ -54,11 +54,8 @@ pub async fn start(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Runni
     let mut readiness = service.readiness();
     tokio::spawn(async move {
         loop {
-            let status = if *readiness.borrow_and_update() {
-                ServingStatus::Serving
-            } else {
-                ServingStatus::NotServing
-            };
+            let status =
+                if *readiness.borrow_and_update() { ServingStatus::Serving } else { ServingStatus::NotServing };
             health_reporter.set_service_status("", status).await;
             health_reporter.set_service_status(GRPC_SERVICE_NAME, status).await;
             if readiness.changed().await.is_err() {
@@ -85,8 +82,8 @@ pub async fn start(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Runni
         .add_service(reflection_v1alpha)
         .add_service(GrpcPlanner::new(service.clone()).into_server())
         .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), stopped(servers_stop_rx.clone()));
-    let http = axum::serve(http_listener, http::router(service.clone()))
-        .with_graceful_shutdown(stopped(servers_stop_rx));
+    let http =
+        axum::serve(http_listener, http::router(service.clone())).with_graceful_shutdown(stopped(servers_stop_rx));
     let mut grpc_task = tokio::spawn(grpc);
     let mut http_task = tokio::spawn(async move { http.await });
     tracing::info!(%http_addr, %grpc_addr, "listening; warming up");

@@ -19,8 +19,8 @@ use super::{
 };
 use crate::{
     api::{self, Limits, pb},
-    features::{FeatureBuilder, FeatureConfig},
     config::ServeConfig,
+    features::{FeatureBuilder, FeatureConfig},
     planner::{PlanInput, PlannerInfo, Planners},
 };
 
@@ -89,10 +89,8 @@ impl Service {
         let names: Vec<String> = planners.iter().map(|(n, _)| n.to_string()).collect();
         let metrics = Metrics::new(&names);
         let cpu_threads = cfg.resolved_cpu_threads();
-        let cpu = rayon::ThreadPoolBuilder::new()
-            .num_threads(cpu_threads)
-            .thread_name(|i| format!("cpu-{i}"))
-            .build()?;
+        let cpu =
+            rayon::ThreadPoolBuilder::new().num_threads(cpu_threads).thread_name(|i| format!("cpu-{i}")).build()?;
         let mut pools = HashMap::new();
         for (name, planner) in planners.iter() {
             let info = planner.info();
@@ -177,10 +175,7 @@ impl Service {
     }
 
     fn pool(&self, name: &str) -> Result<&PlannerPool, ServiceError> {
-        self.inner
-            .pools
-            .get(name)
-            .ok_or_else(|| ServiceError::Internal(format!("no pool for planner {name}")))
+        self.inner.pools.get(name).ok_or_else(|| ServiceError::Internal(format!("no pool for planner {name}")))
     }
 
     /// The metrics registry.
@@ -273,10 +268,7 @@ impl Service {
     }
 
     /// Runs `f` on the CPU pool (features, scoring), off the tokio reactor.
-    async fn offload<T: Send + 'static>(
-        &self,
-        f: impl FnOnce() -> T + Send + 'static,
-    ) -> Result<T, ServiceError> {
+    async fn offload<T: Send + 'static>(&self, f: impl FnOnce() -> T + Send + 'static) -> Result<T, ServiceError> {
         let (tx, rx) = oneshot::channel();
         self.inner.cpu.spawn(move || {
             let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
@@ -334,9 +326,7 @@ impl Service {
             });
             let sensors = valid.sensors.clone();
             let built = self.offload(move || builder.build(&sensors)).await?;
-            let f = built.map_err(|v| {
-                self.invalid(v.into_iter().map(|f| f.prefixed("scene")).collect())
-            })?;
+            let f = built.map_err(|v| self.invalid(v.into_iter().map(|f| f.prefixed("scene")).collect()))?;
             features_ms = ms(started.elapsed());
             self.inner.metrics.observe_stage("features", started.elapsed().as_secs_f64());
             warnings.extend(f.degraded.iter().cloned());
