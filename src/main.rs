@@ -313,9 +313,10 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 
 fn serve(cfg: ServeConfig) -> anyhow::Result<()> {
     runtime()?.block_on(async move {
+        let signals = serve::shutdown::Signals::install()?;
         let planners = planners(&cfg)?;
         let running = serve::start(cfg, planners).await?;
-        serve::shutdown::signal().await;
+        signals.first().await;
         running.shutdown();
         running.wait().await
     })

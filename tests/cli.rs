@@ -101,6 +101,16 @@ async fn serve_exits_zero_on_sigterm_after_draining() {
     assert_eq!(status.code(), Some(0), "{status:?}");
 }
 
+#[test]
+fn a_second_signal_exits_at_once() {
+    let (mut child, _, _) = spawn_server(&["--drain-grace-ms", "30000"]);
+    sigterm(&child);
+    std::thread::sleep(Duration::from_millis(300));
+    sigterm(&child);
+    let status = wait_with_timeout(&mut child, 5);
+    assert_eq!(status.code(), Some(130), "{status:?}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_under_load_loses_no_accepted_request() {
     use std::time::Instant;

@@ -18,10 +18,8 @@ pub enum ServiceError {
     #[error("invalid request: {}", summary(.0))]
     InvalidArgument(Vec<FieldViolation>),
     /// The request is larger than `max_request_bytes`.
-    #[error("request of {size} bytes exceeds the limit of {limit} bytes")]
+    #[error("the request exceeds the limit of {limit} bytes (--max-request-bytes)")]
     TooLarge {
-        /// Bytes received (or at least this many).
-        size: usize,
         /// The limit.
         limit: usize,
     },

@@ -63,24 +63,14 @@ fn ctx(headers: &HeaderMap) -> Result<CallContext, ServiceError> {
 }
 
 fn body_bytes(svc: &Service, body: Result<Bytes, BytesRejection>) -> Result<Bytes, ServiceError> {
-    body.map_err(|rejection| match rejection {
-        BytesRejection::FailedToBufferBody(_) if is_length_limit(&rejection) => {
+    body.map_err(|rejection| {
+        if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
             svc.metrics().reject("too_large");
-            ServiceError::TooLarge { size: svc.config().max_request_bytes + 1, limit: svc.config().max_request_bytes }
+            ServiceError::TooLarge { limit: svc.config().max_request_bytes }
+        } else {
+            ServiceError::invalid("", format!("could not read the request body: {rejection}"))
         }
-        other => ServiceError::invalid("", format!("could not read the request body: {other}")),
     })
-}
-
-fn is_length_limit(rejection: &BytesRejection) -> bool {
-    let mut source: Option<&dyn std::error::Error> = Some(rejection);
-    while let Some(e) = source {
-        if e.to_string().contains("length limit") {
-            return true;
-        }
-        source = e.source();
-    }
-    false
 }
 
 async fn handle<Req, Resp, Fut>(

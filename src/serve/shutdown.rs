@@ -1,34 +1,33 @@
-//! The shutdown signal: resolves on the first SIGINT or SIGTERM; a second one exits the process at once.
+//! The shutdown signal: SIGINT or SIGTERM starts a graceful shutdown; a second one exits the process at once.
+//! Handlers are installed before anything else starts, so a signal during start-up is never the default
+//! "terminate now".
 
-use tokio::signal;
+use tokio::signal::unix::{Signal, SignalKind, signal};
 
-/// Waits for SIGINT (ctrl-c) or SIGTERM, then arms a watcher that exits at once on the next signal.
-pub async fn signal() {
-    wait_one().await;
-    tracing::info!("shutdown signal received; a second signal exits at once");
-    tokio::spawn(async {
-        wait_one().await;
-        tracing::warn!("second signal: exiting now");
-        std::process::exit(130);
-    });
+/// SIGINT and SIGTERM handlers.
+pub struct Signals {
+    interrupt: Signal,
+    terminate: Signal,
 }
 
-async fn wait_one() {
-    let ctrl_c = async {
-        if signal::ctrl_c().await.is_err() {
-            std::future::pending::<()>().await;
-        }
-    };
-    #[cfg(unix)]
-    let terminate = async {
-        match signal::unix::signal(signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    #[cfg(not(unix))]
-    let terminate = std::future::pending::<()>();
-    tokio::select! { _ = ctrl_c => {}, _ = terminate => {} }
+impl Signals {
+    /// Installs the handlers.
+    pub fn install() -> std::io::Result<Self> {
+        Ok(Self { interrupt: signal(SignalKind::interrupt())?, terminate: signal(SignalKind::terminate())? })
+    }
+
+    async fn recv(&mut self) {
+        tokio::select! { _ = self.interrupt.recv() => {}, _ = self.terminate.recv() => {} }
+    }
+
+    /// Waits for the first signal, then leaves a task that exits at once (status 130) on the next one.
+    pub async fn first(mut self) {
+        self.recv().await;
+        tracing::info!("shutdown signal received; a second signal exits at once");
+        tokio::spawn(async move {
+            self.recv().await;
+            tracing::warn!("second signal: exiting now");
+            std::process::exit(130);
+        });
+    }
 }
