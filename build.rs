@@ -16,13 +16,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let encoded = fds.encode_to_vec();
     fs::write(out.join("drama_descriptor.bin"), &encoded)?;
 
-    tonic_prost_build::configure()
-        .bytes(".drama.v1")
-        .compile_fds(fds)?;
+    tonic_prost_build::configure().bytes(".drama.v1").compile_fds(fds)?;
 
-    pbjson_build::Builder::new()
-        .register_descriptors(&encoded)?
-        .emit_fields()
-        .build(&[".drama.v1"])?;
+    pbjson_build::Builder::new().register_descriptors(&encoded)?.emit_fields().build(&[".drama.v1"])?;
     Ok(())
 }
