@@ -262,3 +262,45 @@ async fn cancelled_requests_are_not_run() {
     running.shutdown();
     running.wait().await.unwrap();
 }
+
+#[tokio::test]
+async fn closed_http_connections_are_not_run() {
+    use tokio::io::AsyncWriteExt;
+    let mut cfg = test_config();
+    cfg.max_batch_size = 1;
+    cfg.workers = 1;
+    let running = start_model(cfg).await;
+    let reqs = requests(5);
+    let client = grpc(&running).await;
+    let mut busy = Vec::new();
+    for r in reqs.iter().take(3).cloned() {
+        let mut c = client.clone();
+        busy.push(tokio::spawn(async move { c.plan(r).await }));
+    }
+    tokio::time::sleep(Duration::from_millis(30)).await;
+    // Two HTTP clients send a whole request, then hang up while it waits behind ~3 x 90 ms of work.
+    let mut sockets = Vec::new();
+    for r in &reqs[3..] {
+        let body = to_json(r);
+        let mut s = tokio::net::TcpStream::connect(running.http_addr).await.unwrap();
+        let head = format!(
+            "POST /v1/plan HTTP/1.1\r\nhost: localhost\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n",
+            body.len()
+        );
+        s.write_all(head.as_bytes()).await.unwrap();
+        s.write_all(&body).await.unwrap();
+        sockets.push(s);
+    }
+    tokio::time::sleep(Duration::from_millis(80)).await;
+    drop(sockets);
+    for b in busy {
+        b.await.unwrap().expect("the busy requests succeed");
+    }
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    let text = metrics_text(&running).await;
+    let ran = metric(&text, r#"drama_batch_size_sum{planner="drama"}"#) - 1.0;
+    assert_eq!(ran, 3.0, "a request whose connection closed still ran");
+    assert_eq!(metric(&text, r#"drama_rejections_total{reason="cancelled"}"#), 2.0);
+    running.shutdown();
+    running.wait().await.unwrap();
+}
