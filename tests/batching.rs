@@ -38,6 +38,31 @@ fn requests(n: usize) -> Vec<pb::PlanRequest> {
         .collect()
 }
 
+/// A server whose single worker runs one request at a time.
+async fn start_single_worker() -> Running {
+    let mut cfg = test_config();
+    cfg.max_batch_size = 1;
+    cfg.workers = 1;
+    start_model(cfg).await
+}
+
+/// Sends `reqs` at once, so they keep the worker busy (~90 ms each); then waits until they are queued.
+async fn occupy(
+    client: &pb::planner_service_client::PlannerServiceClient<tonic::transport::Channel>,
+    reqs: &[pb::PlanRequest],
+) -> Vec<tokio::task::JoinHandle<Result<tonic::Response<pb::PlanResponse>, tonic::Status>>> {
+    let busy = reqs
+        .iter()
+        .cloned()
+        .map(|r| {
+            let mut c = client.clone();
+            tokio::spawn(async move { c.plan(r).await })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(30)).await;
+    busy
+}
+
 fn poses(r: &pb::PlanResponse) -> Vec<(f64, f64, f64)> {
     r.trajectory.as_ref().unwrap().poses.iter().map(|p| (p.x, p.y, p.heading)).collect()
 }
@@ -167,19 +192,11 @@ async fn a_full_queue_is_refused_with_429_and_nothing_else_fails() {
 
 #[tokio::test]
 async fn deadlines_are_honoured_without_running_expired_work() {
-    let mut cfg = test_config();
-    cfg.max_batch_size = 1;
-    cfg.workers = 1;
-    let running = start_model(cfg).await;
+    let running = start_single_worker().await;
     let reqs = requests(6);
     let client = grpc(&running).await;
     // Keep the worker busy, then queue requests whose deadline passes while they wait.
-    let mut busy = Vec::new();
-    for r in reqs.iter().take(4).cloned() {
-        let mut c = client.clone();
-        busy.push(tokio::spawn(async move { c.plan(r).await }));
-    }
-    tokio::time::sleep(Duration::from_millis(30)).await;
+    let busy = occupy(&client, &reqs[..4]).await;
     // Three requests, each with a 150 ms deadline set a different way, queued behind ~4 x 90 ms of work.
     let mut short = tonic::Request::new(reqs[4].clone());
     short.set_timeout(Duration::from_millis(150));
@@ -222,18 +239,10 @@ async fn deadlines_are_honoured_without_running_expired_work() {
 
 #[tokio::test]
 async fn cancelled_requests_are_not_run() {
-    let mut cfg = test_config();
-    cfg.max_batch_size = 1;
-    cfg.workers = 1;
-    let running = start_model(cfg).await;
+    let running = start_single_worker().await;
     let reqs = requests(8);
     let client = grpc(&running).await;
-    let mut busy = Vec::new();
-    for r in reqs.iter().take(3).cloned() {
-        let mut c = client.clone();
-        busy.push(tokio::spawn(async move { c.plan(r).await }));
-    }
-    tokio::time::sleep(Duration::from_millis(30)).await;
+    let busy = occupy(&client, &reqs[..3]).await;
     // Five clients give up while their requests wait in the queue behind ~3 x 90 ms of work.
     let waiting: Vec<_> = reqs
         .iter()
@@ -266,18 +275,10 @@ async fn cancelled_requests_are_not_run() {
 #[tokio::test]
 async fn closed_http_connections_are_not_run() {
     use tokio::io::AsyncWriteExt;
-    let mut cfg = test_config();
-    cfg.max_batch_size = 1;
-    cfg.workers = 1;
-    let running = start_model(cfg).await;
+    let running = start_single_worker().await;
     let reqs = requests(5);
     let client = grpc(&running).await;
-    let mut busy = Vec::new();
-    for r in reqs.iter().take(3).cloned() {
-        let mut c = client.clone();
-        busy.push(tokio::spawn(async move { c.plan(r).await }));
-    }
-    tokio::time::sleep(Duration::from_millis(30)).await;
+    let busy = occupy(&client, &reqs[..3]).await;
     // Two HTTP clients send a whole request, then hang up while it waits behind ~3 x 90 ms of work.
     let mut sockets = Vec::new();
     for r in &reqs[3..] {

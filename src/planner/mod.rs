@@ -103,17 +103,33 @@ pub trait Planner: Send + Sync + 'static {
     }
 }
 
+/// A loaded planner with what it said about itself, asked once at registration (the request path reads it
+/// for every request).
+#[derive(Clone)]
+pub struct Registered {
+    /// The planner.
+    pub planner: Arc<dyn Planner>,
+    /// Its [`Planner::info`].
+    pub info: PlannerInfo,
+}
+
 /// The planners a server or CLI run can use, by name, with a default.
 #[derive(Clone)]
 pub struct Planners {
-    by_name: BTreeMap<String, Arc<dyn Planner>>,
+    by_name: BTreeMap<String, Registered>,
     default: String,
 }
 
 impl Planners {
     /// A registry of `planners` whose default is `default` (which must be one of them).
     pub fn new(planners: Vec<Arc<dyn Planner>>, default: &str) -> anyhow::Result<Self> {
-        let by_name: BTreeMap<_, _> = planners.into_iter().map(|p| (p.info().name, p)).collect();
+        let by_name: BTreeMap<_, _> = planners
+            .into_iter()
+            .map(|planner| {
+                let info = planner.info();
+                (info.name.clone(), Registered { planner, info })
+            })
+            .collect();
         anyhow::ensure!(
             by_name.contains_key(default),
             "default planner {default:?} is not loaded (have: {})",
@@ -161,10 +177,10 @@ impl Planners {
         Self::new(planners, &default)
     }
 
-    /// Resolves a requested name (empty = default) to the planner's name and planner.
-    pub fn resolve(&self, name: &str) -> Result<(&str, &Arc<dyn Planner>), String> {
+    /// Resolves a requested name (empty = default) to the planner, or says which ones there are.
+    pub fn resolve(&self, name: &str) -> Result<&Registered, String> {
         let key = if name.is_empty() { self.default.as_str() } else { name };
-        self.by_name.get_key_value(key).map(|(k, p)| (k.as_str(), p)).ok_or_else(|| {
+        self.by_name.get(key).ok_or_else(|| {
             format!(
                 "unknown planner {key:?}; available: {}",
                 self.by_name.keys().cloned().collect::<Vec<_>>().join(", ")
@@ -178,7 +194,7 @@ impl Planners {
     }
 
     /// All planners, by name.
-    pub fn iter(&self) -> impl Iterator<Item = (&str, &Arc<dyn Planner>)> {
-        self.by_name.iter().map(|(k, v)| (k.as_str(), v))
+    pub fn iter(&self) -> impl Iterator<Item = &Registered> {
+        self.by_name.values()
     }
 }

@@ -21,7 +21,7 @@ use crate::{
     api::{self, Limits, pb},
     config::ServeConfig,
     features::{FeatureBuilder, FeatureConfig},
-    planner::{PlanInput, PlannerInfo, Planners},
+    planner::{PlanInput, PlannerInfo, Planners, Registered},
 };
 
 /// Where a call came from and what deadline its transport set.
@@ -86,14 +86,14 @@ impl Service {
     /// Builds the pools for `planners` (on the current tokio runtime). The service is not ready until
     /// [`Service::warm_up`] has run.
     pub fn new(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Self> {
-        let names: Vec<String> = planners.iter().map(|(n, _)| n.to_string()).collect();
+        let names: Vec<String> = planners.iter().map(|r| r.info.name.clone()).collect();
         let metrics = Metrics::new(&names);
         let cpu_threads = cfg.resolved_cpu_threads();
         let cpu =
             rayon::ThreadPoolBuilder::new().num_threads(cpu_threads).thread_name(|i| format!("cpu-{i}")).build()?;
         let mut pools = HashMap::new();
-        for (name, planner) in planners.iter() {
-            let info = planner.info();
+        for Registered { planner, info } in planners.iter() {
+            let name = info.name.as_str();
             // Model planners get the configured workers and batching; rule-based ones a batch-1 pool sized to
             // the CPU pool, so a slow scene never holds up others.
             let pool_cfg = if info.batches {
@@ -156,7 +156,8 @@ impl Service {
 
     /// Runs a warm-up batch through every planner's pool, then reports ready.
     pub async fn warm_up(&self) -> anyhow::Result<()> {
-        for (name, planner) in self.inner.planners.iter() {
+        for Registered { planner, info } in self.inner.planners.iter() {
+            let name = info.name.as_str();
             let Some(input) = planner.warmup_input() else { continue };
             let started = Instant::now();
             let (tx, rx) = oneshot::channel();
@@ -299,7 +300,7 @@ impl Service {
         let _admission = self.admit()?;
         let planners = &self.inner.planners;
         let valid = api::convert::plan_request(req, &self.inner.limits, |name| {
-            planners.resolve(name).map(|(n, p)| (n.to_string(), p.info().needs))
+            planners.resolve(name).map(|r| (r.info.name.clone(), r.info.needs))
         })
         .map_err(|v| self.invalid(v))?;
         if let Some(scene) = valid.scoring.as_ref() {
@@ -311,8 +312,7 @@ impl Service {
         let decode = start.elapsed();
         self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
         let deadline = self.deadline(&ctx, valid.timeout, start);
-        let (_, planner) = planners.resolve(&valid.planner).map_err(ServiceError::Internal)?;
-        let info = planner.info();
+        let info = &planners.resolve(&valid.planner).map_err(ServiceError::Internal)?.info;
 
         // Decode, stitch and rasterise before queueing, so the queue holds fixed-size tensors.
         let mut features_ms = 0.0;
@@ -358,13 +358,13 @@ impl Service {
             }
             _ => None,
         };
-        let model = info.model.unwrap_or_default();
+        let model = info.model.as_ref();
         Ok(pb::PlanResponse {
             request_id: valid.request_id,
             trajectory: Some(api::convert::trajectory_to_pb(&out.trajectory)),
-            planner: info.name,
-            model_variant: model.variant,
-            weights_sha256: model.weights_sha256,
+            planner: info.name.clone(),
+            model_variant: model.map(|m| m.variant.clone()).unwrap_or_default(),
+            weights_sha256: model.map(|m| m.weights_sha256.clone()).unwrap_or_default(),
             score,
             timings: Some(pb::StageTimings {
                 decode_ms: ms(decode),
@@ -429,12 +429,12 @@ impl Service {
         Ok(result)
     }
 
-    fn planner_info(&self, info: PlannerInfo) -> pb::PlannerInfo {
-        let model = info.model.unwrap_or_default();
+    fn planner_info(&self, info: &PlannerInfo) -> pb::PlannerInfo {
+        let model = info.model.clone().unwrap_or_default();
         pb::PlannerInfo {
             is_default: info.name == self.inner.planners.default_name(),
-            name: info.name,
-            description: info.description,
+            name: info.name.clone(),
+            description: info.description.clone(),
             uses_sensors: info.needs.sensors,
             needs_scoring_context: info.needs.scoring,
             model_variant: model.variant,
@@ -448,7 +448,7 @@ impl Service {
     /// The planners this server runs.
     pub fn list_planners(&self) -> pb::ListPlannersResponse {
         pb::ListPlannersResponse {
-            planners: self.inner.planners.iter().map(|(_, p)| self.planner_info(p.info())).collect(),
+            planners: self.inner.planners.iter().map(|r| self.planner_info(&r.info)).collect(),
             default_planner: self.inner.planners.default_name().to_string(),
         }
     }
