@@ -89,6 +89,15 @@ impl Service {
         let names: Vec<String> = planners.iter().map(|r| r.info.name.clone()).collect();
         let metrics = Metrics::new(&names);
         let cpu_threads = cfg.resolved_cpu_threads();
+        let compute = cfg.workers.max(1) * cfg.resolved_threads_per_worker();
+        if compute > crate::config::available_cores() {
+            tracing::warn!(
+                workers = cfg.workers,
+                threads_per_worker = cfg.resolved_threads_per_worker(),
+                cores = crate::config::available_cores(),
+                "workers x threads per worker exceeds the cores: model batches will compete for them"
+            );
+        }
         let cpu =
             rayon::ThreadPoolBuilder::new().num_threads(cpu_threads).thread_name(|i| format!("cpu-{i}")).build()?;
         let mut pools = HashMap::new();
