@@ -218,3 +218,98 @@ fn serve_help_documents_every_knob() {
         assert!(help.contains(flag), "{flag} missing from serve --help");
     }
 }
+
+#[test]
+fn features_command_writes_the_network_inputs_and_pngs() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("features.safetensors");
+    let png = dir.path().join("png");
+    let example = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/plan_request.json");
+    let run = Command::new(BIN)
+        .args(["features", "--request", example, "--output"])
+        .arg(&out)
+        .arg("--png")
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let bytes = std::fs::read(&out).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    for (name, shape) in [
+        ("camera_feature", vec![1, 3, 256, 1024]),
+        ("lidar_feature", vec![1, 1, 256, 256]),
+        ("status_feature", vec![1, 8]),
+    ] {
+        let t = st.tensor(name).unwrap_or_else(|_| panic!("{name} missing"));
+        assert_eq!(t.shape(), shape.as_slice(), "{name}");
+        assert_eq!(t.dtype(), safetensors::Dtype::F32);
+    }
+    let status: Vec<f32> = st
+        .tensor("status_feature")
+        .unwrap()
+        .data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    // STRAIGHT, then the example's ego velocity and acceleration (from its NAVSIM case).
+    assert_eq!(&status[..4], &[0.0, 1.0, 0.0, 0.0]);
+    for name in ["camera.png", "lidar.png"] {
+        assert!(png.join(name).exists(), "{name} not written");
+    }
+}
+
+#[test]
+fn model_commands_report_exact_sizes_and_round_trip_weights() {
+    let expected = [
+        ("transfuser", 55_970_149u64),
+        ("t-fsd", 55_970_149),
+        ("t-mf", 49_903_029),
+        ("t-mt", 56_494_597),
+        ("drama", 50_427_477),
+    ];
+    for (variant, params) in expected {
+        let out = Command::new(BIN).args(["model", "info", "--variant", variant]).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let info: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(info["variant"], variant);
+        assert_eq!(info["parameters"].as_u64(), Some(params), "{variant}");
+    }
+    let out = Command::new(BIN).args(["model", "info", "--variant", "nope"]).output().unwrap();
+    assert!(!out.status.success());
+
+    // init → file → run with it equals run with the same seeded initialisation in memory.
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("drama.safetensors");
+    let out = Command::new(BIN).args(["model", "init", "--variant", "drama", "--out"]).arg(&weights).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let features = dir.path().join("features.safetensors");
+    let example = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/plan_request.json");
+    let out = Command::new(BIN).args(["features", "--request", example, "--output"]).arg(&features).output().unwrap();
+    assert!(out.status.success());
+    let mut outputs = Vec::new();
+    for with_file in [true, false] {
+        let path = dir.path().join(format!("out-{with_file}.safetensors"));
+        let mut cmd = Command::new(BIN);
+        cmd.args(["model", "run", "--variant", "drama", "--input"]).arg(&features).arg("--output").arg(&path);
+        if with_file {
+            cmd.arg("--weights").arg(&weights);
+        }
+        let out = cmd.output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        outputs.push(std::fs::read(&path).unwrap());
+    }
+    let (a, b) = (
+        safetensors::SafeTensors::deserialize(&outputs[0]).unwrap(),
+        safetensors::SafeTensors::deserialize(&outputs[1]).unwrap(),
+    );
+    for (name, shape) in [
+        ("trajectory", vec![1, 8, 3]),
+        ("agent_states", vec![1, 30, 5]),
+        ("agent_labels", vec![1, 30]),
+        ("bev_semantic_map", vec![1, 7, 128, 256]),
+    ] {
+        let (ta, tb) = (a.tensor(name).unwrap(), b.tensor(name).unwrap());
+        assert_eq!(ta.shape(), shape.as_slice(), "{name}");
+        assert_eq!(ta.data(), tb.data(), "{name}: weights from the file differ from the seeded initialisation");
+    }
+}
