@@ -32,6 +32,18 @@ async fn plan_over_grpc_and_http_agree() {
 }
 
 #[tokio::test]
+async fn gzip_compressed_grpc_works() {
+    use tonic::codec::CompressionEncoding;
+    let running = start(test_config()).await;
+    let mut client =
+        grpc(&running).await.send_compressed(CompressionEncoding::Gzip).accept_compressed(CompressionEncoding::Gzip);
+    let resp = client.plan(plan_request(2.0, 0.0)).await.unwrap().into_inner();
+    assert!((resp.trajectory.unwrap().poses[7].x - 8.0).abs() < 1e-6);
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
 async fn request_id_is_echoed() {
     let running = start(test_config()).await;
     let mut req = plan_request(1.0, 0.0);

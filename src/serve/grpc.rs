@@ -26,12 +26,16 @@ impl GrpcPlanner {
         Self { svc }
     }
 
-    /// The generated server, with the message size limit of the configuration.
+    /// The generated server, with the message size limit of the configuration; gzip-compressed requests are
+    /// accepted, and responses are compressed for clients that ask for it.
     pub fn into_server(self) -> pb::planner_service_server::PlannerServiceServer<Self> {
+        use tonic::codec::CompressionEncoding;
         let limit = self.svc.config().max_request_bytes;
         pb::planner_service_server::PlannerServiceServer::new(self)
             .max_decoding_message_size(limit)
             .max_encoding_message_size(limit)
+            .accept_compressed(CompressionEncoding::Gzip)
+            .send_compressed(CompressionEncoding::Gzip)
     }
 
     fn ctx<T>(req: &Request<T>) -> CallContext {
