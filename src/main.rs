@@ -48,11 +48,12 @@ enum Command {
         load: drama::loadgen::LoadConfig,
     },
     /// Score a NAVSIM case file's `trajectory` with the PDM Score and print the sub-scores as JSON (PDM-Closed
-    /// supplies the reference when the file has none).
+    /// supplies the reference when the file has none). Given several files, print each one's scores and their
+    /// average as NAVSIM's benchmark averages them.
     Score {
-        /// The case file (tests/data/pdms/SCHEMA.md); `expected` and `debug` are ignored.
-        #[arg(long)]
-        navsim_case: PathBuf,
+        /// The case file(s) (tests/data/pdms/SCHEMA.md); `expected` and `debug` are ignored.
+        #[arg(long, num_args = 1.., required = true)]
+        navsim_case: Vec<PathBuf>,
         /// Add the simulated states and per-step flags of both proposals.
         #[arg(long)]
         debug: bool,
@@ -134,6 +135,35 @@ fn score_case(case: &std::path::Path, debug: bool) -> anyhow::Result<ExitCode> {
         }
         Err(e) => print_error(serve::scoring::error(e)),
     }
+}
+
+fn score_cases(cases: &[PathBuf]) -> anyhow::Result<ExitCode> {
+    let mut per_scene = serde_json::Map::new();
+    let mut results = Vec::with_capacity(cases.len());
+    for case in cases {
+        let entry = match drama::pdm::case::load(case) {
+            Ok((scene, trajectory)) => {
+                let result = drama::pdm::score(&scene, &trajectory);
+                let entry = match &result {
+                    Ok(r) => r.to_json(),
+                    Err(e) => serde_json::json!({ "error": e.to_string() }),
+                };
+                results.push(result);
+                entry
+            }
+            Err(e) => serde_json::json!({ "error": e.to_string() }),
+        };
+        per_scene.insert(case.display().to_string(), entry);
+    }
+    let scored = results.iter().filter(|r| r.is_ok()).count();
+    let out = serde_json::json!({
+        "scenes": cases.len(),
+        "scored": scored,
+        "average": drama::pdm::average(&results).map(|a| a.to_json()),
+        "per_scene": per_scene,
+    });
+    println!("{}", serde_json::to_string_pretty(&out)?);
+    Ok(if scored == cases.len() { ExitCode::SUCCESS } else { ExitCode::from(2) })
 }
 
 fn print_error(e: serve::ServiceError) -> anyhow::Result<ExitCode> {
@@ -390,7 +420,10 @@ fn main() -> ExitCode {
                 (None, None) => Err(anyhow::anyhow!("give --request or --navsim-case")),
             }
         }
-        Command::Score { navsim_case, debug } => score_case(&navsim_case, debug),
+        Command::Score { navsim_case, debug } => match navsim_case.as_slice() {
+            [one] => score_case(one, debug),
+            many => score_cases(many),
+        },
         Command::Healthcheck { url, timeout_ms } => healthcheck(&url, timeout_ms),
         Command::Loadgen { request, planner, load } => loadgen(request, planner, load),
         Command::Features { request, output, png, lidar_ground_plane } => {

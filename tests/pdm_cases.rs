@@ -69,6 +69,21 @@ fn score_command_reproduces_every_case() {
 }
 
 #[test]
+fn score_command_averages_several_cases_as_navsim() {
+    let paths = cases("cases");
+    let out = Command::new(BIN).arg("score").arg("--navsim-case").args(&paths).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let got: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(got["scenes"].as_u64(), Some(paths.len() as u64));
+    assert_eq!(got["scored"].as_u64(), Some(paths.len() as u64));
+    for key in KEYS {
+        let mean = paths.iter().map(|p| read(p)["expected"][key].as_f64().unwrap()).sum::<f64>() / paths.len() as f64;
+        let avg = got["average"][key].as_f64().unwrap();
+        assert!((avg - mean).abs() < 1e-6, "{key}: {avg} vs NAVSIM's mean {mean}");
+    }
+}
+
+#[test]
 fn score_debug_adds_the_simulated_states() {
     let path = &cases("cases")[0];
     let case = read(path);
