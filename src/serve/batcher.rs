@@ -74,8 +74,6 @@ pub struct PlannerPool {
     closing: watch::Sender<bool>,
     aborted: Arc<AtomicBool>,
     metrics: Metrics,
-    idle: Arc<Semaphore>,
-    workers: usize,
 }
 
 impl PlannerPool {
@@ -115,7 +113,7 @@ impl PlannerPool {
             aborted: aborted.clone(),
         };
         tokio::spawn(batcher.run());
-        Ok(Self { name, tx, closing, aborted, metrics, idle, workers })
+        Ok(Self { name, tx, closing, aborted, metrics })
     }
 
     /// Queues a request, or refuses it at once when the queue is full or closed.
@@ -145,11 +143,6 @@ impl PlannerPool {
     pub fn abort(&self) {
         self.aborted.store(true, Ordering::SeqCst);
         self.close();
-    }
-
-    /// Whether no request is queued and every worker is idle.
-    pub fn is_idle(&self) -> bool {
-        self.tx.capacity() == self.tx.max_capacity() && self.idle.available_permits() == self.workers
     }
 }
 

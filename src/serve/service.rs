@@ -234,12 +234,6 @@ impl Service {
         }
     }
 
-    /// Whether no request is in flight.
-    pub fn is_idle(&self) -> bool {
-        self.inner.inflight.available_permits() == self.inner.cfg.max_inflight.max(1)
-            && self.inner.pools.values().all(PlannerPool::is_idle)
-    }
-
     fn admit(&self) -> Result<Admission, ServiceError> {
         if !self.inner.accepting.load(Ordering::SeqCst) {
             self.inner.metrics.reject("unavailable");
