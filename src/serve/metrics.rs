@@ -3,8 +3,8 @@
 //! base units, `_total` counters.
 
 use prometheus::{
-    Encoder, Gauge, GaugeVec, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts,
-    Registry, TextEncoder,
+    Encoder, GaugeVec, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
+    TextEncoder,
 };
 
 /// Latency buckets, seconds: 0.5 ms to 10 s.
@@ -62,8 +62,8 @@ pub struct Metrics {
     pub warmup_duration: GaugeVec,
     /// PDM Score of scored plans.
     pub pdm_score: Histogram,
-    /// Build information (always 1).
-    pub build_info: Gauge,
+    /// Build information: one series (always 1) with the version and the served model and weights.
+    pub build_info: GaugeVec,
 }
 
 impl Metrics {
@@ -142,12 +142,11 @@ impl Metrics {
                 .buckets((1..=10).map(|i| f64::from(i) / 10.0).collect()),
         )
         .expect("valid metric");
-        let build_info = Gauge::with_opts(
-            Opts::new("drama_build_info", "Build information; always 1.")
-                .const_label("version", env!("CARGO_PKG_VERSION")),
+        let build_info = GaugeVec::new(
+            Opts::new("drama_build_info", "Build information and the served model; always 1."),
+            &["version", "model_variant", "weights_sha256"],
         )
         .expect("valid metric");
-        build_info.set(1.0);
 
         reg(Box::new(requests.clone()));
         reg(Box::new(request_duration.clone()));
@@ -205,6 +204,11 @@ impl Metrics {
             pdm_score,
             build_info,
         }
+    }
+
+    /// Sets the build-information series for the served model (`""` when there is none).
+    pub fn set_build_info(&self, model_variant: &str, weights_sha256: &str) {
+        self.build_info.with_label_values(&[env!("CARGO_PKG_VERSION"), model_variant, weights_sha256]).set(1.0);
     }
 
     /// Records one finished request.

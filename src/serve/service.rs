@@ -88,6 +88,9 @@ impl Service {
     pub fn new(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Self> {
         let names: Vec<String> = planners.iter().map(|r| r.info.name.clone()).collect();
         let metrics = Metrics::new(&names);
+        let model = planners.iter().find_map(|r| r.info.model.as_ref());
+        metrics
+            .set_build_info(model.map_or("", |m| m.variant.as_str()), model.map_or("", |m| m.weights_sha256.as_str()));
         let cpu_threads = cfg.resolved_cpu_threads();
         let compute = cfg.workers.max(1) * cfg.resolved_threads_per_worker();
         if compute > crate::config::available_cores() {
