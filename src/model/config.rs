@@ -315,6 +315,12 @@ impl ModelConfig {
             )?;
         }
         chk(self.tf_d_model.is_multiple_of(self.tf_num_head), "decoder heads must divide d_model")?;
+        if let Some(msc) = &self.msc {
+            chk(
+                !msc.kernels.is_empty() && msc.kernels.iter().all(|k| k % 2 == 1) && msc.mlp_hidden > 0,
+                "MSC needs at least one odd kernel size and a non-zero MLP width",
+            )?;
+        }
         chk(
             (self.tf_d_model * self.decoder_mamba.expand).is_multiple_of(self.decoder_mamba.headdim),
             "decoder headdim must divide d_inner",
