@@ -320,6 +320,7 @@ impl Service {
         let deadline = self.deadline(&ctx, valid.timeout, start);
         let info = &planners.resolve(&valid.planner).map_err(ServiceError::Internal)?.info;
 
+        let status = valid.sensors.status;
         // Decode, stitch and rasterise before queueing, so the queue holds fixed-size tensors.
         let mut features_ms = 0.0;
         let mut warnings = Vec::new();
@@ -330,7 +331,7 @@ impl Service {
                 lidar_ground_plane: info.needs.lidar_ground_plane,
                 ..self.inner.features.clone()
             });
-            let sensors = valid.sensors.clone();
+            let sensors = valid.sensors;
             let built = self.offload(move || builder.build(&sensors)).await?;
             let f = built.map_err(|v| self.invalid(v.into_iter().map(|f| f.prefixed("scene")).collect()))?;
             features_ms = ms(started.elapsed());
@@ -341,7 +342,7 @@ impl Service {
             None
         };
         let scoring = valid.scoring.map(Arc::new);
-        let input = PlanInput { status: valid.sensors.status, features, scoring: scoring.clone() };
+        let input = PlanInput { status, features, scoring: scoring.clone() };
         let (tx, rx) = oneshot::channel();
         self.pool(&valid.planner)?.submit(Job { input, deadline, enqueued: Instant::now(), reply: tx })?;
         let out = match tokio::time::timeout_at(deadline.into(), rx).await {
