@@ -8,6 +8,7 @@
 pub mod api;
 pub mod config;
 pub mod features;
+pub mod kernels;
 pub mod loadgen;
 pub mod model;
 pub mod pdm;

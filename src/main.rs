@@ -233,6 +233,12 @@ enum BenchCommand {
         /// Timed iterations (after one warm-up).
         #[arg(long, default_value_t = 3)]
         iterations: usize,
+        /// Trunk convolution implementations to compare, comma-separated (`nhwc`, `candle`).
+        #[arg(long, value_delimiter = ',', default_value = "candle,nhwc")]
+        conv_backends: Vec<drama::model::ConvBackend>,
+        /// Precisions of the NHWC path, comma-separated (`fp32`, `bf16`).
+        #[arg(long, value_delimiter = ',', default_value = "fp32,bf16")]
+        precisions: Vec<drama::model::Precision>,
     },
 }
 
@@ -293,8 +299,9 @@ fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
     let report = match what {
         BenchCommand::Features { iterations } => drama::features::bench::run(iterations),
         BenchCommand::Pdm { cases, iterations } => drama::pdm::bench::run(&cases, iterations),
-        BenchCommand::Model { variants, batch_sizes, iterations } => {
-            drama::model::bench::run(&variants, &batch_sizes, iterations)?
+        BenchCommand::Model { variants, batch_sizes, iterations, conv_backends, precisions } => {
+            let settings = drama::model::bench::settings(&conv_backends, &precisions);
+            drama::model::bench::run(&variants, &batch_sizes, iterations, &settings)?
         }
     };
     println!("{}", serde_json::to_string_pretty(&report)?);

@@ -8,10 +8,10 @@ use anyhow::Result;
 use candle_core::{Device, Tensor};
 use serde_json::json;
 
-use crate::model::BatchNormMode;
 use crate::model::config::{DecoderKind, FusionKind, MambaConfig, ModelConfig};
 use crate::model::mamba2::Mamba2Dims;
 use crate::model::weights::{self, Prng};
+use crate::model::{BatchNormMode, ConvBackend, Precision};
 
 fn avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -129,52 +129,136 @@ fn random_inputs(cfg: &ModelConfig, b: usize, seed: u64, dev: &Device) -> Result
     Ok((cam, lid, st))
 }
 
-/// Runs each variant at each batch size: one warm-up, then `iterations` timed forwards (eval,
-/// BN folded, seeded init). Reports ms per sample (median and mean), achieved GFLOP/s from
-/// [`flops_per_sample`], and a per-part time breakdown of one extra forward.
-pub fn run(variants: &[String], batch_sizes: &[usize], iterations: usize) -> Result<serde_json::Value> {
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// Peak resident set of this process so far (`VmHWM`), in MiB, where the OS reports it.
+fn peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+fn max_abs_and_scale(a: &Tensor, b: &Tensor) -> Result<(f32, f32)> {
+    let d = (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+    let s = b.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+    Ok((d, s))
+}
+
+/// One configuration of the benchmark: which trunk implementation at which precision.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TrunkSetting {
+    /// Convolution implementation.
+    pub backend: ConvBackend,
+    /// Requested precision (the candle path is fp32 only).
+    pub precision: Precision,
+}
+
+/// The settings of `backends × precisions` (candle once, in fp32), candle first so that the
+/// others can be compared with it.
+pub fn settings(backends: &[ConvBackend], precisions: &[Precision]) -> Vec<TrunkSetting> {
+    let mut out = Vec::new();
+    if backends.contains(&ConvBackend::Candle) {
+        out.push(TrunkSetting { backend: ConvBackend::Candle, precision: Precision::Fp32 });
+    }
+    if backends.contains(&ConvBackend::Nhwc) {
+        for &p in precisions {
+            out.push(TrunkSetting { backend: ConvBackend::Nhwc, precision: p });
+        }
+    }
+    out
+}
+
+/// Runs each variant at each batch size and trunk setting: one warm-up, then `iterations`
+/// timed forwards of all outputs (eval, BN folded, seeded init) and as many of the
+/// trajectory-only pass that serving runs. Reports ms per sample (median), achieved GFLOP/s
+/// from [`flops_per_sample`], a per-part breakdown of one extra forward, the peak RSS so far,
+/// and each output's largest difference from the first setting's (the candle path when it is
+/// included).
+pub fn run(
+    variants: &[String],
+    batch_sizes: &[usize],
+    iterations: usize,
+    settings: &[TrunkSetting],
+) -> Result<serde_json::Value> {
     let dev = Device::Cpu;
     let iterations = iterations.max(1);
     let mut results = Vec::new();
     for v in variants {
         let cfg = ModelConfig::variant(v)?;
         let t = weights::init(&cfg, 0)?;
-        let model = weights::model_from_tensors(&cfg, &t, BatchNormMode::Folded, &dev)?;
+        let base = weights::model_from_tensors(&cfg, &t, BatchNormMode::Folded, &dev)?;
         drop(t);
         let flops = flops_per_sample(&cfg);
         for &b in batch_sizes {
             let (cam, lid, st) = random_inputs(&cfg, b, 1, &dev)?;
-            model.forward(&cam, &lid, &st)?; // warm-up
-            let mut ms = Vec::with_capacity(iterations);
-            for _ in 0..iterations {
-                let t0 = Instant::now();
-                let out = model.forward(&cam, &lid, &st)?;
-                let _ = out.trajectory.sum_all()?.to_scalar::<f32>()?;
-                ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            let mut reference: Option<(String, crate::model::ModelOutput)> = None;
+            for s in settings {
+                let model = base.clone().with_conv_backend(s.backend, s.precision)?;
+                let rt = model.trunk_runtime();
+                let label = format!("{}-{}", rt.conv_backend, rt.precision);
+                let out = model.forward(&cam, &lid, &st)?; // warm-up
+                let mut ms = Vec::with_capacity(iterations);
+                let mut ms_traj = Vec::with_capacity(iterations);
+                for _ in 0..iterations {
+                    let t0 = Instant::now();
+                    let o = model.forward(&cam, &lid, &st)?;
+                    let _ = o.trajectory.sum_all()?.to_scalar::<f32>()?;
+                    ms.push(t0.elapsed().as_secs_f64() * 1e3);
+                    let t0 = Instant::now();
+                    let tr = model.forward_trajectory(&cam, &lid, &st)?;
+                    let _ = tr.sum_all()?.to_scalar::<f32>()?;
+                    ms_traj.push(t0.elapsed().as_secs_f64() * 1e3);
+                }
+                let (_, parts) = model.forward_timed(&cam, &lid, &st)?;
+                let median_ms = median(ms);
+                let traj_ms = median(ms_traj);
+                let diff = match &reference {
+                    None => serde_json::Value::Null,
+                    Some((name, r)) => {
+                        let mut d = serde_json::Map::new();
+                        d.insert("against".into(), json!(name));
+                        for (n, x, y) in [
+                            ("trajectory", &out.trajectory, &r.trajectory),
+                            ("agent_states", &out.agent_states, &r.agent_states),
+                            ("bev_semantic_map", &out.bev_semantic_map, &r.bev_semantic_map),
+                        ] {
+                            let (e, scale) = max_abs_and_scale(x, y)?;
+                            d.insert(n.into(), json!({"max_abs": e, "max_rel": e / scale.max(1e-12), "scale": scale}));
+                        }
+                        serde_json::Value::Object(d)
+                    }
+                };
+                if reference.is_none() {
+                    reference = Some((label.clone(), out));
+                }
+                results.push(json!({
+                    "variant": v,
+                    "batch": b,
+                    "setting": label,
+                    "conv_backend": rt.conv_backend,
+                    "precision": rt.precision,
+                    "isa": rt.isa,
+                    "iterations": iterations,
+                    "ms_per_batch_median": median_ms,
+                    "ms_per_sample": median_ms / b as f64,
+                    "trajectory_only_ms_per_sample": traj_ms / b as f64,
+                    "gflop_per_sample": flops / 1e9,
+                    "gflop_per_s": flops * b as f64 / (median_ms / 1e3) / 1e9,
+                    "peak_rss_mib_so_far": peak_rss_mib(),
+                    "difference": diff,
+                    "breakdown_ms_per_batch": parts.iter().map(|(n, t)| json!({"part": n, "ms": t})).collect::<Vec<_>>(),
+                }));
             }
-            let (_, parts) = model.forward_timed(&cam, &lid, &st)?;
-            let mut sorted = ms.clone();
-            sorted.sort_by(|a, b| a.partial_cmp(b).unwrap());
-            let median = sorted[sorted.len() / 2];
-            let mean = ms.iter().sum::<f64>() / ms.len() as f64;
-            let per_sample = median / b as f64;
-            results.push(json!({
-                "variant": v,
-                "batch": b,
-                "iterations": iterations,
-                "ms_per_batch_median": median,
-                "ms_per_batch_mean": mean,
-                "ms_per_sample": per_sample,
-                "gflop_per_sample": flops / 1e9,
-                "gflop_per_s": flops * b as f64 / (median / 1e3) / 1e9,
-                "breakdown_ms_per_batch": parts.iter().map(|(n, t)| json!({"part": n, "ms": t})).collect::<Vec<_>>(),
-            }));
         }
     }
     Ok(json!({
         "threads": rayon::current_num_threads(),
         "avx512f": avx512(),
-        "precision": "f32",
+        "amx_bf16": crate::kernels::caps().amx_bf16,
         "batchnorm": "folded",
         "results": results,
     }))

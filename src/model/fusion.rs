@@ -123,15 +123,30 @@ impl FusionStage {
         })
     }
 
+    /// The fusion anchors: image `(rows, cols)` and LiDAR `(rows, cols)`.
+    pub fn anchors(&self) -> ((usize, usize), (usize, usize)) {
+        (self.img_anchors, self.lidar_anchors)
+    }
+
     /// Fuses `image` `[B, C, Hi, Wi]` and `lidar` `[B, Cl, Hl, Wl]`; returns both updated.
     pub fn forward_t(&self, image: &Tensor, lidar: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
-        let (b, c, hi, wi) = image.dims4()?;
+        let (_, _, hi, wi) = image.dims4()?;
         let (_, _, hl, wl) = lidar.dims4()?;
         let (iv, ih) = self.img_anchors;
         let (lv, lh) = self.lidar_anchors;
         // Adaptive average pooling; the sizes divide exactly, so kernel = stride.
-        let img_emb = avg_pool_to(image, iv, ih)?;
-        let lidar_emb = self.lidar_to_img.forward(&avg_pool_to(lidar, lv, lh)?)?;
+        let (img_out, lidar_out) = self.mix(&avg_pool_to(image, iv, ih)?, &avg_pool_to(lidar, lv, lh)?, train)?;
+        let img_up = resize_bilinear(&img_out, hi, wi)?;
+        let lidar_up = resize_bilinear(&lidar_out, hl, wl)?;
+        Ok(((image + img_up)?, (lidar + lidar_up)?))
+    }
+
+    /// The stage on pooled maps: image `[B, C, iv, ih]` and LiDAR `[B, Cl, lv, lh]` at the
+    /// anchors in, the residuals to upsample and add (same shapes) out.
+    pub fn mix(&self, img_emb: &Tensor, lidar_pooled: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
+        let (b, c, iv, ih) = img_emb.dims4()?;
+        let (_, _, lv, lh) = lidar_pooled.dims4()?;
+        let lidar_emb = self.lidar_to_img.forward(lidar_pooled)?;
         let ti = iv * ih;
         let tl = lv * lh;
         let img_tok = img_emb.permute((0, 2, 3, 1))?.reshape((b, ti, c))?;
@@ -150,9 +165,7 @@ impl FusionStage {
         let img_out = x.narrow(1, 0, ti)?.reshape((b, iv, ih, c))?.permute((0, 3, 1, 2))?.contiguous()?;
         let lidar_out = x.narrow(1, ti, tl)?.reshape((b, lv, lh, c))?.permute((0, 3, 1, 2))?.contiguous()?;
         let lidar_out = self.img_to_lidar.forward(&lidar_out)?;
-        let img_up = resize_bilinear(&img_out, hi, wi)?;
-        let lidar_up = resize_bilinear(&lidar_out, hl, wl)?;
-        Ok(((image + img_up)?, (lidar + lidar_up)?))
+        Ok((img_out, lidar_out))
     }
 }
 

@@ -247,6 +247,25 @@ impl ConvBn {
         }
     }
 
+    /// The convolution with BatchNorm folded in: `(weight [out, in, k, k], bias [out], stride,
+    /// padding)`, computed from the separate layers when they are kept apart.
+    pub fn folded(&self) -> Result<(Tensor, Tensor, usize, usize)> {
+        match self {
+            Self::Folded(c) => {
+                let bias = match &c.bias {
+                    Some(b) => b.clone(),
+                    None => Tensor::zeros(c.weight.dim(0)?, c.weight.dtype(), c.weight.device())?,
+                };
+                Ok((c.weight.clone(), bias, c.stride, c.padding))
+            }
+            Self::Unfolded(c, bn) => {
+                let (scale, shift) = bn.scale_shift()?;
+                let w = c.weight.broadcast_mul(&scale.reshape(((), 1, 1, 1))?)?;
+                Ok((w, shift, c.stride, c.padding))
+            }
+        }
+    }
+
     /// Applies conv + BN.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         match self {

@@ -22,16 +22,18 @@ pub mod heads;
 pub mod layers;
 pub mod mamba2;
 pub mod msc;
+pub mod nhwc;
 pub mod resnet;
 pub mod weights;
 
-use std::time::Instant;
+use std::{sync::Arc, time::Instant};
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 pub use config::{DecoderKind, FsdConfig, FusionKind, MambaConfig, ModelConfig, MscConfig};
 pub use layers::BatchNormMode;
+pub use nhwc::{ConvBackend, Precision};
 pub use weights::{LoadedModel, parameter_count};
 
 use decoder::Decoder;
@@ -39,7 +41,49 @@ use fusion::{Fpn, FusionStage};
 use heads::{AgentHead, BevSemanticHead, TrajectoryHead};
 use layers::{Conv2d, Linear};
 use msc::Msc;
+use nhwc::{Act, Elem, FastTrunks, TrunkPair};
 use resnet::ResNet;
+
+/// Which outputs a forward pass computes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Outputs {
+    /// All four heads (`drama model run`, training, tests).
+    All,
+    /// Only the trajectory: the FPN, the BEV semantic head and the agent head are skipped
+    /// (serving, where no response carries them).
+    Trajectory,
+}
+
+/// What runs the trunks of a model, as reported by `GetModelInfo` and `drama_build_info`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct TrunkRuntime {
+    /// Convolution implementation.
+    pub conv_backend: ConvBackend,
+    /// Precision that runs (bf16 falls back to fp32 without AMX).
+    pub precision: Precision,
+    /// Kernel instruction set (`candle` when the candle backend runs).
+    pub isa: &'static str,
+}
+
+/// Accumulates wall-clock time per named part (for [`DramaModel::forward_timed`]).
+struct Laps<'a> {
+    clock: Instant,
+    parts: Option<&'a mut Vec<(&'static str, f64)>>,
+}
+
+impl Laps<'_> {
+    fn lap(&mut self, name: &'static str) {
+        if let Some(t) = self.parts.as_deref_mut() {
+            let now = Instant::now();
+            let ms = now.duration_since(self.clock).as_secs_f64() * 1e3;
+            match t.iter_mut().find(|(n, _)| *n == name) {
+                Some(e) => e.1 += ms,
+                None => t.push((name, ms)),
+            }
+            self.clock = now;
+        }
+    }
+}
 
 /// The network's outputs (NAVSIM's names).
 #[derive(Clone, Debug)]
@@ -74,6 +118,8 @@ pub struct DramaModel {
     agent_head: AgentHead,
     bev_semantic_head: BevSemanticHead,
     bn_mode: BatchNormMode,
+    /// The packed NHWC trunks, when that backend is selected (inference only).
+    fast: Option<Arc<FastTrunks>>,
 }
 
 impl DramaModel {
@@ -129,6 +175,7 @@ impl DramaModel {
             agent_head: AgentHead::new(cfg, vb.pp("_agent_head"))?,
             bev_semantic_head: BevSemanticHead::new(cfg, vb.pp("_bev_semantic_head"))?,
             bn_mode,
+            fast: None,
         })
     }
 
@@ -142,15 +189,50 @@ impl DramaModel {
         self.bn_mode
     }
 
+    /// Selects the implementation of the trunk convolutions for inference. The NHWC backend packs
+    /// the (folded) trunk weights once, here; the candle backend drops them. Training
+    /// (`forward_t` with `train = true`) always runs the candle path.
+    pub fn set_conv_backend(&mut self, backend: ConvBackend, precision: Precision) -> Result<()> {
+        self.fast = match backend {
+            ConvBackend::Candle => None,
+            ConvBackend::Nhwc => {
+                Some(Arc::new(FastTrunks::build(&self.image_encoder, &self.lidar_encoder, precision)?))
+            }
+        };
+        Ok(())
+    }
+
+    /// [`DramaModel::set_conv_backend`] by value.
+    pub fn with_conv_backend(mut self, backend: ConvBackend, precision: Precision) -> Result<Self> {
+        self.set_conv_backend(backend, precision)?;
+        Ok(self)
+    }
+
+    /// What runs the trunks at inference.
+    pub fn trunk_runtime(&self) -> TrunkRuntime {
+        match &self.fast {
+            None => TrunkRuntime { conv_backend: ConvBackend::Candle, precision: Precision::Fp32, isa: "candle" },
+            Some(f) => TrunkRuntime { conv_backend: ConvBackend::Nhwc, precision: f.precision(), isa: f.isa().name() },
+        }
+    }
+
+    /// Inference of the trajectory alone `[B, 8, 3]`: the heads whose outputs a plan does not
+    /// carry (BEV semantic map, agents, and the FPN feeding the first) are not computed.
+    pub fn forward_trajectory(&self, camera: &Tensor, lidar: &Tensor, status: &Tensor) -> Result<Tensor> {
+        let mut laps = Laps { clock: Instant::now(), parts: None };
+        let (trajectory, _) = self.forward_impl(camera, lidar, status, false, Outputs::Trajectory, &mut laps)?;
+        Ok(trajectory)
+    }
+
     /// Inference (eval mode: no dropout, no FSD, BN running statistics).
     pub fn forward(&self, camera: &Tensor, lidar: &Tensor, status: &Tensor) -> Result<ModelOutput> {
-        self.forward_impl(camera, lidar, status, false, None)
+        self.forward_all(camera, lidar, status, false, None)
     }
 
     /// Forward in training (`train = true`: dropout, FSD masks, BN batch statistics) or eval
     /// mode.
     pub fn forward_t(&self, camera: &Tensor, lidar: &Tensor, status: &Tensor, train: bool) -> Result<ModelOutput> {
-        self.forward_impl(camera, lidar, status, train, None)
+        self.forward_all(camera, lidar, status, train, None)
     }
 
     /// Eval-mode forward that also returns wall-clock milliseconds per part (image trunk, LiDAR
@@ -162,7 +244,7 @@ impl DramaModel {
         status: &Tensor,
     ) -> Result<(ModelOutput, Vec<(&'static str, f64)>)> {
         let mut t = Vec::new();
-        let out = self.forward_impl(camera, lidar, status, false, Some(&mut t))?;
+        let out = self.forward_all(camera, lidar, status, false, Some(&mut t))?;
         Ok((out, t))
     }
 
@@ -197,33 +279,27 @@ impl DramaModel {
         Ok(())
     }
 
-    fn forward_impl(
+    fn forward_all(
         &self,
         camera: &Tensor,
         lidar: &Tensor,
         status: &Tensor,
         train: bool,
-        mut timings: Option<&mut Vec<(&'static str, f64)>>,
+        timings: Option<&mut Vec<(&'static str, f64)>>,
     ) -> Result<ModelOutput> {
-        self.check_inputs(camera, lidar, status)?;
-        let mut clock = Instant::now();
-        let mut lap = |name: &'static str, timings: &mut Option<&mut Vec<(&'static str, f64)>>| {
-            if let Some(t) = timings.as_deref_mut() {
-                let now = Instant::now();
-                let ms = now.duration_since(clock).as_secs_f64() * 1e3;
-                if let Some(e) = t.iter_mut().find(|(n, _)| *n == name) {
-                    e.1 += ms;
-                } else {
-                    t.push((name, ms));
-                }
-                clock = now;
-            }
-        };
-        let b = camera.dim(0)?;
+        let mut laps = Laps { clock: Instant::now(), parts: timings };
+        let (trajectory, rest) = self.forward_impl(camera, lidar, status, train, Outputs::All, &mut laps)?;
+        let (agent_states, agent_labels, bev_semantic_map) =
+            rest.ok_or_else(|| candle_core::Error::Msg("the heads were not computed".into()))?;
+        Ok(ModelOutput { trajectory, agent_states, agent_labels, bev_semantic_map })
+    }
+
+    /// The trunks and fusion on candle's NCHW tensors: the fused LiDAR feature `[B, 512, 8, 8]`.
+    fn trunks_candle(&self, camera: &Tensor, lidar: &Tensor, train: bool, laps: &mut Laps) -> Result<Tensor> {
         let mut img = self.image_encoder.stem(camera, train)?;
-        lap("image_trunk", &mut timings);
+        laps.lap("image_trunk");
         let mut lid = self.lidar_encoder.stem(lidar, train)?;
-        lap("lidar_trunk", &mut timings);
+        laps.lap("lidar_trunk");
         for i in 0..4 {
             img = self.image_encoder.stage(i, &img, train)?;
             // The (reconstructed) MSC sits after layer1, before the first fusion.
@@ -232,20 +308,100 @@ impl DramaModel {
             {
                 img = m.forward(&img)?;
             }
-            lap("image_trunk", &mut timings);
+            laps.lap("image_trunk");
             lid = self.lidar_encoder.stage(i, &lid, train)?;
             if i == 0
                 && let Some(m) = &self.lidar_msc
             {
                 lid = m.forward(&lid)?;
             }
-            lap("lidar_trunk", &mut timings);
+            laps.lap("lidar_trunk");
             (img, lid) = self.fusion[i].forward_t(&img, &lid, train)?;
-            lap("fusion", &mut timings);
+            laps.lap("fusion");
         }
+        Ok(lid)
+    }
+
+    /// The same on the NHWC path (eval only): only the pooled anchors and the fused residuals
+    /// cross into candle, and the final LiDAR feature comes back as NCHW.
+    fn trunks_nhwc<T: Elem>(
+        &self,
+        p: &TrunkPair<T>,
+        camera: &Tensor,
+        lidar: &Tensor,
+        laps: &mut Laps,
+    ) -> Result<Tensor> {
+        let dev = camera.device();
+        let b = camera.dim(0)?;
+        let mut img = p.image.stem(camera)?;
+        laps.lap("image_trunk");
+        let mut lid = p.lidar.stem(lidar)?;
+        laps.lap("lidar_trunk");
+        // MSC (a reconstruction, variants `*-msc` only) runs on candle tensors.
+        let through_msc = |m: &Msc, x: Act<T>, pool: &Arc<nhwc::ActPool<T>>| -> Result<Act<T>> {
+            let dims = (x.b(), x.c(), x.h(), x.w());
+            let t = Tensor::from_vec(x.to_nchw(), dims, dev)?;
+            let y = m.forward(&t)?.flatten_all()?.to_vec1::<f32>()?;
+            Ok(Act::from_nchw(Some(pool), &y, dims, x.cs(), 1))
+        };
+        for i in 0..4 {
+            img = p.image.stage(i, img);
+            if i == 0
+                && let Some(m) = &self.image_msc
+            {
+                img = through_msc(m, img, p.image.pool())?;
+            }
+            laps.lap("image_trunk");
+            lid = p.lidar.stage(i, lid);
+            if i == 0
+                && let Some(m) = &self.lidar_msc
+            {
+                lid = through_msc(m, lid, p.lidar.pool())?;
+            }
+            laps.lap("lidar_trunk");
+            let ((iv, ih), (lv, lh)) = self.fusion[i].anchors();
+            let nhwc_to_nchw = |v: Vec<f32>, h: usize, w: usize, c: usize| -> Result<Tensor> {
+                Tensor::from_vec(v, (b, h, w, c), dev)?.permute((0, 3, 1, 2))
+            };
+            let img_emb = nhwc_to_nchw(nhwc::avg_pool_to(&img, iv, ih), iv, ih, img.c())?;
+            let lid_emb = nhwc_to_nchw(nhwc::avg_pool_to(&lid, lv, lh), lv, lh, lid.c())?;
+            let (img_out, lid_out) = self.fusion[i].mix(&img_emb, &lid_emb, false)?;
+            let to_nhwc = |t: &Tensor| -> Result<Vec<f32>> { t.permute((0, 2, 3, 1))?.flatten_all()?.to_vec1::<f32>() };
+            // After the last stage only the LiDAR map is read (TransFuser's decoder join).
+            if i < 3 {
+                nhwc::add_upsampled(&mut img, &to_nhwc(&img_out)?, iv, ih);
+            }
+            nhwc::add_upsampled(&mut lid, &to_nhwc(&lid_out)?, lv, lh);
+            laps.lap("fusion");
+        }
+        Tensor::from_vec(lid.to_nchw(), (b, lid.c(), lid.h(), lid.w()), dev)
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn forward_impl(
+        &self,
+        camera: &Tensor,
+        lidar: &Tensor,
+        status: &Tensor,
+        train: bool,
+        outputs: Outputs,
+        laps: &mut Laps,
+    ) -> Result<(Tensor, Option<(Tensor, Tensor, Tensor)>)> {
+        self.check_inputs(camera, lidar, status)?;
+        let b = camera.dim(0)?;
+        let lid = match (&self.fast, train) {
+            (Some(fast), false) => match fast.as_ref() {
+                FastTrunks::F32(p) => self.trunks_nhwc(p, camera, lidar, laps)?,
+                FastTrunks::Bf16(p) => self.trunks_nhwc(p, camera, lidar, laps)?,
+            },
+            _ => self.trunks_candle(camera, lidar, train, laps)?,
+        };
         // The fused feature is the LiDAR map (transformer_decoder_join).
-        let bev_up = self.fpn.forward(&lid)?;
-        lap("fpn", &mut timings);
+        let bev_up = match outputs {
+            Outputs::All => Some(self.fpn.forward(&lid)?),
+            Outputs::Trajectory => None,
+        };
+        laps.lap("fpn");
         let d = self.cfg.tf_d_model;
         let bev = self.bev_downscale.forward(&lid)?.flatten_from(2)?.transpose(1, 2)?; // [B, 64, D]
         let st = self.status_encoding.forward(status)?.unsqueeze(1)?; // [B, 1, D]
@@ -253,12 +409,19 @@ impl DramaModel {
         let query = self.query_embedding.unsqueeze(0)?.broadcast_as((b, self.cfg.n_queries(), d))?.contiguous()?;
         let mask = self.decoder.fsd_mask(b, self.cfg.n_bev_tokens(), train, camera.device())?;
         let q = self.decoder.forward(&query, &keyval, mask.as_ref(), train)?;
-        lap("decoder", &mut timings);
-        let bev_semantic_map = self.bev_semantic_head.forward(&bev_up)?;
+        laps.lap("decoder");
         let trajectory = self.trajectory_head.forward(&q.narrow(1, 0, 1)?)?;
-        let (agent_states, agent_labels) = self.agent_head.forward(&q.narrow(1, 1, self.cfg.num_bounding_boxes)?)?;
-        lap("heads", &mut timings);
-        Ok(ModelOutput { trajectory, agent_states, agent_labels, bev_semantic_map })
+        let rest = match bev_up {
+            Some(bev_up) => {
+                let bev_semantic_map = self.bev_semantic_head.forward(&bev_up)?;
+                let (agent_states, agent_labels) =
+                    self.agent_head.forward(&q.narrow(1, 1, self.cfg.num_bounding_boxes)?)?;
+                Some((agent_states, agent_labels, bev_semantic_map))
+            }
+            None => None,
+        };
+        laps.lap("heads");
+        Ok((trajectory, rest))
     }
 }
 

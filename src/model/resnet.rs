@@ -29,6 +29,11 @@ impl BasicBlock {
         Ok(Self { conv1, conv2, downsample })
     }
 
+    /// `(conv1, conv2, downsample)`.
+    pub(crate) fn convs(&self) -> (&ConvBn, &ConvBn, Option<&ConvBn>) {
+        (&self.conv1, &self.conv2, self.downsample.as_ref())
+    }
+
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let y = self.conv1.forward_t(x, train)?.relu()?;
         let y = self.conv2.forward_t(&y, train)?;
@@ -73,6 +78,16 @@ impl ResNet {
             layers.push(stage);
         }
         Ok(Self { stem, layers })
+    }
+
+    /// The stem convolution (with its BatchNorm).
+    pub(crate) fn stem_conv(&self) -> &ConvBn {
+        &self.stem
+    }
+
+    /// The blocks of the four stages.
+    pub(crate) fn blocks(&self) -> &[Vec<BasicBlock>] {
+        &self.layers
     }
 
     /// Stem: conv 7×7/2 → BN → ReLU (timm's `act1` return layer, reduction 2).

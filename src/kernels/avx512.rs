@@ -1,0 +1,76 @@
+//! AVX-512 kernels: the f32 block GEMM and the AVX-512 builds of the epilogues.
+//!
+//! Safety: every function here is only reached through `super::f32_block` /
+//! `super::epilogue_*`, which run it only when `caps().avx512` is true (the CPU executes
+//! AVX-512F/BW/VL) and, for the block, after `BlockA::check` proved that every row the block
+//! reads, `base[h] + taps[t] + i·lda + [0, k)` for `i < 16`, lies inside `a.a`, and that the
+//! panel holds `taps·k·32` values.
+
+use std::arch::x86_64::*;
+
+use super::{Bf16, BlockA, HALF, MB, NB, portable};
+
+/// Rows of one register tile: 8 rows × 32 columns = 16 zmm accumulators.
+const MR: usize = 8;
+
+pub(super) fn f32_block(a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; MB * NB]) {
+    // SAFETY: see the module comment (feature detected, reads bounds-checked by the caller).
+    unsafe { f32_block_avx512(a, panel, acc) }
+}
+
+#[target_feature(enable = "avx512f")]
+unsafe fn f32_block_avx512(a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; MB * NB]) {
+    let ap = a.a.as_ptr();
+    let bp = panel.as_ptr();
+    let (k, lda) = (a.k, a.lda);
+    for sub in 0..MB / MR {
+        let h = sub * MR / HALF;
+        let r0 = (sub * MR) % HALF;
+        let mut c = [[_mm512_setzero_ps(); 2]; MR];
+        for (t, &off) in a.taps.iter().enumerate() {
+            // SAFETY: rows r0..r0+8 of half h for tap t are in bounds (checked by the caller);
+            // the panel of tap t spans [t·k·32, (t+1)·k·32).
+            unsafe {
+                let arow = ap.add(a.base[h] + off + r0 * lda);
+                let bt = bp.add(t * k * NB);
+                for kk in 0..k {
+                    let b0 = _mm512_loadu_ps(bt.add(kk * NB));
+                    let b1 = _mm512_loadu_ps(bt.add(kk * NB + 16));
+                    for (i, ci) in c.iter_mut().enumerate() {
+                        let av = _mm512_set1_ps(*arow.add(i * lda + kk));
+                        ci[0] = _mm512_fmadd_ps(av, b0, ci[0]);
+                        ci[1] = _mm512_fmadd_ps(av, b1, ci[1]);
+                    }
+                }
+            }
+        }
+        for (i, ci) in c.iter().enumerate() {
+            let row = (sub * MR + i) * NB;
+            // SAFETY: row + 32 <= MB·NB, the length of `acc`.
+            unsafe {
+                _mm512_storeu_ps(acc.as_mut_ptr().add(row), ci[0]);
+                _mm512_storeu_ps(acc.as_mut_ptr().add(row + 16), ci[1]);
+            }
+        }
+    }
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn epilogue_f32_avx512(acc: &[f32], bias: &[f32], res: Option<&[f32]>, relu: bool, out: &mut [f32]) {
+    portable::epilogue_f32_body(acc, bias, res, relu, out)
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn epilogue_bf16_avx512(acc: &[f32], bias: &[f32], res: Option<&[Bf16]>, relu: bool, out: &mut [Bf16]) {
+    portable::epilogue_bf16_body(acc, bias, res, relu, out)
+}
+
+pub(super) fn epilogue_f32(acc: &[f32], bias: &[f32], res: Option<&[f32]>, relu: bool, out: &mut [f32]) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { epilogue_f32_avx512(acc, bias, res, relu, out) }
+}
+
+pub(super) fn epilogue_bf16(acc: &[f32], bias: &[f32], res: Option<&[Bf16]>, relu: bool, out: &mut [Bf16]) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { epilogue_bf16_avx512(acc, bias, res, relu, out) }
+}

@@ -1,0 +1,218 @@
+//! CPU compute kernels behind the NHWC convolution path (`model::nhwc`).
+//!
+//! Every trunk convolution reduces to one operation, a **block GEMM**: a 32 × 32 tile of
+//! output (32 output pixels × 32 output channels) accumulated in f32 over a list of taps, each
+//! tap a 32-row slice of the input read at a fixed offset (the shifted-GEMM form of a
+//! convolution, see [`BlockA`]). This module owns that operation in three implementations,
+//! chosen at run time from the CPU:
+//!
+//! * [`Isa::Amx`]: bf16 inputs, f32 accumulation on AMX tiles (`tdpbf16ps`), in [`amx`].
+//! * [`Isa::Avx512`]: f32 with AVX-512 FMAs, in [`avx512`].
+//! * [`Isa::Portable`]: plain Rust for both element types: the fallback on CPUs without
+//!   AVX-512 and the reference the other two are tested against.
+//!
+//! All `unsafe` of the path lives in the two ISA modules, behind the safe, bounds-checking
+//! entry points [`f32_block`] and [`bf16_block`]; the callers never see a pointer.
+
+pub mod bf16;
+mod portable;
+
+#[cfg(target_arch = "x86_64")]
+mod amx;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+
+use std::sync::OnceLock;
+
+pub use bf16::Bf16;
+
+/// Output rows (pixels) per block: two halves of [`HALF`] rows, each with its own base.
+pub const MB: usize = 32;
+/// Rows per half-block: the rows of one half are `lda` elements apart.
+pub const HALF: usize = 16;
+/// Output columns (channels) per block.
+pub const NB: usize = 32;
+/// The reduction length of each tap must be a multiple of this for the bf16 kernels (one AMX
+/// tile row holds 32 bf16 values); the f32 kernels accept any length.
+pub const K_ALIGN: usize = 32;
+
+/// The instruction set a kernel runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Isa {
+    /// Plain Rust (the compiler's baseline vector code).
+    Portable,
+    /// AVX-512F FMAs on f32.
+    Avx512,
+    /// AMX tiles (`amx-tile` + `amx-bf16`) on bf16, accumulating in f32.
+    Amx,
+}
+
+impl Isa {
+    /// Lower-case name, as logged and reported.
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Portable => "portable",
+            Isa::Avx512 => "avx512",
+            Isa::Amx => "amx",
+        }
+    }
+}
+
+/// What this CPU (and kernel) allow, detected once per process.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CpuCaps {
+    /// AVX-512F (and BW, for the bf16 epilogues) usable.
+    pub avx512: bool,
+    /// AMX tiles with bf16 usable: CPUID says so, the OS enabled the tile state in XCR0 and the
+    /// kernel granted this process the tile data permission (`ARCH_REQ_XCOMP_PERM`).
+    pub amx_bf16: bool,
+}
+
+/// The CPU's capabilities (detection runs once; the AMX permission request is made then).
+pub fn caps() -> CpuCaps {
+    static CAPS: OnceLock<CpuCaps> = OnceLock::new();
+    *CAPS.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let avx512 = std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bw");
+            let amx_bf16 = avx512 && amx::request_permission();
+            CpuCaps { avx512, amx_bf16 }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            CpuCaps { avx512: false, amx_bf16: false }
+        }
+    })
+}
+
+/// The kernel the f32 path uses on this CPU.
+pub fn f32_isa() -> Isa {
+    if caps().avx512 { Isa::Avx512 } else { Isa::Portable }
+}
+
+/// The A operand of one block.
+///
+/// Row `i` of half `h` (`i < 16`) for tap `t` is the `k` contiguous elements starting at
+/// `base[h] + taps[t] + i * lda` in `a`. For a 3×3 stride-s convolution over a zero-padded
+/// NHWC image of padded width `Wp` and `C` channels, half `h` starts at the input pixel of its
+/// first output pixel, `lda = s·C` and `taps[t] = (dy·Wp + dx)·C`: no im2col.
+#[derive(Clone, Copy, Debug)]
+pub struct BlockA<'a, T> {
+    /// The input buffer.
+    pub a: &'a [T],
+    /// Element offset of row 0 of each half.
+    pub base: [usize; 2],
+    /// Element distance between consecutive rows of a half.
+    pub lda: usize,
+    /// Element offset of each tap.
+    pub taps: &'a [usize],
+    /// Reduction length per tap.
+    pub k: usize,
+}
+
+impl<T> BlockA<'_, T> {
+    /// Panics unless every element the block reads lies inside `a` (the kernels' safety
+    /// precondition; a failure is a bug in the caller, never a property of client input).
+    fn check(&self, k_align: usize) {
+        assert!(self.k > 0 && self.k.is_multiple_of(k_align), "block k = {} is not a multiple of {k_align}", self.k);
+        for &b in &self.base {
+            for &t in self.taps {
+                let end = b + t + (HALF - 1) * self.lda + self.k;
+                assert!(end <= self.a.len(), "block reads to {end}, past the input's {} elements", self.a.len());
+            }
+        }
+    }
+}
+
+/// Number of elements of one packed weight panel (one block of [`NB`] output channels).
+pub fn panel_len(taps: usize, k: usize) -> usize {
+    taps * k * NB
+}
+
+/// Packs f32 weights `w[t][k][n]` (`taps × k × n`, row-major, `n` a multiple of [`NB`]) into
+/// the f32 kernels' panels: for each block of 32 output channels, `[t][k][32]`.
+pub fn pack_f32(w: &[f32], taps: usize, k: usize, n: usize) -> Vec<f32> {
+    assert!(n.is_multiple_of(NB) && w.len() == taps * k * n, "pack_f32: bad shape");
+    let mut out = Vec::with_capacity(w.len());
+    for nb in 0..n / NB {
+        for t in 0..taps {
+            for kk in 0..k {
+                let row = (t * k + kk) * n + nb * NB;
+                out.extend_from_slice(&w[row..row + NB]);
+            }
+        }
+    }
+    out
+}
+
+/// Packs f32 weights `w[t][k][n]` into the AMX panels of bf16 pairs ("VNNI" layout): for each
+/// block of 32 output channels, for each tap and each 32-long chunk of `k`, two 16 × 16 × 2
+/// tiles (channels 0-15, then 16-31) holding `W[k0 + 2r + p][n0 + c]` at `[r][c][p]`.
+pub fn pack_bf16(w: &[f32], taps: usize, k: usize, n: usize) -> Vec<Bf16> {
+    assert!(n.is_multiple_of(NB) && k.is_multiple_of(K_ALIGN) && w.len() == taps * k * n, "pack_bf16: bad shape");
+    let mut out = Vec::with_capacity(w.len());
+    for nb in 0..n / NB {
+        for t in 0..taps {
+            for kc in 0..k / K_ALIGN {
+                for half in 0..2 {
+                    for r in 0..K_ALIGN / 2 {
+                        for c in 0..16 {
+                            for p in 0..2 {
+                                let kk = kc * K_ALIGN + 2 * r + p;
+                                let col = nb * NB + half * 16 + c;
+                                out.push(Bf16::from_f32(w[(t * k + kk) * n + col]));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// `acc[i·32 + j] = Σ_t Σ_k A_t[i][k] · panel[t][k][j]` for one f32 block ([`pack_f32`] layout).
+pub fn f32_block(isa: Isa, a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; MB * NB]) {
+    a.check(1);
+    assert!(panel.len() >= panel_len(a.taps.len(), a.k), "f32 panel too short");
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 if caps().avx512 => avx512::f32_block(a, panel, acc),
+        _ => portable::f32_block(a, panel, acc),
+    }
+}
+
+/// The bf16 block ([`pack_bf16`] layout), accumulated in f32. `isa` is [`Isa::Amx`] or
+/// [`Isa::Portable`] (the reference, which reads the same packed panels).
+pub fn bf16_block(isa: Isa, a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut [f32; MB * NB]) {
+    a.check(K_ALIGN);
+    assert!(panel.len() >= panel_len(a.taps.len(), a.k), "bf16 panel too short");
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Amx if caps().amx_bf16 => amx::bf16_block(a, panel, acc),
+        _ => portable::bf16_block(a, panel, acc),
+    }
+}
+
+/// One output row of an epilogue: `out[j] = act(acc[j] + bias[j] + res[j])` over `out.len()`
+/// channels, `act` = ReLU when `relu`. The AVX-512 build of the same code runs when the CPU has it.
+pub fn epilogue_f32(acc: &[f32], bias: &[f32], res: Option<&[f32]>, relu: bool, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if caps().avx512 {
+        return avx512::epilogue_f32(acc, bias, res, relu, out);
+    }
+    portable::epilogue_f32(acc, bias, res, relu, out)
+}
+
+/// [`epilogue_f32`] with a bf16 residual and output (rounded to nearest even).
+pub fn epilogue_bf16(acc: &[f32], bias: &[f32], res: Option<&[Bf16]>, relu: bool, out: &mut [Bf16]) {
+    #[cfg(target_arch = "x86_64")]
+    if caps().avx512 {
+        return avx512::epilogue_bf16(acc, bias, res, relu, out);
+    }
+    portable::epilogue_bf16(acc, bias, res, relu, out)
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,207 @@
+//! A convolution with BatchNorm folded in and weights packed once, run as shifted-GEMM blocks.
+
+use std::sync::Arc;
+
+use super::{Act, ActPool, Elem, padded_channels};
+use crate::kernels::{self, BlockA, HALF, Isa, K_ALIGN, MB, NB};
+
+/// How the rows of the A operand are found.
+#[derive(Clone, Debug)]
+enum Rows {
+    /// Read in place from an input with a 1-pixel border: one tap per kernel position, each
+    /// `cin_s` long (3×3 and 1×1 convolutions with padding ≤ 1).
+    Shifted,
+    /// Gathered per block into a scratch buffer: one tap of `k·k·cin` (rounded up to 32) values
+    /// per output pixel (the 7×7 stem, whose input carries a border of `pad` pixels).
+    Gathered { kdim: usize },
+}
+
+/// A packed convolution (square kernel `k`, stride, symmetric padding, bias).
+#[derive(Clone, Debug)]
+pub struct PackedConv<T> {
+    cin: usize,
+    cin_s: usize,
+    cout: usize,
+    cout_s: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    rows: Rows,
+    taps: usize,
+    /// `cout_s / 32` panels, each `taps × kdim × 32` values in the kernel's layout.
+    panels: Vec<T>,
+    bias: Vec<f32>,
+}
+
+impl<T: Elem> PackedConv<T> {
+    /// Packs `weight` (`[cout, cin, k, k]`, PyTorch layout) and `bias` (`[cout]`).
+    /// `gather` selects the gathered form (for inputs stored without channel padding).
+    pub fn new(
+        weight: &[f32],
+        bias: &[f32],
+        (cout, cin, k): (usize, usize, usize),
+        stride: usize,
+        pad: usize,
+        gather: bool,
+    ) -> Self {
+        assert_eq!(weight.len(), cout * cin * k * k, "conv weight size");
+        assert_eq!(bias.len(), cout, "conv bias size");
+        assert!(gather || pad <= 1, "in-place rows need padding <= 1 (got {pad})");
+        let cout_s = padded_channels(cout);
+        let (rows, taps, kdim, cin_s) = if gather {
+            let kdim = (k * k * cin).div_ceil(K_ALIGN) * K_ALIGN;
+            (Rows::Gathered { kdim }, 1, kdim, cin)
+        } else {
+            let cin_s = padded_channels(cin);
+            (Rows::Shifted, k * k, cin_s, cin_s)
+        };
+        // [tap][kk][co] row-major, zeros in the padding.
+        let mut w = vec![0f32; taps * kdim * cout_s];
+        for co in 0..cout {
+            for ci in 0..cin {
+                for kh in 0..k {
+                    for kw in 0..k {
+                        let v = weight[((co * cin + ci) * k + kh) * k + kw];
+                        let (t, kk) = if gather { (0, (kh * k + kw) * cin + ci) } else { (kh * k + kw, ci) };
+                        w[(t * kdim + kk) * cout_s + co] = v;
+                    }
+                }
+            }
+        }
+        let mut b = vec![0f32; cout_s];
+        b[..cout].copy_from_slice(bias);
+        Self { cin, cin_s, cout, cout_s, k, stride, pad, rows, taps, panels: T::pack(&w, taps, kdim, cout_s), bias: b }
+    }
+
+    /// Output channels.
+    pub fn cout(&self) -> usize {
+        self.cout
+    }
+
+    fn kdim(&self) -> usize {
+        match self.rows {
+            Rows::Shifted => self.cin_s,
+            Rows::Gathered { kdim } => kdim,
+        }
+    }
+
+    /// Output size for an input of `h × w`.
+    pub fn out_hw(&self, h: usize, w: usize) -> (usize, usize) {
+        ((h + 2 * self.pad - self.k) / self.stride + 1, (w + 2 * self.pad - self.k) / self.stride + 1)
+    }
+
+    /// `act(conv(x) + bias + residual)` into a new buffer with a 1-pixel border. `act` is ReLU
+    /// when `relu`. `residual`, when given, has the output's shape.
+    pub fn forward(
+        &self,
+        isa: Isa,
+        x: &Act<T>,
+        residual: Option<&Act<T>>,
+        relu: bool,
+        pool: Option<&Arc<ActPool<T>>>,
+    ) -> Act<T> {
+        match self.rows {
+            Rows::Shifted => assert!(x.pad() == 1 && x.cs() == self.cin_s, "conv input layout"),
+            Rows::Gathered { .. } => assert!(x.pad() == self.pad && x.cs() == self.cin, "stem input layout"),
+        }
+        assert_eq!(x.c(), self.cin, "conv input channels");
+        let (ho, wo) = self.out_hw(x.h(), x.w());
+        let mut out = Act::zeros(pool, x.b(), ho, wo, self.cout, self.cout_s, 1);
+        if let Some(r) = residual {
+            assert!(
+                (r.b(), r.h(), r.w(), r.cs(), r.pad()) == (x.b(), ho, wo, self.cout_s, 1),
+                "residual shape differs from the output's"
+            );
+        }
+        let kdim = self.kdim();
+        let plen = kernels::panel_len(self.taps, kdim);
+        let (stride, cs_in, wp_in, plane_in) = (self.stride, x.cs(), x.wp(), x.plane());
+        // Element offset of each tap relative to the input pixel of tap (0, 0); input pixel
+        // (y·s + dy − pad) is padded pixel (y·s + dy − pad + 1).
+        let taps: Vec<usize> = match self.rows {
+            Rows::Shifted => (0..self.k * self.k)
+                .map(|t| ((t / self.k + 1 - self.pad) * wp_in + (t % self.k + 1 - self.pad)) * cs_in)
+                .collect(),
+            Rows::Gathered { .. } => vec![0],
+        };
+        let wp_out = wo + 2;
+        let n_blocks = self.cout_s / NB;
+        let gathered = matches!(self.rows, Rows::Gathered { .. });
+        out.par_row_chunks(|bi, y0, y1, rows| {
+            // The half-blocks of this chunk: 16 consecutive output pixels of one output row.
+            let halves: Vec<(usize, usize)> =
+                (y0..y1).flat_map(|y| (0..wo).step_by(HALF).map(move |x0| (y, x0))).collect();
+            let mut acc = [0f32; MB * NB];
+            let mut scratch: Vec<T> = if gathered { vec![T::default(); MB * kdim + K_ALIGN] } else { Vec::new() };
+            let emit = |pair: &[(usize, usize)], nb: usize, acc: &[f32; MB * NB], rows: &mut [T]| {
+                for (h, &(y, x0)) in pair.iter().enumerate() {
+                    for i in 0..HALF.min(wo - x0) {
+                        let x = x0 + i;
+                        let o = ((y - y0) * wp_out + x + 1) * self.cout_s + nb * NB;
+                        let res = residual.map(|r| {
+                            let p = r.pixel(bi, y, x) + nb * NB;
+                            &r.data()[p..p + NB]
+                        });
+                        T::epilogue(
+                            &acc[(h * HALF + i) * NB..][..NB],
+                            &self.bias[nb * NB..],
+                            res,
+                            relu,
+                            &mut rows[o..o + NB],
+                        );
+                    }
+                }
+            };
+            if gathered {
+                // Gather each block's rows once, then run every panel over it.
+                for pair in halves.chunks(2) {
+                    for (h, &(y, x0)) in pair.iter().enumerate() {
+                        self.gather_half(x, bi, y, x0, wo, kdim, &mut scratch[h * HALF * kdim..(h + 1) * HALF * kdim]);
+                    }
+                    let base = [0, if pair.len() == 2 { HALF * kdim } else { 0 }];
+                    let a = BlockA { a: &scratch, base, lda: kdim, taps: &taps, k: kdim };
+                    for nb in 0..n_blocks {
+                        T::block(isa, &a, &self.panels[nb * plen..(nb + 1) * plen], &mut acc);
+                        emit(pair, nb, &acc, rows);
+                    }
+                }
+            } else {
+                // Panel-major: each panel stays in cache over all blocks of the chunk.
+                let base_of = |y: usize, x0: usize| bi * plane_in + (y * stride * wp_in + x0 * stride) * cs_in;
+                for nb in 0..n_blocks {
+                    let panel = &self.panels[nb * plen..(nb + 1) * plen];
+                    for pair in halves.chunks(2) {
+                        let b0 = base_of(pair[0].0, pair[0].1);
+                        let b1 = pair.get(1).map_or(b0, |&(y, x0)| base_of(y, x0));
+                        let a = BlockA { a: x.data(), base: [b0, b1], lda: stride * cs_in, taps: &taps, k: kdim };
+                        T::block(isa, &a, panel, &mut acc);
+                        emit(pair, nb, &acc, rows);
+                    }
+                }
+            }
+        });
+        out
+    }
+
+    /// Gathers the 16 rows of one half-block of the stem: for output pixel `(y, x)`, the
+    /// `k × k × cin` input values under the kernel, kernel row by kernel row (each a contiguous
+    /// run of `k·cin` values in NHWC), then zeros up to `kdim`.
+    #[allow(clippy::too_many_arguments)]
+    fn gather_half(&self, x: &Act<T>, bi: usize, y: usize, x0: usize, wo: usize, kdim: usize, dst: &mut [T]) {
+        let run = self.k * self.cin;
+        let data = x.data();
+        for i in 0..HALF {
+            let row = &mut dst[i * kdim..(i + 1) * kdim];
+            if x0 + i >= wo {
+                row.fill(T::default());
+                continue;
+            }
+            for kh in 0..self.k {
+                // Padded input pixel (y·s + kh, (x0 + i)·s): the border is `pad` wide.
+                let src = bi * x.plane() + ((y * self.stride + kh) * x.wp() + (x0 + i) * self.stride) * self.cin;
+                row[kh * run..(kh + 1) * run].copy_from_slice(&data[src..src + run]);
+            }
+            row[self.k * run..].fill(T::default());
+        }
+    }
+}

@@ -1,0 +1,172 @@
+//! The NHWC inference path of the two ResNet trunks (`--conv-backend nhwc`, the default).
+//!
+//! Activations stay NHWC from the stem to layer4, in zero-bordered buffers ([`Act`]) whose
+//! channel count is padded to a multiple of 32. Every convolution is then a sum of shifted
+//! GEMMs over that buffer (no im2col; only the 7×7 stem gathers its rows), run as 32 × 32
+//! blocks by [`crate::kernels`], with bias, residual and ReLU applied to each block while it
+//! is in cache and written straight into the next layer's buffer. BatchNorm is folded and the
+//! weights are packed once, when the trunks are built. Pooling to the fusion anchors and the
+//! bilinear upsampling of the fused residuals run in the same layout, so the only layout
+//! changes are the network's inputs (NCHW → NHWC) and the final LiDAR feature (NHWC → NCHW,
+//! 8 × 8 pixels).
+//!
+//! Two precisions ([`Precision`]): `fp32` (AVX-512, equal to the candle path to rounding) and
+//! `bf16` (bf16 weights and activations, f32 accumulation on AMX tiles). The candle path
+//! ([`ConvBackend::Candle`]) remains for training and for bisecting.
+
+mod act;
+mod conv;
+mod ops;
+mod trunk;
+
+#[cfg(test)]
+mod tests;
+
+use std::{fmt, str::FromStr};
+
+pub use act::{Act, ActPool};
+pub use conv::PackedConv;
+pub use ops::{add_upsampled, avg_pool_to, maxpool_3x3_s2};
+pub use trunk::{FastResNet, FastTrunks, TrunkPair};
+
+use crate::kernels::{self, Bf16, BlockA, Isa, MB, NB};
+
+/// Numeric precision of the NHWC trunks.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32 weights and activations (AVX-512 when available).
+    #[default]
+    Fp32,
+    /// bf16 weights and activations with f32 accumulation, on AMX tiles. Falls back to fp32
+    /// (with a log line) where the CPU or kernel has no AMX.
+    Bf16,
+}
+
+impl Precision {
+    /// The name used by flags, metrics and `GetModelInfo`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "fp32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
+impl fmt::Display for Precision {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "fp32" | "f32" => Ok(Precision::Fp32),
+            "bf16" => Ok(Precision::Bf16),
+            _ => Err(format!("unknown precision {s:?} (expected fp32 or bf16)")),
+        }
+    }
+}
+
+/// Which implementation runs the trunk convolutions at inference.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ConvBackend {
+    /// This module's NHWC path.
+    #[default]
+    Nhwc,
+    /// candle's `conv2d` on NCHW tensors (the differentiable path training uses).
+    Candle,
+}
+
+impl ConvBackend {
+    /// The name used by flags and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            ConvBackend::Nhwc => "nhwc",
+            ConvBackend::Candle => "candle",
+        }
+    }
+}
+
+impl fmt::Display for ConvBackend {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for ConvBackend {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "nhwc" => Ok(ConvBackend::Nhwc),
+            "candle" => Ok(ConvBackend::Candle),
+            _ => Err(format!("unknown conv backend {s:?} (expected nhwc or candle)")),
+        }
+    }
+}
+
+/// An element type of the NHWC path, with its kernels.
+pub trait Elem: Copy + Default + PartialEq + Send + Sync + fmt::Debug + 'static {
+    /// The precision this element type realises.
+    const PRECISION: Precision;
+    /// Rounds from f32.
+    fn from_f32(v: f32) -> Self;
+    /// Widens to f32.
+    fn to_f32(self) -> f32;
+    /// Packs weights `[taps][k][n]` into kernel panels.
+    fn pack(w: &[f32], taps: usize, k: usize, n: usize) -> Vec<Self>;
+    /// One 32 × 32 block (see [`kernels::BlockA`]).
+    fn block(isa: Isa, a: &BlockA<'_, Self>, panel: &[Self], acc: &mut [f32; MB * NB]);
+    /// Bias + residual + optional ReLU for one output row of a block.
+    fn epilogue(acc: &[f32], bias: &[f32], res: Option<&[Self]>, relu: bool, out: &mut [Self]);
+}
+
+impl Elem for f32 {
+    const PRECISION: Precision = Precision::Fp32;
+    #[inline(always)]
+    fn from_f32(v: f32) -> Self {
+        v
+    }
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        self
+    }
+    fn pack(w: &[f32], taps: usize, k: usize, n: usize) -> Vec<Self> {
+        kernels::pack_f32(w, taps, k, n)
+    }
+    fn block(isa: Isa, a: &BlockA<'_, Self>, panel: &[Self], acc: &mut [f32; MB * NB]) {
+        kernels::f32_block(isa, a, panel, acc)
+    }
+    fn epilogue(acc: &[f32], bias: &[f32], res: Option<&[Self]>, relu: bool, out: &mut [Self]) {
+        kernels::epilogue_f32(acc, bias, res, relu, out)
+    }
+}
+
+impl Elem for Bf16 {
+    const PRECISION: Precision = Precision::Bf16;
+    #[inline(always)]
+    fn from_f32(v: f32) -> Self {
+        Bf16::from_f32(v)
+    }
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        Bf16::to_f32(self)
+    }
+    fn pack(w: &[f32], taps: usize, k: usize, n: usize) -> Vec<Self> {
+        kernels::pack_bf16(w, taps, k, n)
+    }
+    fn block(isa: Isa, a: &BlockA<'_, Self>, panel: &[Self], acc: &mut [f32; MB * NB]) {
+        kernels::bf16_block(isa, a, panel, acc)
+    }
+    fn epilogue(acc: &[f32], bias: &[f32], res: Option<&[Self]>, relu: bool, out: &mut [Self]) {
+        kernels::epilogue_bf16(acc, bias, res, relu, out)
+    }
+}
+
+/// Rounds `c` up to the channel granularity of the NHWC buffers.
+pub(crate) fn padded_channels(c: usize) -> usize {
+    c.div_ceil(kernels::K_ALIGN) * kernels::K_ALIGN
+}

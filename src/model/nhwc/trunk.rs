@@ -1,0 +1,158 @@
+//! The two ResNet trunks on the NHWC path, built from the candle trunks' (folded) weights.
+
+use std::sync::Arc;
+
+use candle_core::{Result, Tensor};
+
+use super::{Act, ActPool, Elem, PackedConv, Precision, maxpool_3x3_s2};
+use crate::kernels::{self, Bf16, Isa};
+use crate::model::layers::ConvBn;
+use crate::model::resnet::ResNet;
+
+/// One `BasicBlock` with packed weights.
+#[derive(Clone, Debug)]
+struct FastBlock<T> {
+    conv1: PackedConv<T>,
+    conv2: PackedConv<T>,
+    downsample: Option<PackedConv<T>>,
+}
+
+/// A ResNet trunk (stem, then four stages) on the NHWC path, with its buffer pool.
+#[derive(Debug)]
+pub struct FastResNet<T> {
+    stem: PackedConv<T>,
+    stem_pad: usize,
+    layers: Vec<Vec<FastBlock<T>>>,
+    isa: Isa,
+    pool: Arc<ActPool<T>>,
+}
+
+fn pack<T: Elem>(c: &ConvBn, gather: bool) -> Result<PackedConv<T>> {
+    let (w, b, stride, pad) = c.folded()?;
+    let (cout, cin, k, _) = w.dims4()?;
+    let w = w.flatten_all()?.to_vec1::<f32>()?;
+    let b = b.to_vec1::<f32>()?;
+    Ok(PackedConv::new(&w, &b, (cout, cin, k), stride, pad, gather))
+}
+
+impl<T: Elem> FastResNet<T> {
+    /// Packs `trunk` (BatchNorm folded on the way if it is not already) for kernel `isa`.
+    pub fn from_resnet(trunk: &ResNet, isa: Isa) -> Result<Self> {
+        let (_, _, _, stem_pad) = trunk.stem_conv().folded()?;
+        let stem = pack(trunk.stem_conv(), true)?;
+        let layers = trunk
+            .blocks()
+            .iter()
+            .map(|stage| {
+                stage
+                    .iter()
+                    .map(|b| {
+                        let (c1, c2, ds) = b.convs();
+                        Ok(FastBlock {
+                            conv1: pack(c1, false)?,
+                            conv2: pack(c2, false)?,
+                            downsample: ds.map(|d| pack(d, false)).transpose()?,
+                        })
+                    })
+                    .collect::<Result<Vec<_>>>()
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { stem, stem_pad, layers, isa, pool: Arc::new(ActPool::new()) })
+    }
+
+    /// The kernel the trunk runs on.
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// Stem: NCHW f32 input `[B, C, H, W]` → conv 7×7/2 + BN + ReLU, NHWC.
+    pub fn stem(&self, x: &Tensor) -> Result<Act<T>> {
+        let dims = x.dims4()?;
+        let v = x.flatten_all()?.to_vec1::<f32>()?;
+        let input = Act::from_nchw(Some(&self.pool), &v, dims, dims.1, self.stem_pad);
+        Ok(self.stem.forward(self.isa, &input, None, true, Some(&self.pool)))
+    }
+
+    /// Stage `i` (0-based): stage 0 is the max-pool then layer1; stages 1..3 are layer2..4.
+    pub fn stage(&self, i: usize, x: Act<T>) -> Act<T> {
+        let pool = Some(&self.pool);
+        let mut x = if i == 0 { maxpool_3x3_s2(&x, pool) } else { x };
+        for b in &self.layers[i] {
+            let y = b.conv1.forward(self.isa, &x, None, true, pool);
+            x = match &b.downsample {
+                Some(d) => {
+                    let sc = d.forward(self.isa, &x, None, false, pool);
+                    b.conv2.forward(self.isa, &y, Some(&sc), true, pool)
+                }
+                None => b.conv2.forward(self.isa, &y, Some(&x), true, pool),
+            };
+        }
+        x
+    }
+
+    /// The buffer pool (the fusion stages allocate from it too).
+    pub fn pool(&self) -> &Arc<ActPool<T>> {
+        &self.pool
+    }
+}
+
+/// The image and LiDAR trunks of one model at one precision.
+#[derive(Debug)]
+pub struct TrunkPair<T> {
+    /// Camera trunk.
+    pub image: FastResNet<T>,
+    /// LiDAR trunk.
+    pub lidar: FastResNet<T>,
+}
+
+/// Both trunks, at the precision that runs.
+#[derive(Debug)]
+pub enum FastTrunks {
+    /// f32 (AVX-512 or portable kernels).
+    F32(TrunkPair<f32>),
+    /// bf16 on AMX tiles.
+    Bf16(TrunkPair<Bf16>),
+}
+
+impl FastTrunks {
+    /// Packs both trunks at `precision`. bf16 needs AMX: without it the f32 path is built and a
+    /// warning says so.
+    pub fn build(image: &ResNet, lidar: &ResNet, precision: Precision) -> Result<Self> {
+        let caps = kernels::caps();
+        match precision {
+            Precision::Bf16 if caps.amx_bf16 => Ok(Self::Bf16(TrunkPair {
+                image: FastResNet::from_resnet(image, Isa::Amx)?,
+                lidar: FastResNet::from_resnet(lidar, Isa::Amx)?,
+            })),
+            _ => {
+                if precision == Precision::Bf16 {
+                    tracing::warn!(
+                        "bf16 requested but this CPU or kernel offers no AMX tiles: the trunks run in fp32 ({})",
+                        kernels::f32_isa().name()
+                    );
+                }
+                let isa = kernels::f32_isa();
+                Ok(Self::F32(TrunkPair {
+                    image: FastResNet::from_resnet(image, isa)?,
+                    lidar: FastResNet::from_resnet(lidar, isa)?,
+                }))
+            }
+        }
+    }
+
+    /// The precision that runs.
+    pub fn precision(&self) -> Precision {
+        match self {
+            Self::F32(_) => Precision::Fp32,
+            Self::Bf16(_) => Precision::Bf16,
+        }
+    }
+
+    /// The kernel that runs.
+    pub fn isa(&self) -> Isa {
+        match self {
+            Self::F32(p) => p.image.isa(),
+            Self::Bf16(p) => p.image.isa(),
+        }
+    }
+}
