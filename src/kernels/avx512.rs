@@ -74,3 +74,13 @@ pub(super) fn epilogue_bf16(acc: &[f32], bias: &[f32], res: Option<&[Bf16]>, rel
     // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
     unsafe { epilogue_bf16_avx512(acc, bias, res, relu, out) }
 }
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn scan_head_avx512(h: &super::scan::ScanHead<'_>, l: usize, state: &mut [f32], out: &mut [f32]) {
+    super::scan::scan_head_body(h, l, state, out)
+}
+
+pub(super) fn scan_head(h: &super::scan::ScanHead<'_>, l: usize, state: &mut [f32], out: &mut [f32]) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { scan_head_avx512(h, l, state, out) }
+}

@@ -16,6 +16,7 @@
 
 pub mod bf16;
 mod portable;
+pub mod scan;
 
 #[cfg(target_arch = "x86_64")]
 mod amx;

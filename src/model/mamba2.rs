@@ -108,15 +108,103 @@ impl Mamba2 {
         &self.dims
     }
 
-    /// Forward over `u`: `[B, L, d_model]` → `[B, L, d_model]`, with the chunked SSD scan.
+    /// Inference over `u`: `[B, L, d_model]` → `[B, L, d_model]`. On f32 inputs the conv, the
+    /// recurrence, the gate and the norm run as one host pass ([`Mamba2::forward_scan`]);
+    /// otherwise the chunked SSD.
     pub fn forward(&self, u: &Tensor) -> Result<Tensor> {
+        self.forward_t(u, false)
+    }
+
+    /// Forward in training (`train`: the differentiable chunked SSD and norm) or inference
+    /// mode. Mamba2 has no dropout, so the two compute the same values.
+    pub fn forward_t(&self, u: &Tensor, train: bool) -> Result<Tensor> {
+        if !train && u.dtype() == DType::F32 {
+            return self.forward_scan(u);
+        }
+        self.forward_impl(u, false, train)
+    }
+
+    /// The chunked-SSD forward (the differentiable form training runs), at inference.
+    pub fn forward_ssd(&self, u: &Tensor) -> Result<Tensor> {
         self.forward_impl(u, false, false)
     }
 
-    /// Forward in training (`train`: differentiable norm) or inference mode. Mamba2 has no
-    /// dropout, so the two compute the same values.
-    pub fn forward_t(&self, u: &Tensor, train: bool) -> Result<Tensor> {
-        self.forward_impl(u, false, train)
+    /// Inference with the recurrence on the host in f32, parallel over heads: the projections
+    /// are candle matmuls, everything between them one pass over plain slices.
+    pub fn forward_scan(&self, u: &Tensor) -> Result<Tensor> {
+        use rayon::prelude::*;
+        let Mamba2Dims { d_inner, nheads, headdim, d_state, ngroups, conv_dim, d_conv, .. } = self.dims;
+        let (b, l, _) = u.dims3()?;
+        let in_dim = self.dims.in_proj_dim();
+        let zxbcdt = self.in_proj.forward(u)?.flatten_all()?.to_vec1::<f32>()?;
+        let vec = |t: &Tensor| -> Result<Vec<f32>> { t.contiguous()?.flatten_all()?.to_vec1::<f32>() };
+        let (conv_w, conv_b, dt_bias) = (vec(&self.conv_w)?, vec(&self.conv_b)?, vec(&self.dt_bias)?);
+        let a: Vec<f32> = vec(&self.a_log)?.iter().map(|v| -v.exp()).collect();
+        let (dskip, norm_w) = (vec(&self.d)?, vec(&self.norm_w)?);
+        let hg = nheads / ngroups;
+        let mut y = vec![0f32; b * l * d_inner];
+        for bi in 0..b {
+            let rows = &zxbcdt[bi * l * in_dim..(bi + 1) * l * in_dim];
+            // Causal depthwise conv (K taps, left zero padding) + bias + SiLU over [x | B | C].
+            let mut xbc = vec![0f32; l * conv_dim];
+            xbc.par_chunks_mut(conv_dim).enumerate().for_each(|(t, out)| {
+                out.copy_from_slice(&conv_b);
+                for k in 0..d_conv {
+                    // Tap k reads step t − (K − 1) + k.
+                    let Some(src_t) = (t + k).checked_sub(d_conv - 1) else { continue };
+                    let src = &rows[src_t * in_dim + d_inner..src_t * in_dim + d_inner + conv_dim];
+                    let w = &conv_w[k * conv_dim..(k + 1) * conv_dim];
+                    for ((o, s), w) in out.iter_mut().zip(src).zip(w) {
+                        *o += s * w;
+                    }
+                }
+                for o in out.iter_mut() {
+                    *o = silu(*o);
+                }
+            });
+            let dt: Vec<f32> = (0..l * nheads)
+                .map(|i| softplus_f32(rows[(i / nheads) * in_dim + d_inner + conv_dim + i % nheads] + dt_bias[i % nheads]))
+                .collect();
+            // The recurrence, one head per task: yh[h][t][p].
+            let mut yh = vec![0f32; nheads * l * headdim];
+            yh.par_chunks_mut(l * headdim).enumerate().for_each(|(h, out)| {
+                let g = h / hg;
+                let head = crate::kernels::scan::ScanHead {
+                    xbc: &xbc,
+                    stride: conv_dim,
+                    x_off: h * headdim,
+                    b_off: d_inner + g * d_state,
+                    c_off: d_inner + ngroups * d_state + g * d_state,
+                    dt: &dt,
+                    dt_stride: nheads,
+                    dt_off: h,
+                    a: a[h],
+                    d: dskip[h],
+                    p: headdim,
+                    n: d_state,
+                };
+                let mut state = vec![0f32; headdim * d_state];
+                crate::kernels::scan::scan_head(&head, l, &mut state, out);
+            });
+            // Gate with SiLU(z), then RMSNorm per group of d_inner / G, times the norm weight.
+            let gsize = d_inner / ngroups;
+            y[bi * l * d_inner..(bi + 1) * l * d_inner].par_chunks_mut(d_inner).enumerate().for_each(|(t, out)| {
+                let z = &rows[t * in_dim..t * in_dim + d_inner];
+                for (i, o) in out.iter_mut().enumerate() {
+                    let (h, pi) = (i / headdim, i % headdim);
+                    *o = yh[(h * l + t) * headdim + pi] * silu(z[i]);
+                }
+                for (grp, w) in out.chunks_mut(gsize).zip(norm_w.chunks(gsize)) {
+                    let ms = grp.iter().map(|v| v * v).sum::<f32>() / gsize as f32;
+                    let r = 1.0 / (ms + 1e-5).sqrt();
+                    for (v, w) in grp.iter_mut().zip(w) {
+                        *v *= r * w;
+                    }
+                }
+            });
+        }
+        let y = Tensor::from_vec(y, (b, l, d_inner), u.device())?;
+        self.out_proj.forward(&y)
     }
 
     /// The same forward with the sequential recurrence instead of SSD (reference; slow,
@@ -170,6 +258,18 @@ impl Mamba2 {
         };
         self.out_proj.forward(&y)
     }
+}
+
+/// `x·sigmoid(x)`.
+#[inline(always)]
+fn silu(x: f32) -> f32 {
+    x / (1.0 + (-x).exp())
+}
+
+/// `log(1 + eˣ)`, stable for large |x| (as `F.softplus`, which switches to `x` above 20).
+#[inline(always)]
+fn softplus_f32(x: f32) -> f32 {
+    if x > 20.0 { x } else { x.exp().ln_1p() }
 }
 
 /// The SSM scan `y = SSM(x, dt, A, B, C)` (without the D skip), chunked SSD as in mamba_ssm's
@@ -391,6 +491,10 @@ mod tests {
         let yr = m.forward_reference(&u).unwrap();
         let err = crate::model::layers::max_abs_diff(&y, &yr).unwrap();
         assert!(err < 1e-4, "module err {err}");
+        // The differentiable SSD form (training) computes the same values.
+        let ys = m.forward_t(&u, true).unwrap();
+        let err = crate::model::layers::max_abs_diff(&ys, &yr).unwrap();
+        assert!(err < 1e-4, "SSD module err {err}");
         // Causality: changing a later token must not change earlier outputs.
         let u2 = Tensor::cat(&[u.narrow(1, 0, 30).unwrap(), (u.narrow(1, 30, 15).unwrap() * 3.0).unwrap()], 1).unwrap();
         let y2 = m.forward(&u2).unwrap();
@@ -413,12 +517,13 @@ mod tests {
             let m = Mamba2::new(d, &cfg, vb).unwrap();
             let mut rng = Prng::new(4);
             let u = randn(&mut rng, &[1, l, d], 0.0, 1.0);
-            let y = m.forward(&u).unwrap();
             let yr = m.forward_reference(&u).unwrap();
             let scale = yr.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-            let err = crate::model::layers::max_abs_diff(&y, &yr).unwrap();
-            eprintln!("Mamba2 d={d} L={l} Q={}: max |y| {scale:.3}, max abs err {err:.2e}", cfg.chunk_size);
-            assert!(err <= 2e-5 * scale.max(1.0), "d={d} L={l}: {err}");
+            for (form, y) in [("scan", m.forward(&u).unwrap()), ("ssd", m.forward_ssd(&u).unwrap())] {
+                let err = crate::model::layers::max_abs_diff(&y, &yr).unwrap();
+                eprintln!("Mamba2 {form} d={d} L={l} Q={}: max |y| {scale:.3}, max abs err {err:.2e}", cfg.chunk_size);
+                assert!(err <= 2e-5 * scale.max(1.0), "{form} d={d} L={l}: {err}");
+            }
         }
     }
 
