@@ -37,6 +37,16 @@ pub struct ServeConfig {
     #[arg(long, env = "DRAMA_SEED", default_value_t = 0)]
     pub seed: u64,
 
+    /// Precision of the network's trunks: `fp32` (AVX-512, equal to the plain path to rounding) or `bf16`
+    /// (AMX tiles; falls back to fp32, with a warning, where the CPU or kernel has none).
+    #[arg(long, env = "DRAMA_PRECISION", default_value = "fp32")]
+    pub precision: crate::model::Precision,
+
+    /// Implementation of the trunk convolutions: `nhwc` (the fast path) or `candle` (the plain path, kept to
+    /// bisect regressions).
+    #[arg(long, env = "DRAMA_CONV_BACKEND", default_value = "nhwc")]
+    pub conv_backend: crate::model::ConvBackend,
+
     /// Largest request accepted, in bytes: the REST body limit and the gRPC message limit.
     #[arg(long, env = "DRAMA_MAX_REQUEST_BYTES", default_value_t = 64 * 1024 * 1024)]
     pub max_request_bytes: usize,

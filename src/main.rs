@@ -201,6 +201,12 @@ enum ModelCommand {
         input: PathBuf,
         #[arg(long)]
         output: PathBuf,
+        /// Trunk precision (`fp32`, `bf16`).
+        #[arg(long, env = "DRAMA_PRECISION", default_value = "fp32")]
+        precision: drama::model::Precision,
+        /// Trunk convolution implementation (`nhwc`, `candle`).
+        #[arg(long, env = "DRAMA_CONV_BACKEND", default_value = "nhwc")]
+        conv_backend: drama::model::ConvBackend,
     },
 }
 
@@ -247,8 +253,9 @@ fn model(what: ModelCommand) -> anyhow::Result<ExitCode> {
     let out = match what {
         ModelCommand::Info { variant } => cli::info(&variant)?,
         ModelCommand::Init { variant, out, seed } => cli::init(&variant, seed, &out)?,
-        ModelCommand::Run { variant, weights, input, output } => {
-            cli::run(&variant, weights.as_deref(), &input, &output)?
+        ModelCommand::Run { variant, weights, input, output, precision, conv_backend } => {
+            let cfg = drama::model::ModelConfig::variant(&variant)?;
+            cli::run_with_config(&cfg, weights.as_deref(), &input, &output, conv_backend, precision)?
         }
     };
     println!("{}", serde_json::to_string_pretty(&out)?);

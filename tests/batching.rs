@@ -17,7 +17,7 @@ use drama::{
 use tonic::Code;
 
 async fn start_model(cfg: ServeConfig) -> Running {
-    let model = ModelPlanner::load(small_serving_config("drama").unwrap(), None, 7).unwrap();
+    let model = ModelPlanner::load(small_serving_config("drama").unwrap(), None, 7, Default::default()).unwrap();
     let mut planners = Planners::builtin();
     planners.push(Arc::new(model));
     let planners = Planners::new(planners, "drama").unwrap();
@@ -32,7 +32,7 @@ fn requests(n: usize) -> Vec<pb::PlanRequest> {
             let mut r = base.clone();
             r.request_id = format!("req-{i}");
             let ego = r.scene.as_mut().unwrap().ego.as_mut().unwrap();
-            ego.velocity = Some(pb::Vector2 { x: 2.0 + i as f64, y: 0.0 });
+            ego.velocity = Some(pb::Vector2 { x: 2.0 + (i % 24) as f64, y: 0.0 });
             r
         })
         .collect()
@@ -46,7 +46,29 @@ async fn start_single_worker() -> Running {
     start_model(cfg).await
 }
 
-/// Sends `reqs` at once, so they keep the worker busy (~90 ms each); then waits until they are queued.
+/// The median wall time of one warm request on an idle server, measured with three plans: the tests below
+/// size their busy work from it instead of assuming how fast this machine (or the network's kernels) are.
+async fn one_request_time(
+    client: &pb::planner_service_client::PlannerServiceClient<tonic::transport::Channel>,
+    req: &pb::PlanRequest,
+) -> Duration {
+    let mut times = Vec::new();
+    for _ in 0..3 {
+        let t0 = std::time::Instant::now();
+        client.clone().plan(req.clone()).await.expect("a warm request succeeds");
+        times.push(t0.elapsed());
+    }
+    times.sort();
+    times[1]
+}
+
+/// Requests that keep a single worker busy for at least `busy` (never fewer than 3, never more than the default
+/// queue can hold), given the time of one.
+fn busy_count(one: Duration, busy: Duration) -> usize {
+    ((busy.as_secs_f64() / one.as_secs_f64().max(1e-4)).ceil() as usize).clamp(3, 48)
+}
+
+/// Sends `reqs` at once, so they keep the worker busy; then waits until they are queued.
 async fn occupy(
     client: &pb::planner_service_client::PlannerServiceClient<tonic::transport::Channel>,
     reqs: &[pb::PlanRequest],
@@ -193,17 +215,19 @@ async fn a_full_queue_is_refused_with_429_and_nothing_else_fails() {
 #[tokio::test]
 async fn deadlines_are_honoured_without_running_expired_work() {
     let running = start_single_worker().await;
-    let reqs = requests(6);
     let client = grpc(&running).await;
-    // Keep the worker busy, then queue requests whose deadline passes while they wait.
-    let busy = occupy(&client, &reqs[..4]).await;
-    // Three requests, each with a 150 ms deadline set a different way, queued behind ~4 x 90 ms of work.
-    let mut short = tonic::Request::new(reqs[4].clone());
+    let one = one_request_time(&client, &requests(1)[0]).await;
+    // Keep the worker busy for at least four deadlines, then queue requests whose deadline passes while they wait.
+    let n = busy_count(one, Duration::from_millis(800));
+    let reqs = requests(n + 2);
+    let busy = occupy(&client, &reqs[..n]).await;
+    // Three requests, each with a 150 ms deadline set a different way, queued behind >= 800 ms of work.
+    let mut short = tonic::Request::new(reqs[n].clone());
     short.set_timeout(Duration::from_millis(150));
     let mut c = client.clone();
     let by_grpc = tokio::spawn(async move { c.plan(short).await });
     let http_url = url(&running, "/v1/plan");
-    let body = to_json(&reqs[5]);
+    let body = to_json(&reqs[n + 1]);
     let by_header = tokio::spawn(async move {
         http()
             .post(http_url)
@@ -213,7 +237,7 @@ async fn deadlines_are_honoured_without_running_expired_work() {
             .send()
             .await
     });
-    let mut field = reqs[5].clone();
+    let mut field = reqs[n + 1].clone();
     field.options.as_mut().unwrap().timeout_ms = 150;
     let mut c = client.clone();
     let by_field = tokio::spawn(async move { c.plan(field).await });
@@ -229,10 +253,11 @@ async fn deadlines_are_honoured_without_running_expired_work() {
     for b in busy {
         b.await.unwrap().expect("the busy requests succeed");
     }
-    // Only the 4 busy requests (and the warm-up) ran: the expired ones never reached the network.
-    tokio::time::sleep(Duration::from_millis(50)).await;
+    // Only the busy requests (and the warm-up and the 3 measured ones) ran: the expired ones never reached the
+    // network.
+    tokio::time::sleep(one).await;
     let text = metrics_text(&running).await;
-    assert_eq!(metric(&text, r#"drama_batch_size_sum{planner="drama"}"#), 5.0);
+    assert_eq!(metric(&text, r#"drama_batch_size_sum{planner="drama"}"#), (n + 4) as f64);
     running.shutdown();
     running.wait().await.unwrap();
 }
@@ -240,13 +265,15 @@ async fn deadlines_are_honoured_without_running_expired_work() {
 #[tokio::test]
 async fn cancelled_requests_are_not_run() {
     let running = start_single_worker().await;
-    let reqs = requests(8);
     let client = grpc(&running).await;
-    let busy = occupy(&client, &reqs[..3]).await;
-    // Five clients give up while their requests wait in the queue behind ~3 x 90 ms of work.
+    let one = one_request_time(&client, &requests(1)[0]).await;
+    let n = busy_count(one, Duration::from_millis(800));
+    let reqs = requests(n + 5);
+    let busy = occupy(&client, &reqs[..n]).await;
+    // Five clients give up while their requests wait in the queue behind >= 800 ms of work.
     let waiting: Vec<_> = reqs
         .iter()
-        .skip(3)
+        .skip(n)
         .cloned()
         .map(|r| {
             let mut c = client.clone();
@@ -260,13 +287,14 @@ async fn cancelled_requests_are_not_run() {
     for b in busy {
         b.await.unwrap().expect("the busy requests succeed");
     }
-    tokio::time::sleep(Duration::from_millis(100)).await;
+    tokio::time::sleep(2 * one).await;
     let text = metrics_text(&running).await;
-    // The warm-up batch ran too.
-    let ran = metric(&text, r#"drama_batch_size_sum{planner="drama"}"#) - 1.0;
+    // The warm-up batch and the 3 measured requests ran too.
+    let ran = metric(&text, r#"drama_batch_size_sum{planner="drama"}"#) - 4.0;
     let cancelled = metric(&text, r#"drama_rejections_total{reason="cancelled"}"#);
-    assert_eq!(ran + cancelled, 8.0, "every request either ran or was dropped: ran {ran}, cancelled {cancelled}");
-    assert_eq!(ran, 3.0, "a cancelled request ran");
+    let total = (n + 5) as f64;
+    assert_eq!(ran + cancelled, total, "every request either ran or was dropped: ran {ran}, cancelled {cancelled}");
+    assert_eq!(ran, n as f64, "a cancelled request ran");
     assert_eq!(cancelled, 5.0);
     running.shutdown();
     running.wait().await.unwrap();
@@ -276,12 +304,14 @@ async fn cancelled_requests_are_not_run() {
 async fn closed_http_connections_are_not_run() {
     use tokio::io::AsyncWriteExt;
     let running = start_single_worker().await;
-    let reqs = requests(5);
     let client = grpc(&running).await;
-    let busy = occupy(&client, &reqs[..3]).await;
-    // Two HTTP clients send a whole request, then hang up while it waits behind ~3 x 90 ms of work.
+    let one = one_request_time(&client, &requests(1)[0]).await;
+    let n = busy_count(one, Duration::from_millis(800));
+    let reqs = requests(n + 2);
+    let busy = occupy(&client, &reqs[..n]).await;
+    // Two HTTP clients send a whole request, then hang up while it waits behind >= 800 ms of work.
     let mut sockets = Vec::new();
-    for r in &reqs[3..] {
+    for r in &reqs[n..] {
         let body = to_json(r);
         let mut s = tokio::net::TcpStream::connect(running.http_addr).await.unwrap();
         let head = format!(
@@ -297,10 +327,10 @@ async fn closed_http_connections_are_not_run() {
     for b in busy {
         b.await.unwrap().expect("the busy requests succeed");
     }
-    tokio::time::sleep(Duration::from_millis(150)).await;
+    tokio::time::sleep(2 * one + Duration::from_millis(50)).await;
     let text = metrics_text(&running).await;
-    let ran = metric(&text, r#"drama_batch_size_sum{planner="drama"}"#) - 1.0;
-    assert_eq!(ran, 3.0, "a request whose connection closed still ran");
+    let ran = metric(&text, r#"drama_batch_size_sum{planner="drama"}"#) - 4.0;
+    assert_eq!(ran, n as f64, "a request whose connection closed still ran");
     assert_eq!(metric(&text, r#"drama_rejections_total{reason="cancelled"}"#), 2.0);
     running.shutdown();
     running.wait().await.unwrap();

@@ -18,38 +18,50 @@ pub(super) fn f32_block(a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; MB *
     unsafe { f32_block_avx512(a, panel, acc) }
 }
 
+/// Reduction steps per pass over the four register tiles: the panel slice they share
+/// (`KC × 32` f32 = 16 KiB) stays in L1 while all 32 rows use it.
+const KC: usize = 128;
+
 #[target_feature(enable = "avx512f")]
 unsafe fn f32_block_avx512(a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; MB * NB]) {
     let ap = a.a.as_ptr();
     let bp = panel.as_ptr();
+    let cp = acc.as_mut_ptr();
     let (k, lda) = (a.k, a.lda);
-    for sub in 0..MB / MR {
-        let h = sub * MR / HALF;
-        let r0 = (sub * MR) % HALF;
-        let mut c = [[_mm512_setzero_ps(); 2]; MR];
-        for (t, &off) in a.taps.iter().enumerate() {
-            // SAFETY: rows r0..r0+8 of half h for tap t are in bounds (checked by the caller);
-            // the panel of tap t spans [t·k·32, (t+1)·k·32).
-            unsafe {
-                let arow = ap.add(a.base[h] + off + r0 * lda);
-                let bt = bp.add(t * k * NB);
-                for kk in 0..k {
-                    let b0 = _mm512_loadu_ps(bt.add(kk * NB));
-                    let b1 = _mm512_loadu_ps(bt.add(kk * NB + 16));
+    acc.fill(0.0);
+    for (t, &off) in a.taps.iter().enumerate() {
+        for k0 in (0..k).step_by(KC) {
+            let k1 = (k0 + KC).min(k);
+            for sub in 0..MB / MR {
+                let h = sub * MR / HALF;
+                let r0 = (sub * MR) % HALF;
+                // SAFETY: rows r0..r0+8 of half h for tap t, columns k0..k1 < k, are in bounds
+                // (checked by the caller); the panel of tap t spans [t·k·32, (t+1)·k·32); the
+                // accumulator rows sub·8..sub·8+8 lie inside `acc` (32 × 32).
+                unsafe {
+                    let mut c = [[_mm512_setzero_ps(); 2]; MR];
                     for (i, ci) in c.iter_mut().enumerate() {
-                        let av = _mm512_set1_ps(*arow.add(i * lda + kk));
-                        ci[0] = _mm512_fmadd_ps(av, b0, ci[0]);
-                        ci[1] = _mm512_fmadd_ps(av, b1, ci[1]);
+                        let row = cp.add((sub * MR + i) * NB);
+                        ci[0] = _mm512_loadu_ps(row);
+                        ci[1] = _mm512_loadu_ps(row.add(16));
+                    }
+                    let arow = ap.add(a.base[h] + off + r0 * lda);
+                    let bt = bp.add(t * k * NB);
+                    for kk in k0..k1 {
+                        let b0 = _mm512_loadu_ps(bt.add(kk * NB));
+                        let b1 = _mm512_loadu_ps(bt.add(kk * NB + 16));
+                        for (i, ci) in c.iter_mut().enumerate() {
+                            let av = _mm512_set1_ps(*arow.add(i * lda + kk));
+                            ci[0] = _mm512_fmadd_ps(av, b0, ci[0]);
+                            ci[1] = _mm512_fmadd_ps(av, b1, ci[1]);
+                        }
+                    }
+                    for (i, ci) in c.iter().enumerate() {
+                        let row = cp.add((sub * MR + i) * NB);
+                        _mm512_storeu_ps(row, ci[0]);
+                        _mm512_storeu_ps(row.add(16), ci[1]);
                     }
                 }
-            }
-        }
-        for (i, ci) in c.iter().enumerate() {
-            let row = (sub * MR + i) * NB;
-            // SAFETY: row + 32 <= MB·NB, the length of `acc`.
-            unsafe {
-                _mm512_storeu_ps(acc.as_mut_ptr().add(row), ci[0]);
-                _mm512_storeu_ps(acc.as_mut_ptr().add(row + 16), ci[1]);
             }
         }
     }
@@ -83,4 +95,24 @@ fn scan_head_avx512(h: &super::scan::ScanHead<'_>, l: usize, state: &mut [f32], 
 pub(super) fn scan_head(h: &super::scan::ScanHead<'_>, l: usize, state: &mut [f32], out: &mut [f32]) {
     // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
     unsafe { scan_head_avx512(h, l, state, out) }
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn silu_inplace_avx512(v: &mut [f32]) {
+    super::math::silu_inplace_body(v)
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn mul_silu_avx512(y: &mut [f32], z: &[f32]) {
+    super::math::mul_silu_body(y, z)
+}
+
+pub(super) fn silu_inplace(v: &mut [f32]) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { silu_inplace_avx512(v) }
+}
+
+pub(super) fn mul_silu(y: &mut [f32], z: &[f32]) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { mul_silu_avx512(y, z) }
 }

@@ -15,6 +15,7 @@
 //! entry points [`f32_block`] and [`bf16_block`]; the callers never see a pointer.
 
 pub mod bf16;
+pub mod math;
 mod portable;
 pub mod scan;
 

@@ -55,8 +55,7 @@ pub(super) fn scan_head_body(h: &ScanHead<'_>, l: usize, state: &mut [f32], out:
             // Lane-wise partial sums over fixed-size chunks, so that the loop vectorises.
             let mut acc = [0f32; LANES];
             let (s_full, s_tail) = s.split_at_mut(full);
-            for ((sc, bc), cc) in
-                s_full.chunks_exact_mut(LANES).zip(bv.chunks_exact(LANES)).zip(cv.chunks_exact(LANES))
+            for ((sc, bc), cc) in s_full.chunks_exact_mut(LANES).zip(bv.chunks_exact(LANES)).zip(cv.chunks_exact(LANES))
             {
                 for j in 0..LANES {
                     sc[j] = decay * sc[j] + xs * bc[j];

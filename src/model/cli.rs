@@ -8,7 +8,7 @@ use candle_core::{DType, Device, Tensor};
 use serde_json::json;
 
 use crate::model::weights;
-use crate::model::{BatchNormMode, ModelConfig};
+use crate::model::{BatchNormMode, ConvBackend, ModelConfig, Precision};
 
 /// Seed used by `run` when no weights file is given (documented, so outputs are reproducible).
 pub const DEFAULT_SEED: u64 = 0;
@@ -50,21 +50,18 @@ pub fn init_with_config(cfg: &ModelConfig, seed: u64, out_path: &Path) -> Result
     }))
 }
 
-/// `drama model run --variant NAME [--weights FILE] --input IN --output OUT`: reads
-/// `camera_feature` `[B,3,256,1024]`, `lidar_feature` `[B,1,256,256]`, `status_feature`
-/// `[B,8]` from a safetensors file, runs the network (BN folded) and writes `trajectory`,
-/// `agent_states`, `agent_labels`, `bev_semantic_map`. Without weights the seeded
-/// initialisation with [`DEFAULT_SEED`] is used.
-pub fn run(variant: &str, weights_path: Option<&Path>, input: &Path, output: &Path) -> Result<serde_json::Value> {
-    run_with_config(&ModelConfig::variant(variant)?, weights_path, input, output)
-}
-
-/// [`run`] for an explicit configuration.
+/// `drama model run --variant NAME [--weights FILE] --input IN --output OUT [--precision P]
+/// [--conv-backend B]`: reads `camera_feature` `[B,3,256,1024]`, `lidar_feature` `[B,1,256,256]`,
+/// `status_feature` `[B,8]` from a safetensors file, runs the network (BN folded, trunks as
+/// asked) and writes `trajectory`, `agent_states`, `agent_labels`, `bev_semantic_map`. Without
+/// weights the seeded initialisation with [`DEFAULT_SEED`] is used.
 pub fn run_with_config(
     cfg: &ModelConfig,
     weights_path: Option<&Path>,
     input: &Path,
     output: &Path,
+    conv_backend: ConvBackend,
+    precision: Precision,
 ) -> Result<serde_json::Value> {
     let variant = cfg.variant.as_str();
     let cfg = cfg.clone();
@@ -83,6 +80,8 @@ pub fn run_with_config(
             )
         }
     };
+    let model = model.with_conv_backend(conv_backend, precision)?;
+    let runtime = model.trunk_runtime();
     let inputs = candle_core::safetensors::load(input, &dev)
         .with_context(|| format!("reading input tensors from {}", input.display()))?;
     let get = |name: &str| -> Result<Tensor> {
@@ -109,6 +108,7 @@ pub fn run_with_config(
         "weights_sha256": sha,
         "batch": camera.dim(0)?,
         "forward_ms": ms,
+        "trunks": runtime,
         "output": output.display().to_string(),
         "shapes": {
             "trajectory": out.trajectory.dims(),

@@ -158,12 +158,12 @@ impl Mamba2 {
                         *o += s * w;
                     }
                 }
-                for o in out.iter_mut() {
-                    *o = silu(*o);
-                }
+                crate::kernels::math::silu_inplace(out);
             });
             let dt: Vec<f32> = (0..l * nheads)
-                .map(|i| softplus_f32(rows[(i / nheads) * in_dim + d_inner + conv_dim + i % nheads] + dt_bias[i % nheads]))
+                .map(|i| {
+                    softplus_f32(rows[(i / nheads) * in_dim + d_inner + conv_dim + i % nheads] + dt_bias[i % nheads])
+                })
                 .collect();
             // The recurrence, one head per task: yh[h][t][p].
             let mut yh = vec![0f32; nheads * l * headdim];
@@ -190,10 +190,10 @@ impl Mamba2 {
             let gsize = d_inner / ngroups;
             y[bi * l * d_inner..(bi + 1) * l * d_inner].par_chunks_mut(d_inner).enumerate().for_each(|(t, out)| {
                 let z = &rows[t * in_dim..t * in_dim + d_inner];
-                for (i, o) in out.iter_mut().enumerate() {
-                    let (h, pi) = (i / headdim, i % headdim);
-                    *o = yh[(h * l + t) * headdim + pi] * silu(z[i]);
+                for (h, o) in out.chunks_exact_mut(headdim).enumerate() {
+                    o.copy_from_slice(&yh[(h * l + t) * headdim..(h * l + t + 1) * headdim]);
                 }
+                crate::kernels::math::mul_silu(out, z);
                 for (grp, w) in out.chunks_mut(gsize).zip(norm_w.chunks(gsize)) {
                     let ms = grp.iter().map(|v| v * v).sum::<f32>() / gsize as f32;
                     let r = 1.0 / (ms + 1e-5).sqrt();
@@ -258,12 +258,6 @@ impl Mamba2 {
         };
         self.out_proj.forward(&y)
     }
-}
-
-/// `x·sigmoid(x)`.
-#[inline(always)]
-fn silu(x: f32) -> f32 {
-    x / (1.0 + (-x).exp())
 }
 
 /// `log(1 + eˣ)`, stable for large |x| (as `F.softplus`, which switches to `x` above 20).

@@ -740,21 +740,42 @@ fn cli_init_and_run_small() {
     let inp = dir.join("in.safetensors");
     weights::save(&m, &inp).unwrap();
     let out = dir.join("out.safetensors");
-    let r = crate::model::cli::run_with_config(&cfg, Some(&w), &inp, &out).unwrap();
+    let r = crate::model::cli::run_with_config(
+        &cfg,
+        Some(&w),
+        &inp,
+        &out,
+        crate::model::ConvBackend::Nhwc,
+        crate::model::Precision::Fp32,
+    )
+    .unwrap();
     assert_eq!(r["batch"], 2);
     let o = candle_core::safetensors::load(&out, &Device::Cpu).unwrap();
     assert_eq!(o["trajectory"].dims(), &[2, 8, 3]);
     assert_eq!(o["agent_states"].dims(), &[2, 30, 5]);
     assert_eq!(o["agent_labels"].dims(), &[2, 30]);
     assert_eq!(o["bev_semantic_map"].dims(), &[2, 7, 32, 64]);
-    // Same as running the model on the seed-7 init directly.
+    // Same as running the model on the seed-7 init directly, with the same trunks.
     let t = weights::init(&cfg, 7).unwrap();
-    let d = build(&cfg, &t, BatchNormMode::Folded).forward(&c, &l, &s).unwrap();
+    let d = build(&cfg, &t, BatchNormMode::Folded)
+        .with_conv_backend(crate::model::ConvBackend::Nhwc, crate::model::Precision::Fp32)
+        .unwrap()
+        .forward(&c, &l, &s)
+        .unwrap();
     assert_eq!(max_abs_diff(&d.trajectory, &o["trajectory"]).unwrap(), 0.0);
     // Missing input tensor: clear error.
     m.remove("status_feature");
     weights::save(&m, &inp).unwrap();
-    let e = crate::model::cli::run_with_config(&cfg, None, &inp, &out).unwrap_err().to_string();
+    let e = crate::model::cli::run_with_config(
+        &cfg,
+        None,
+        &inp,
+        &out,
+        crate::model::ConvBackend::Candle,
+        crate::model::Precision::Fp32,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("status_feature"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -9,12 +9,21 @@ use sha2::{Digest, Sha256};
 use super::{ModelDescription, PlanError, PlanInput, Planner, PlannerInfo, PlannerNeeds};
 use crate::{
     features::{CAMERA_HEIGHT, CAMERA_WIDTH, LIDAR_SIZE, STATUS_LEN},
-    model::{BatchNormMode, DramaModel, ModelConfig, weights},
+    model::{BatchNormMode, ConvBackend, DramaModel, ModelConfig, Precision, weights},
     scene::{
         scoring::{PLAN_POSES, Trajectory},
         sensors::{DrivingCommand, EgoStatus},
     },
 };
+
+/// How the network's trunks run (see [`DramaModel::set_conv_backend`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Runtime {
+    /// Convolution implementation.
+    pub conv_backend: ConvBackend,
+    /// Requested precision.
+    pub precision: Precision,
+}
 
 /// A model variant served as a planner named after the variant.
 pub struct ModelPlanner {
@@ -25,8 +34,9 @@ pub struct ModelPlanner {
 
 impl ModelPlanner {
     /// Builds the planner for `cfg` from a weights file (safetensors or an official PyTorch/Lightning
-    /// checkpoint), or from the seeded initialisation when none is given. BatchNorm is folded for inference.
-    pub fn load(cfg: ModelConfig, weights_path: Option<&Path>, seed: u64) -> anyhow::Result<Self> {
+    /// checkpoint), or from the seeded initialisation when none is given. BatchNorm is folded for inference and the
+    /// trunks are set up as `runtime` asks.
+    pub fn load(cfg: ModelConfig, weights_path: Option<&Path>, seed: u64, runtime: Runtime) -> anyhow::Result<Self> {
         anyhow::ensure!(
             (cfg.camera_height, cfg.camera_width, cfg.lidar_height, cfg.lidar_width)
                 == (CAMERA_HEIGHT, CAMERA_WIDTH, LIDAR_SIZE, LIDAR_SIZE),
@@ -52,12 +62,18 @@ impl ModelPlanner {
                 (model, format!("seeded-init:{seed}"), sha)
             }
         };
+        let model = model.with_conv_backend(runtime.conv_backend, runtime.precision)?;
+        let rt = model.trunk_runtime();
+        tracing::info!(conv_backend = %rt.conv_backend, precision = %rt.precision, kernel = rt.isa, "model trunks");
         let desc = ModelDescription {
             variant: cfg.variant.clone(),
             parameters,
             weights_source,
             weights_sha256,
             config_json: serde_json::to_string(&cfg)?,
+            precision: rt.precision.to_string(),
+            conv_backend: rt.conv_backend.to_string(),
+            kernel: rt.isa.to_string(),
         };
         Ok(Self { model: Arc::new(model), desc, device })
     }
@@ -100,8 +116,9 @@ impl ModelPlanner {
         let camera = Tensor::from_vec(camera, (b, 3, CAMERA_HEIGHT, CAMERA_WIDTH), &self.device).map_err(internal)?;
         let lidar = Tensor::from_vec(lidar, (b, c, LIDAR_SIZE, LIDAR_SIZE), &self.device).map_err(internal)?;
         let status = Tensor::from_vec(status, (b, STATUS_LEN), &self.device).map_err(internal)?;
-        let out = self.model.forward(&camera, &lidar, &status).map_err(internal)?;
-        let rows: Vec<Vec<Vec<f32>>> = out.trajectory.to_vec3().map_err(internal)?;
+        // Only the trajectory: the BEV map and agent heads are not part of a plan.
+        let trajectory = self.model.forward_trajectory(&camera, &lidar, &status).map_err(internal)?;
+        let rows: Vec<Vec<Vec<f32>>> = trajectory.to_vec3().map_err(internal)?;
         rows.into_iter()
             .map(|poses| {
                 if poses.len() != PLAN_POSES {
@@ -142,7 +159,10 @@ impl Planner for ModelPlanner {
     fn info(&self) -> PlannerInfo {
         PlannerInfo {
             name: self.desc.variant.clone(),
-            description: format!("{} network in candle ({} parameters)", self.desc.variant, self.desc.parameters),
+            description: format!(
+                "{} network ({} parameters; trunks {} {} on {})",
+                self.desc.variant, self.desc.parameters, self.desc.conv_backend, self.desc.precision, self.desc.kernel
+            ),
             needs: PlannerNeeds { sensors: true, scoring: false, lidar_ground_plane: self.lidar_channels() == 2 },
             model: Some(self.desc.clone()),
             batches: true,

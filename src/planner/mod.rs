@@ -37,6 +37,12 @@ pub struct ModelDescription {
     pub weights_sha256: String,
     /// The model config as JSON.
     pub config_json: String,
+    /// Precision the trunks run at (`fp32`, `bf16`).
+    pub precision: String,
+    /// Trunk convolution implementation (`nhwc`, `candle`).
+    pub conv_backend: String,
+    /// Kernel instruction set of the trunks (`amx`, `avx512`, `portable`, `candle`).
+    pub kernel: String,
 }
 
 /// What a planner says about itself.
@@ -160,7 +166,8 @@ impl Planners {
                 None => crate::model::ModelConfig::variant(&cfg.model_variant)?,
             };
             let started = std::time::Instant::now();
-            let model = drama::ModelPlanner::load(model_cfg, cfg.weights.as_deref(), cfg.seed)?;
+            let runtime = drama::Runtime { conv_backend: cfg.conv_backend, precision: cfg.precision };
+            let model = drama::ModelPlanner::load(model_cfg, cfg.weights.as_deref(), cfg.seed, runtime)?;
             let info = model.info();
             tracing::info!(
                 planner = %info.name,

@@ -144,7 +144,7 @@ impl Metrics {
         .expect("valid metric");
         let build_info = GaugeVec::new(
             Opts::new("drama_build_info", "Build information and the served model; always 1."),
-            &["version", "model_variant", "weights_sha256"],
+            &["version", "model_variant", "weights_sha256", "precision", "conv_backend", "kernel"],
         )
         .expect("valid metric");
 
@@ -207,8 +207,18 @@ impl Metrics {
     }
 
     /// Sets the build-information series for the served model (`""` when there is none).
-    pub fn set_build_info(&self, model_variant: &str, weights_sha256: &str) {
-        self.build_info.with_label_values(&[env!("CARGO_PKG_VERSION"), model_variant, weights_sha256]).set(1.0);
+    pub fn set_build_info(&self, model: Option<&crate::planner::ModelDescription>) {
+        let field = |f: fn(&crate::planner::ModelDescription) -> &str| model.map_or("", f);
+        self.build_info
+            .with_label_values(&[
+                env!("CARGO_PKG_VERSION"),
+                field(|m| &m.variant),
+                field(|m| &m.weights_sha256),
+                field(|m| &m.precision),
+                field(|m| &m.conv_backend),
+                field(|m| &m.kernel),
+            ])
+            .set(1.0);
     }
 
     /// Records one finished request.

@@ -89,8 +89,7 @@ impl Service {
         let names: Vec<String> = planners.iter().map(|r| r.info.name.clone()).collect();
         let metrics = Metrics::new(&names);
         let model = planners.iter().find_map(|r| r.info.model.as_ref());
-        metrics
-            .set_build_info(model.map_or("", |m| m.variant.as_str()), model.map_or("", |m| m.weights_sha256.as_str()));
+        metrics.set_build_info(model);
         let cpu_threads = cfg.resolved_cpu_threads();
         let compute = cfg.workers.max(1) * cfg.resolved_threads_per_worker();
         if compute > crate::config::available_cores() {
@@ -332,7 +331,15 @@ impl Service {
                 ..self.inner.features.clone()
             });
             let sensors = valid.sensors;
-            let built = self.offload(move || builder.build(&sensors)).await?;
+            // The deadline holds during feature building too (the CPU pool can be backed up under load).
+            let built =
+                match tokio::time::timeout_at(deadline.into(), self.offload(move || builder.build(&sensors))).await {
+                    Ok(built) => built?,
+                    Err(_) => {
+                        self.inner.metrics.reject("deadline");
+                        return Err(ServiceError::DeadlineExceeded(start.elapsed()));
+                    }
+                };
             let f = built.map_err(|v| self.invalid(v.into_iter().map(|f| f.prefixed("scene")).collect()))?;
             features_ms = ms(started.elapsed());
             self.inner.metrics.observe_stage("features", started.elapsed().as_secs_f64());
@@ -449,6 +456,9 @@ impl Service {
             weights_source: model.weights_source,
             weights_sha256: model.weights_sha256,
             config_json: model.config_json,
+            precision: model.precision,
+            conv_backend: model.conv_backend,
+            kernel: model.kernel,
         }
     }
 
