@@ -123,6 +123,14 @@ impl FusionStage {
         })
     }
 
+    /// Packs the Mamba mixer's projections for the block kernels (`None`: candle's matmul).
+    pub fn pack_mixer(&mut self, precision: Option<crate::model::Precision>) -> Result<()> {
+        match &mut self.mixer {
+            Mixer::Mamba(m) => m.pack_projections(precision),
+            Mixer::Gpt(_) => Ok(()),
+        }
+    }
+
     /// The fusion anchors: image `(rows, cols)` and LiDAR `(rows, cols)`.
     pub fn anchors(&self) -> ((usize, usize), (usize, usize)) {
         (self.img_anchors, self.lidar_anchors)

@@ -9,8 +9,11 @@
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
+use std::sync::Arc;
+
 use crate::model::config::MambaConfig;
 use crate::model::layers::{Linear, rms_norm_t, softplus};
+use crate::model::nhwc::{PackedLinear, Precision};
 
 /// Derived sizes of one Mamba-2 module.
 #[derive(Clone, Copy, Debug)]
@@ -81,6 +84,9 @@ pub struct Mamba2 {
     d: Tensor,
     norm_w: Tensor,
     out_proj: Linear,
+    /// `in_proj` and `out_proj` packed for the block kernels (inference only; see
+    /// [`Mamba2::pack_projections`]).
+    packed: Option<Arc<(PackedLinear, PackedLinear)>>,
 }
 
 impl Mamba2 {
@@ -100,7 +106,24 @@ impl Mamba2 {
         // [conv_dim, 1, K] -> [K, conv_dim]: each row is one broadcastable tap. A transpose
         // view only; no arithmetic happens at build time.
         let conv_w = conv_w.squeeze(1)?.t()?;
-        Ok(Self { dims, in_proj, conv_w, conv_b, dt_bias, a_log, d, norm_w, out_proj })
+        Ok(Self { dims, in_proj, conv_w, conv_b, dt_bias, a_log, d, norm_w, out_proj, packed: None })
+    }
+
+    /// Runs the inference projections on the block kernels at `precision` (`None`: candle's
+    /// matmul). Training never uses them.
+    pub fn pack_projections(&mut self, precision: Option<Precision>) -> Result<()> {
+        self.packed = match precision {
+            None => None,
+            Some(p) => {
+                let pack = |l: &Linear| -> Result<PackedLinear> {
+                    let (n, k) = l.weight().dims2()?;
+                    let w = l.weight().flatten_all()?.to_vec1::<f32>()?;
+                    Ok(PackedLinear::new(&w, (n, k), None, p))
+                };
+                Some(Arc::new((pack(&self.in_proj)?, pack(&self.out_proj)?)))
+            }
+        };
+        Ok(())
     }
 
     /// The module's sizes.
@@ -136,7 +159,10 @@ impl Mamba2 {
         let Mamba2Dims { d_inner, nheads, headdim, d_state, ngroups, conv_dim, d_conv, .. } = self.dims;
         let (b, l, _) = u.dims3()?;
         let in_dim = self.dims.in_proj_dim();
-        let zxbcdt = self.in_proj.forward(u)?.flatten_all()?.to_vec1::<f32>()?;
+        let zxbcdt = match &self.packed {
+            Some(p) => p.0.forward(&u.flatten_all()?.to_vec1::<f32>()?, b * l),
+            None => self.in_proj.forward(u)?.flatten_all()?.to_vec1::<f32>()?,
+        };
         let vec = |t: &Tensor| -> Result<Vec<f32>> { t.contiguous()?.flatten_all()?.to_vec1::<f32>() };
         let (conv_w, conv_b, dt_bias) = (vec(&self.conv_w)?, vec(&self.conv_b)?, vec(&self.dt_bias)?);
         let a: Vec<f32> = vec(&self.a_log)?.iter().map(|v| -v.exp()).collect();
@@ -203,8 +229,10 @@ impl Mamba2 {
                 }
             });
         }
-        let y = Tensor::from_vec(y, (b, l, d_inner), u.device())?;
-        self.out_proj.forward(&y)
+        match &self.packed {
+            Some(p) => Tensor::from_vec(p.1.forward(&y, b * l), (b, l, p.1.out_dim()), u.device()),
+            None => self.out_proj.forward(&Tensor::from_vec(y, (b, l, d_inner), u.device())?),
+        }
     }
 
     /// The same forward with the sequential recurrence instead of SSD (reference; slow,

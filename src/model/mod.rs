@@ -199,6 +199,11 @@ impl DramaModel {
                 Some(Arc::new(FastTrunks::build(&self.image_encoder, &self.lidar_encoder, precision)?))
             }
         };
+        // The fusion Mamba's projections run on the same kernels, at the precision the trunks got.
+        let mixer_precision = self.fast.as_ref().map(|f| f.precision());
+        for stage in &mut self.fusion {
+            stage.pack_mixer(mixer_precision)?;
+        }
         Ok(())
     }
 
@@ -365,14 +370,17 @@ impl DramaModel {
             };
             let img_emb = nhwc_to_nchw(nhwc::avg_pool_to(&img, iv, ih), iv, ih, img.c())?;
             let lid_emb = nhwc_to_nchw(nhwc::avg_pool_to(&lid, lv, lh), lv, lh, lid.c())?;
+            laps.lap("fusion_pool");
             let (img_out, lid_out) = self.fusion[i].mix(&img_emb, &lid_emb, false)?;
             let to_nhwc = |t: &Tensor| -> Result<Vec<f32>> { t.permute((0, 2, 3, 1))?.flatten_all()?.to_vec1::<f32>() };
+            let (img_out, lid_out) = (to_nhwc(&img_out)?, to_nhwc(&lid_out)?);
+            laps.lap("fusion_mix");
             // After the last stage only the LiDAR map is read (TransFuser's decoder join).
             if i < 3 {
-                nhwc::add_upsampled(&mut img, &to_nhwc(&img_out)?, iv, ih);
+                nhwc::add_upsampled(&mut img, &img_out, iv, ih);
             }
-            nhwc::add_upsampled(&mut lid, &to_nhwc(&lid_out)?, lv, lh);
-            laps.lap("fusion");
+            nhwc::add_upsampled(&mut lid, &lid_out, lv, lh);
+            laps.lap("fusion_add");
         }
         Tensor::from_vec(lid.to_nchw(), (b, lid.c(), lid.h(), lid.w()), dev)
     }

@@ -12,6 +12,49 @@ use super::Elem;
 /// never outside the buffer, and those rows are discarded.
 pub const SLACK_PIXELS: usize = 64;
 
+/// Alignment of every buffer's first element: tile rows (64 bytes) and vector loads then never
+/// straddle two cache lines.
+pub const ALIGN_BYTES: usize = 64;
+
+/// A zeroed slice of `len` elements whose first element is [`ALIGN_BYTES`]-aligned, carved out
+/// of a slightly longer `Vec` (no unsafe: the offset is computed from the address).
+#[derive(Debug, Default)]
+pub struct AlignedBuf<T> {
+    vec: Vec<T>,
+    off: usize,
+    len: usize,
+}
+
+impl<T: Copy + Default> Clone for AlignedBuf<T> {
+    /// A fresh allocation, aligned on its own (copying the `Vec` would keep a stale offset).
+    fn clone(&self) -> Self {
+        let mut c = Self::zeroed(self.len);
+        c.as_mut_slice().copy_from_slice(self.as_slice());
+        c
+    }
+}
+
+impl<T: Copy + Default> AlignedBuf<T> {
+    /// `len` default (zero) elements.
+    pub fn zeroed(len: usize) -> Self {
+        let size = std::mem::size_of::<T>().max(1);
+        let vec = vec![T::default(); len + ALIGN_BYTES / size];
+        let misalign = (vec.as_ptr() as usize) % ALIGN_BYTES;
+        let off = if misalign == 0 { 0 } else { (ALIGN_BYTES - misalign) / size };
+        Self { vec, off, len }
+    }
+
+    /// The aligned elements.
+    pub fn as_slice(&self) -> &[T] {
+        &self.vec[self.off..self.off + self.len]
+    }
+
+    /// The aligned elements, mutably.
+    pub fn as_mut_slice(&mut self) -> &mut [T] {
+        &mut self.vec[self.off..self.off + self.len]
+    }
+}
+
 /// Free buffers kept per shape.
 const POOL_DEPTH: usize = 8;
 
@@ -38,7 +81,7 @@ impl Shape {
 /// writes interior pixels only, and all `cs` channels of each (padded channels as zeros).
 #[derive(Debug, Default)]
 pub struct ActPool<T> {
-    free: Mutex<HashMap<Shape, Vec<Vec<T>>>>,
+    free: Mutex<HashMap<Shape, Vec<AlignedBuf<T>>>>,
 }
 
 impl<T> ActPool<T> {
@@ -47,11 +90,11 @@ impl<T> ActPool<T> {
         Self { free: Mutex::new(HashMap::new()) }
     }
 
-    fn take(&self, shape: Shape) -> Option<Vec<T>> {
+    fn take(&self, shape: Shape) -> Option<AlignedBuf<T>> {
         self.free.lock().ok()?.get_mut(&shape)?.pop()
     }
 
-    fn give(&self, shape: Shape, data: Vec<T>) {
+    fn give(&self, shape: Shape, data: AlignedBuf<T>) {
         if let Ok(mut free) = self.free.lock() {
             let list = free.entry(shape).or_default();
             if list.len() < POOL_DEPTH {
@@ -68,7 +111,7 @@ impl<T> ActPool<T> {
 pub struct Act<T: Elem> {
     shape: Shape,
     c: usize,
-    data: Vec<T>,
+    data: AlignedBuf<T>,
     pool: Option<Arc<ActPool<T>>>,
 }
 
@@ -93,7 +136,7 @@ impl<T: Elem> Act<T> {
     ) -> Self {
         assert!(cs >= c, "stored channels {cs} < logical channels {c}");
         let shape = Shape { b, h, w, cs, pad };
-        let data = pool.and_then(|p| p.take(shape)).unwrap_or_else(|| vec![T::default(); b * shape.plane()]);
+        let data = pool.and_then(|p| p.take(shape)).unwrap_or_else(|| AlignedBuf::zeroed(b * shape.plane()));
         Self { shape, c, data, pool: pool.cloned() }
     }
 
@@ -131,7 +174,7 @@ impl<T: Elem> Act<T> {
     }
     /// All elements.
     pub fn data(&self) -> &[T] {
-        &self.data
+        self.data.as_slice()
     }
     /// Element offset of interior pixel `(y, x)` of image `bi`.
     pub fn pixel(&self, bi: usize, y: usize, x: usize) -> usize {
@@ -148,7 +191,7 @@ impl<T: Elem> Act<T> {
         let per_image = target.div_ceil(b).max(1);
         let rows = h.div_ceil(per_image).max(1);
         let mut chunks: Vec<(usize, usize, usize, &mut [T])> = Vec::new();
-        let mut rest: &mut [T] = &mut self.data;
+        let mut rest: &mut [T] = self.data.as_mut_slice();
         let mut at = 0;
         for bi in 0..b {
             let mut y0 = 0;
@@ -201,7 +244,7 @@ impl<T: Elem> Act<T> {
             let (bi, ch) = (bc / c, bc % c);
             for y in 0..h {
                 for x in 0..w {
-                    plane[y * w + x] = self.data[self.pixel(bi, y, x) + ch].to_f32();
+                    plane[y * w + x] = self.data.as_slice()[self.pixel(bi, y, x) + ch].to_f32();
                 }
             }
         });

@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use super::{Act, ActPool, Elem, padded_channels};
+use super::{Act, ActPool, AlignedBuf, Elem, padded_channels};
 use crate::kernels::{self, BlockA, HALF, Isa, K_ALIGN, MB, NB};
 
 /// How the rows of the A operand are found.
@@ -17,7 +17,7 @@ enum Rows {
 }
 
 /// A packed convolution (square kernel `k`, stride, symmetric padding, bias).
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct PackedConv<T> {
     cin: usize,
     cin_s: usize,
@@ -29,7 +29,7 @@ pub struct PackedConv<T> {
     rows: Rows,
     taps: usize,
     /// `cout_s / 32` panels, each `taps × kdim × 32` values in the kernel's layout.
-    panels: Vec<T>,
+    panels: AlignedBuf<T>,
     bias: Vec<f32>,
 }
 
@@ -70,7 +70,10 @@ impl<T: Elem> PackedConv<T> {
         }
         let mut b = vec![0f32; cout_s];
         b[..cout].copy_from_slice(bias);
-        Self { cin, cin_s, cout, cout_s, k, stride, pad, rows, taps, panels: T::pack(&w, taps, kdim, cout_s), bias: b }
+        let packed = T::pack(&w, taps, kdim, cout_s);
+        let mut panels = AlignedBuf::zeroed(packed.len());
+        panels.as_mut_slice().copy_from_slice(&packed);
+        Self { cin, cin_s, cout, cout_s, k, stride, pad, rows, taps, panels, bias: b }
     }
 
     /// Output channels.
@@ -161,7 +164,7 @@ impl<T: Elem> PackedConv<T> {
                     let base = [0, if pair.len() == 2 { HALF * kdim } else { 0 }];
                     let a = BlockA { a: &scratch, base, lda: kdim, taps: &taps, k: kdim };
                     for nb in 0..n_blocks {
-                        T::block(isa, &a, &self.panels[nb * plen..(nb + 1) * plen], &mut acc);
+                        T::block(isa, &a, &self.panels.as_slice()[nb * plen..(nb + 1) * plen], &mut acc);
                         emit(pair, nb, &acc, rows);
                     }
                 }
@@ -169,7 +172,7 @@ impl<T: Elem> PackedConv<T> {
                 // Panel-major: each panel stays in cache over all blocks of the chunk.
                 let base_of = |y: usize, x0: usize| bi * plane_in + (y * stride * wp_in + x0 * stride) * cs_in;
                 for nb in 0..n_blocks {
-                    let panel = &self.panels[nb * plen..(nb + 1) * plen];
+                    let panel = &self.panels.as_slice()[nb * plen..(nb + 1) * plen];
                     for pair in halves.chunks(2) {
                         let b0 = base_of(pair[0].0, pair[0].1);
                         let b1 = pair.get(1).map_or(b0, |&(y, x0)| base_of(y, x0));

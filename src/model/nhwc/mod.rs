@@ -16,6 +16,7 @@
 
 mod act;
 mod conv;
+mod linear;
 mod ops;
 mod trunk;
 
@@ -24,8 +25,9 @@ mod tests;
 
 use std::{fmt, str::FromStr};
 
-pub use act::{Act, ActPool};
+pub use act::{Act, ActPool, AlignedBuf};
 pub use conv::PackedConv;
+pub use linear::PackedLinear;
 pub use ops::{add_upsampled, avg_pool_to, maxpool_3x3_s2};
 pub use trunk::{FastResNet, FastTrunks, TrunkPair};
 

@@ -10,7 +10,7 @@ use crate::model::layers::ConvBn;
 use crate::model::resnet::ResNet;
 
 /// One `BasicBlock` with packed weights.
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 struct FastBlock<T> {
     conv1: PackedConv<T>,
     conv2: PackedConv<T>,

@@ -1,0 +1,105 @@
+//! Dense layers on the block kernels, for the projections of the Mamba-2 blocks at inference.
+
+use rayon::prelude::*;
+
+use super::{Elem, Precision, padded_channels};
+use crate::kernels::{self, Bf16, BlockA, HALF, Isa, MB, NB};
+
+/// `y = x·Wᵀ + b` with `W` packed once, at one element type.
+#[derive(Debug)]
+pub struct PackedT<T> {
+    k: usize,
+    kp: usize,
+    n: usize,
+    np: usize,
+    isa: Isa,
+    panels: Vec<T>,
+    bias: Vec<f32>,
+}
+
+impl<T: Elem> PackedT<T> {
+    fn new(w: &[f32], (n, k): (usize, usize), bias: Option<&[f32]>, isa: Isa) -> Self {
+        assert_eq!(w.len(), n * k, "linear weight size");
+        let (kp, np) = (padded_channels(k), padded_channels(n));
+        let mut wt = vec![0f32; kp * np];
+        for j in 0..n {
+            for kk in 0..k {
+                wt[kk * np + j] = w[j * k + kk];
+            }
+        }
+        let mut b = vec![0f32; np];
+        if let Some(bias) = bias {
+            b[..n].copy_from_slice(bias);
+        }
+        Self { k, kp, n, np, isa, panels: T::pack(&wt, 1, kp, np), bias: b }
+    }
+
+    fn forward(&self, x: &[f32], m: usize) -> Vec<f32> {
+        let (k, kp, n) = (self.k, self.kp, self.n);
+        assert_eq!(x.len(), m * k, "linear input size");
+        // The rows, rounded to the kernel's element type, padded to whole blocks and to `kp`.
+        let mp = m.div_ceil(MB) * MB;
+        let mut a = vec![T::default(); mp * kp];
+        a.par_chunks_mut(kp).zip(x.par_chunks(k)).for_each(|(dst, src)| {
+            for (d, s) in dst.iter_mut().zip(src) {
+                *d = T::from_f32(*s);
+            }
+        });
+        let plen = kernels::panel_len(1, kp);
+        let mut y = vec![0f32; m * n];
+        y.par_chunks_mut(MB * n).enumerate().for_each(|(blk, out)| {
+            let mut acc = [0f32; MB * NB];
+            let base = blk * MB * kp;
+            let blk_a = BlockA { a: &a, base: [base, base + HALF * kp], lda: kp, taps: &[0], k: kp };
+            let rows = out.len() / n;
+            for nb in 0..self.np / NB {
+                T::block(self.isa, &blk_a, &self.panels[nb * plen..(nb + 1) * plen], &mut acc);
+                let cols = NB.min(n - nb * NB);
+                for r in 0..rows {
+                    let dst = &mut out[r * n + nb * NB..r * n + nb * NB + cols];
+                    for (j, d) in dst.iter_mut().enumerate() {
+                        *d = acc[r * NB + j] + self.bias[nb * NB + j];
+                    }
+                }
+            }
+        });
+        y
+    }
+}
+
+/// A dense layer packed for the block kernels at one precision.
+#[derive(Debug)]
+pub enum PackedLinear {
+    /// f32 (AVX-512 or portable).
+    F32(Box<PackedT<f32>>),
+    /// bf16 on AMX tiles.
+    Bf16(Box<PackedT<Bf16>>),
+}
+
+impl PackedLinear {
+    /// Packs `w` (`[n, k]`, PyTorch layout) and the optional bias for `precision` (bf16 only
+    /// where AMX runs, else f32).
+    pub fn new(w: &[f32], shape: (usize, usize), bias: Option<&[f32]>, precision: Precision) -> Self {
+        if precision == Precision::Bf16 && kernels::caps().amx_bf16 {
+            Self::Bf16(Box::new(PackedT::new(w, shape, bias, Isa::Amx)))
+        } else {
+            Self::F32(Box::new(PackedT::new(w, shape, bias, kernels::f32_isa())))
+        }
+    }
+
+    /// `x` is `[m, k]` row-major; returns `[m, n]`.
+    pub fn forward(&self, x: &[f32], m: usize) -> Vec<f32> {
+        match self {
+            Self::F32(p) => p.forward(x, m),
+            Self::Bf16(p) => p.forward(x, m),
+        }
+    }
+
+    /// Output width.
+    pub fn out_dim(&self) -> usize {
+        match self {
+            Self::F32(p) => p.n,
+            Self::Bf16(p) => p.n,
+        }
+    }
+}
