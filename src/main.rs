@@ -228,6 +228,29 @@ enum BenchCommand {
         #[arg(long, default_value_t = 40)]
         iterations: usize,
     },
+    /// The two ResNet34 trunks alone (no fusion), on given inputs: ms per sample per setting, and the first
+    /// setting's outputs written for checking another runtime against (benches/peer_onnxruntime.py).
+    Trunks {
+        #[arg(long, default_value = "drama")]
+        variant: String,
+        /// Safetensors or PyTorch/Lightning checkpoint; default: the seeded initialisation (seed 0).
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Safetensors with `camera_feature` and `lidar_feature`.
+        #[arg(long)]
+        input: PathBuf,
+        /// Where to write `image_features` and `lidar_features` of the first setting.
+        #[arg(long)]
+        output: Option<PathBuf>,
+        #[arg(long, default_value_t = 5)]
+        iterations: usize,
+        /// Trunk convolution implementations, comma-separated (`nhwc`, `candle`).
+        #[arg(long, value_delimiter = ',', default_value = "nhwc")]
+        conv_backends: Vec<drama::model::ConvBackend>,
+        /// Precisions of the NHWC path, comma-separated (`fp32`, `bf16`).
+        #[arg(long, value_delimiter = ',', default_value = "fp32,bf16")]
+        precisions: Vec<drama::model::Precision>,
+    },
     /// The network's forward pass per variant and batch size: ms per sample and achieved GFLOP/s.
     Model {
         /// Variants, comma-separated.
@@ -306,6 +329,10 @@ fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
     let report = match what {
         BenchCommand::Features { iterations } => drama::features::bench::run(iterations),
         BenchCommand::Pdm { cases, iterations } => drama::pdm::bench::run(&cases, iterations),
+        BenchCommand::Trunks { variant, weights, input, output, iterations, conv_backends, precisions } => {
+            let settings = drama::model::bench::settings(&conv_backends, &precisions);
+            drama::model::bench::trunks(&variant, weights.as_deref(), &input, output.as_deref(), iterations, &settings)?
+        }
         BenchCommand::Model { variants, batch_sizes, iterations, conv_backends, precisions } => {
             let settings = drama::model::bench::settings(&conv_backends, &precisions);
             drama::model::bench::run(&variants, &batch_sizes, iterations, &settings)?

@@ -263,3 +263,64 @@ pub fn run(
         "results": results,
     }))
 }
+
+/// `drama bench trunks`: the two ResNet34 trunks alone (no fusion) of `variant` with the weights
+/// in `weights` (or the seeded initialisation), on the NAVSIM-named inputs of `input`
+/// (`camera_feature`, `lidar_feature`), for each trunk setting: `iterations` timed passes after
+/// one warm-up; the first setting's outputs (`image_features`, `lidar_features`) go to `output`
+/// (when given), so that another runtime can be checked against them.
+pub fn trunks(
+    variant: &str,
+    weights_path: Option<&std::path::Path>,
+    input: &std::path::Path,
+    output: Option<&std::path::Path>,
+    iterations: usize,
+    settings: &[TrunkSetting],
+) -> Result<serde_json::Value> {
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::variant(variant)?;
+    let base = match weights_path {
+        Some(p) => weights::load(&cfg, p, &dev)?.model,
+        None => weights::model_from_tensors(&cfg, &weights::init(&cfg, 0)?, BatchNormMode::Folded, &dev)?,
+    };
+    let inputs = candle_core::safetensors::load(input, &dev)?;
+    let get = |name: &str| -> Result<Tensor> {
+        inputs.get(name).cloned().ok_or_else(|| anyhow::anyhow!("{} lacks tensor {name:?}", input.display()))
+    };
+    let (cam, lid) = (get("camera_feature")?, get("lidar_feature")?);
+    let b = cam.dim(0)?;
+    let flops = 2.0 * (resnet_macs(&cfg, 3, cfg.camera_height, cfg.camera_width)
+        + resnet_macs(&cfg, cfg.lidar_channels, cfg.lidar_height, cfg.lidar_width));
+    let mut results = Vec::new();
+    for (i, s) in settings.iter().enumerate() {
+        let model = base.clone().with_conv_backend(s.backend, s.precision)?;
+        let rt = model.trunk_runtime();
+        let (img, lidf) = model.forward_trunks(&cam, &lid)?;
+        if i == 0
+            && let Some(out) = output
+        {
+            let mut m = std::collections::HashMap::new();
+            m.insert("image_features".to_string(), img.clone());
+            m.insert("lidar_features".to_string(), lidf.clone());
+            weights::save(&m, out)?;
+        }
+        let mut ms = Vec::with_capacity(iterations.max(1));
+        for _ in 0..iterations.max(1) {
+            let t0 = Instant::now();
+            let (a, _) = model.forward_trunks(&cam, &lid)?;
+            let _ = a.sum_all()?.to_scalar::<f32>()?;
+            ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+        let min = ms.iter().cloned().fold(f64::INFINITY, f64::min);
+        let med = median(ms);
+        results.push(json!({
+            "setting": format!("{}-{}", rt.conv_backend, rt.precision),
+            "isa": rt.isa,
+            "batch": b,
+            "ms_per_sample_median": med / b as f64,
+            "ms_per_sample_min": min / b as f64,
+            "gflop_per_s": flops * b as f64 / (med / 1e3) / 1e9,
+        }));
+    }
+    Ok(json!({ "variant": variant, "threads": rayon::current_num_threads(), "gflop_per_sample": flops / 1e9, "results": results }))
+}

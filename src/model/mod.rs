@@ -229,6 +229,36 @@ impl DramaModel {
         Ok(trajectory)
     }
 
+    /// The two trunks alone, without the fusion between their stages (a benchmark against other
+    /// runtimes on the same convolutions): layer4's camera `[B, 512, H/32, W/32]` and LiDAR
+    /// features, on the backend [`DramaModel::set_conv_backend`] chose.
+    pub fn forward_trunks(&self, camera: &Tensor, lidar: &Tensor) -> Result<(Tensor, Tensor)> {
+        fn nhwc<T: Elem>(p: &TrunkPair<T>, camera: &Tensor, lidar: &Tensor) -> Result<(Tensor, Tensor)> {
+            let run = |trunk: &nhwc::FastResNet<T>, x: &Tensor| -> Result<Tensor> {
+                let mut a = trunk.stem(x)?;
+                for i in 0..4 {
+                    a = trunk.stage(i, a);
+                }
+                Tensor::from_vec(a.to_nchw(), (a.b(), a.c(), a.h(), a.w()), x.device())
+            };
+            Ok((run(&p.image, camera)?, run(&p.lidar, lidar)?))
+        }
+        match self.fast.as_deref() {
+            Some(FastTrunks::F32(p)) => nhwc(p, camera, lidar),
+            Some(FastTrunks::Bf16(p)) => nhwc(p, camera, lidar),
+            None => {
+                let run = |trunk: &ResNet, x: &Tensor| -> Result<Tensor> {
+                    let mut a = trunk.stem(x, false)?;
+                    for i in 0..4 {
+                        a = trunk.stage(i, &a, false)?;
+                    }
+                    Ok(a)
+                };
+                Ok((run(&self.image_encoder, camera)?, run(&self.lidar_encoder, lidar)?))
+            }
+        }
+    }
+
     /// Inference (eval mode: no dropout, no FSD, BN running statistics).
     pub fn forward(&self, camera: &Tensor, lidar: &Tensor, status: &Tensor) -> Result<ModelOutput> {
         self.forward_all(camera, lidar, status, false, None)
