@@ -96,8 +96,7 @@ pub fn add_upsampled<T: Elem>(x: &mut Act<T>, small: &[f32], sh: usize, sw: usiz
     x.par_row_chunks(|bi, y0, y1, rows| {
         let mut line = vec![0f32; w * c];
         let s = &small[bi * sh * sw * c..(bi + 1) * sh * sw * c];
-        for y in y0..y1 {
-            let (r0, r1, wy0, wy1) = ty[y];
+        for (y, &(r0, r1, wy0, wy1)) in ty.iter().enumerate().take(y1).skip(y0) {
             // Interpolate along x on the two source rows, then blend them (the same two
             // products per axis as the separable matrices of the NCHW path).
             for (xo, &(c0, c1, wx0, wx1)) in tx.iter().enumerate() {

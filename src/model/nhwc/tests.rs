@@ -82,7 +82,10 @@ fn check_conv<T: Elem>(isa: Isa, dims: (usize, usize, usize, usize), cout: usize
     }
 }
 
-fn conv_shapes() -> Vec<((usize, usize, usize, usize), usize, usize, usize, usize)> {
+/// `(input dims, cout, kernel, stride, padding)`.
+type ConvShape = ((usize, usize, usize, usize), usize, usize, usize, usize);
+
+fn conv_shapes() -> Vec<ConvShape> {
     vec![
         ((2, 64, 12, 40), 64, 3, 1, 1), // layer1-like
         ((1, 32, 10, 20), 64, 3, 2, 1), // stride-2 first conv of a stage
