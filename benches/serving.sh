@@ -2,33 +2,49 @@
 # Service throughput and latency against concurrency, with batching on and off, over gRPC on loopback,
 # plus the raw batched model throughput measured in the same run.
 #
-#   cargo build --release --bin drama && benches/serving.sh [DURATION_S] [VARIANT]
+#   cargo build --release --bin drama && benches/serving.sh [DURATION_S] [VARIANT] [PRECISION] [CONCURRENCIES]
 #
-# Prints one JSON line per run (loadgen's report plus the server settings) and the model bench.
+# PRECISION is the server's --precision (fp32 or bf16, default fp32); CONCURRENCIES a space-separated list
+# (default "1 4 16 64"). Prints one JSON line per run (loadgen's report plus the server settings), then the
+# example request (examples/plan_request.json) end to end over REST with one client, then the model bench.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=./target/release/drama
 DURATION=${1:-20}
 VARIANT=${2:-drama}
+PRECISION=${3:-fp32}
+CONCURRENCIES=${4:-1 4 16 64}
 REQ=$(mktemp --suffix .json)
 trap 'rm -f "$REQ"' EXIT
 "$BIN" synth --out "$REQ" --planner "$VARIANT" 2>/dev/null
 
+start() { # batch_size delay_ms
+  "$BIN" serve --model-variant "$VARIANT" --precision "$PRECISION" --http-addr 127.0.0.1:18480 --grpc-addr 127.0.0.1:18451 \
+    --max-batch-size "$1" --max-batch-delay-ms "$2" --default-timeout-ms 600000 --max-queue-size 256 \
+    --drain-grace-ms 0 >/dev/null 2>&1 &
+  pid=$!
+  for _ in $(seq 1 300); do "$BIN" healthcheck --url http://127.0.0.1:18480/readyz 2>/dev/null && break; sleep 0.5; done
+}
+
 run() { # batch_size delay_ms concurrency
   local bs=$1 delay=$2 conc=$3
-  "$BIN" serve --model-variant "$VARIANT" --http-addr 127.0.0.1:18480 --grpc-addr 127.0.0.1:18451 \
-    --max-batch-size "$bs" --max-batch-delay-ms "$delay" --default-timeout-ms 600000 --max-queue-size 256 \
-    --drain-grace-ms 0 >/dev/null 2>&1 &
-  local pid=$!
-  for _ in $(seq 1 300); do "$BIN" healthcheck --url http://127.0.0.1:18480/readyz 2>/dev/null && break; sleep 0.5; done
+  start "$bs" "$delay"
   "$BIN" loadgen --target 127.0.0.1:18451 --request "$REQ" --concurrency "$conc" --duration-s "$DURATION" \
     --timeout-ms 600000 \
-    | python3 -c "import json,sys; r=json.load(sys.stdin); r.update(max_batch_size=$bs, max_batch_delay_ms=$delay); print(json.dumps(r))"
+    | python3 -c "import json,sys; r=json.load(sys.stdin); r.update(max_batch_size=$bs, max_batch_delay_ms=$delay, precision='$PRECISION'); print(json.dumps(r))"
   kill -TERM "$pid"; wait "$pid" || true
 }
 
-for conc in 1 4 16 64; do
+for conc in $CONCURRENCIES; do
   run 8 2 "$conc"   # batching on
   run 1 0 "$conc"   # batching off
 done
-"$BIN" bench model --variants "$VARIANT" --batch-sizes 1,8 --iterations 3
+
+# The example request end to end over REST, one client: decode, features, inference, response.
+start 8 2
+"$BIN" loadgen --protocol http --target 127.0.0.1:18480 --request examples/plan_request.json --concurrency 1 \
+  --duration-s "$DURATION" --timeout-ms 600000 \
+  | python3 -c "import json,sys; r=json.load(sys.stdin); r.update(example='examples/plan_request.json', protocol='http', precision='$PRECISION'); print(json.dumps(r))"
+kill -TERM "$pid"; wait "$pid" || true
+
+"$BIN" bench model --variants "$VARIANT" --batch-sizes 1,8 --iterations 3 --conv-backends nhwc --precisions "$PRECISION"

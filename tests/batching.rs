@@ -335,3 +335,26 @@ async fn closed_http_connections_are_not_run() {
     running.shutdown();
     running.wait().await.unwrap();
 }
+
+#[tokio::test]
+async fn model_info_and_build_info_report_how_the_trunks_run() {
+    let running = start_model(test_config()).await;
+    let mut client = grpc(&running).await;
+    let info = client.get_model_info(pb::GetModelInfoRequest {}).await.unwrap().into_inner();
+    let model = info.planners.iter().find(|p| p.name == "drama").expect("the model planner is listed");
+    assert_eq!(model.precision, "fp32");
+    assert_eq!(model.conv_backend, "nhwc");
+    assert!(["avx512", "portable"].contains(&model.kernel.as_str()), "kernel {:?}", model.kernel);
+    // The same over REST, in proto3 JSON.
+    let body: serde_json::Value = http().get(url(&running, "/v1/models")).send().await.unwrap().json().await.unwrap();
+    let planners = body["planners"].as_array().unwrap();
+    let m = planners.iter().find(|p| p["name"] == "drama").unwrap();
+    assert_eq!(m["precision"], "fp32");
+    assert_eq!(m["convBackend"], "nhwc");
+    let text = metrics_text(&running).await;
+    let line = text.lines().find(|l| l.starts_with("drama_build_info{")).expect("drama_build_info");
+    assert!(line.contains(r#"precision="fp32""#) && line.contains(r#"conv_backend="nhwc""#), "{line}");
+    assert!(line.contains(&format!(r#"kernel="{}""#, model.kernel)), "{line}");
+    running.shutdown();
+    running.wait().await.unwrap();
+}

@@ -289,8 +289,9 @@ pub fn trunks(
     };
     let (cam, lid) = (get("camera_feature")?, get("lidar_feature")?);
     let b = cam.dim(0)?;
-    let flops = 2.0 * (resnet_macs(&cfg, 3, cfg.camera_height, cfg.camera_width)
-        + resnet_macs(&cfg, cfg.lidar_channels, cfg.lidar_height, cfg.lidar_width));
+    let flops = 2.0
+        * (resnet_macs(&cfg, 3, cfg.camera_height, cfg.camera_width)
+            + resnet_macs(&cfg, cfg.lidar_channels, cfg.lidar_height, cfg.lidar_width));
     let mut results = Vec::new();
     for (i, s) in settings.iter().enumerate() {
         let model = base.clone().with_conv_backend(s.backend, s.precision)?;
@@ -322,5 +323,7 @@ pub fn trunks(
             "gflop_per_s": flops * b as f64 / (med / 1e3) / 1e9,
         }));
     }
-    Ok(json!({ "variant": variant, "threads": rayon::current_num_threads(), "gflop_per_sample": flops / 1e9, "results": results }))
+    Ok(
+        json!({ "variant": variant, "threads": rayon::current_num_threads(), "gflop_per_sample": flops / 1e9, "results": results }),
+    )
 }
