@@ -1,10 +1,11 @@
-//! AVX-512 kernels: the f32 block GEMM and the AVX-512 builds of the epilogues.
+//! AVX-512 kernels: the f32 block GEMM, the bf16 block GEMM on AVX-512 BF16, and the AVX-512
+//! builds of plain-Rust loops (epilogues, the SSM scan, SiLU).
 //!
-//! Safety: every function here is only reached through `super::f32_block` /
-//! `super::epilogue_*`, which run it only when `caps().avx512` is true (the CPU executes
-//! AVX-512F/BW/VL) and, for the block, after `BlockA::check` proved that every row the block
-//! reads, `base[h] + taps[t] + i·lda + [0, k)` for `i < 16`, lies inside `a.a`, and that the
-//! panel holds `taps·k·32` values.
+//! Safety: every function here is only reached through the safe entry points of `super`, which
+//! run it only when `caps()` reports the features it is compiled for (AVX-512F/BW/VL, and
+//! AVX-512 BF16 for `bf16_block`) and, for the blocks, after `BlockA::check` proved that every
+//! row the block reads, `base[h] + taps[t] + i·lda + [0, k)` for `i < 16`, lies inside `a.a`, and
+//! that the panel holds `taps·k·32` values.
 
 use std::arch::x86_64::*;
 
@@ -54,6 +55,69 @@ unsafe fn f32_block_avx512(a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; M
                             let av = _mm512_set1_ps(*arow.add(i * lda + kk));
                             ci[0] = _mm512_fmadd_ps(av, b0, ci[0]);
                             ci[1] = _mm512_fmadd_ps(av, b1, ci[1]);
+                        }
+                    }
+                    for (i, ci) in c.iter().enumerate() {
+                        let row = cp.add((sub * MR + i) * NB);
+                        _mm512_storeu_ps(row, ci[0]);
+                        _mm512_storeu_ps(row.add(16), ci[1]);
+                    }
+                }
+            }
+        }
+    }
+}
+
+pub(super) fn bf16_block(a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut [f32; MB * NB]) {
+    // SAFETY: see the module comment (features detected, reads bounds-checked by the caller).
+    unsafe { bf16_block_avx512bf16(a, panel, acc) }
+}
+
+/// 32-long reduction chunks per pass over the four register tiles (the 8 KiB of panel they share
+/// stay in L1 while all 32 rows use them).
+const KC_CHUNKS: usize = 4;
+
+/// The bf16 block on `vdpbf16ps`: for each pair of reduction steps `(2r, 2r + 1)`, one row of a
+/// packed tile (16 columns × 2) is exactly one zmm of bf16 pairs, and each A row contributes one
+/// broadcast pair; 8 rows × 32 columns per register tile, as in the f32 kernel.
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn bf16_block_avx512bf16(a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut [f32; MB * NB]) {
+    let ap = a.a.as_ptr();
+    let bp = panel.as_ptr();
+    let cp = acc.as_mut_ptr();
+    let (kc_n, lda) = (a.k / super::K_ALIGN, a.lda);
+    acc.fill(0.0);
+    for (t, &off) in a.taps.iter().enumerate() {
+        for kc0 in (0..kc_n).step_by(KC_CHUNKS) {
+            let kc1 = (kc0 + KC_CHUNKS).min(kc_n);
+            for sub in 0..MB / MR {
+                let h = sub * MR / HALF;
+                let r0 = (sub * MR) % HALF;
+                // SAFETY: rows r0..r0+8 of half h for tap t, columns < k, are in bounds (checked
+                // by the caller); tile (t, kc, half) of the panel spans 512 values at
+                // ((t·kc_n + kc)·2 + half)·512, inside the checked panel; the accumulator rows
+                // sub·8..sub·8+8 lie inside `acc`.
+                unsafe {
+                    let mut c = [[_mm512_setzero_ps(); 2]; MR];
+                    for (i, ci) in c.iter_mut().enumerate() {
+                        let row = cp.add((sub * MR + i) * NB);
+                        ci[0] = _mm512_loadu_ps(row);
+                        ci[1] = _mm512_loadu_ps(row.add(16));
+                    }
+                    let arow = ap.add(a.base[h] + off + r0 * lda);
+                    for kc in kc0..kc1 {
+                        let tile0 = bp.add((t * kc_n + kc) * 2 * 512);
+                        let tile1 = tile0.add(512);
+                        let acol = arow.add(kc * super::K_ALIGN);
+                        for r in 0..super::K_ALIGN / 2 {
+                            let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(tile0.add(r * 32).cast()));
+                            let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(tile1.add(r * 32).cast()));
+                            for (i, ci) in c.iter_mut().enumerate() {
+                                let pair = acol.add(i * lda + 2 * r).cast::<i32>().read_unaligned();
+                                let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair));
+                                ci[0] = _mm512_dpbf16_ps(ci[0], av, b0);
+                                ci[1] = _mm512_dpbf16_ps(ci[1], av, b1);
+                            }
                         }
                     }
                     for (i, ci) in c.iter().enumerate() {

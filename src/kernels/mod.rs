@@ -7,6 +7,8 @@
 //! chosen at run time from the CPU:
 //!
 //! * [`Isa::Amx`]: bf16 inputs, f32 accumulation on AMX tiles (`tdpbf16ps`), in [`amx`].
+//! * [`Isa::Avx512Bf16`]: the same bf16 blocks on AVX-512 BF16 dot products (`vdpbf16ps`), for
+//!   CPUs with AVX-512 BF16 but no AMX (Cooper Lake, Zen 4), in [`avx512`].
 //! * [`Isa::Avx512`]: f32 with AVX-512 FMAs, in [`avx512`].
 //! * [`Isa::Portable`]: plain Rust for both element types: the fallback on CPUs without
 //!   AVX-512 and the reference the other two are tested against.
@@ -46,6 +48,8 @@ pub enum Isa {
     Portable,
     /// AVX-512F FMAs on f32.
     Avx512,
+    /// AVX-512 BF16 dot products (`vdpbf16ps`) on bf16, accumulating in f32.
+    Avx512Bf16,
     /// AMX tiles (`amx-tile` + `amx-bf16`) on bf16, accumulating in f32.
     Amx,
 }
@@ -56,6 +60,7 @@ impl Isa {
         match self {
             Isa::Portable => "portable",
             Isa::Avx512 => "avx512",
+            Isa::Avx512Bf16 => "avx512-bf16",
             Isa::Amx => "amx",
         }
     }
@@ -66,24 +71,29 @@ impl Isa {
 pub struct CpuCaps {
     /// AVX-512F (and BW, for the bf16 epilogues) usable.
     pub avx512: bool,
+    /// AVX-512 BF16 (`vdpbf16ps`) usable.
+    pub avx512_bf16: bool,
     /// AMX tiles with bf16 usable: CPUID says so, the OS enabled the tile state in XCR0 and the
     /// kernel granted this process the tile data permission (`ARCH_REQ_XCOMP_PERM`).
     pub amx_bf16: bool,
 }
 
 /// The CPU's capabilities (detection runs once; the AMX permission request is made then).
+/// Setting `DRAMA_DISABLE_AMX` (to anything) hides AMX, so that bf16 runs on AVX-512 BF16: for a
+/// host whose AMX misbehaves, and to measure that fallback.
 pub fn caps() -> CpuCaps {
     static CAPS: OnceLock<CpuCaps> = OnceLock::new();
     *CAPS.get_or_init(|| {
         #[cfg(target_arch = "x86_64")]
         {
             let avx512 = std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bw");
-            let amx_bf16 = avx512 && amx::request_permission();
-            CpuCaps { avx512, amx_bf16 }
+            let avx512_bf16 = avx512 && std::is_x86_feature_detected!("avx512bf16");
+            let amx_bf16 = avx512 && std::env::var_os("DRAMA_DISABLE_AMX").is_none() && amx::request_permission();
+            CpuCaps { avx512, avx512_bf16, amx_bf16 }
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
-            CpuCaps { avx512: false, amx_bf16: false }
+            CpuCaps { avx512: false, avx512_bf16: false, amx_bf16: false }
         }
     })
 }
@@ -91,6 +101,61 @@ pub fn caps() -> CpuCaps {
 /// The kernel the f32 path uses on this CPU.
 pub fn f32_isa() -> Isa {
     if caps().avx512 { Isa::Avx512 } else { Isa::Portable }
+}
+
+/// The bf16 kernel to use on this CPU: AMX; else AVX-512 BF16 when it beats the f32 kernel here;
+/// `None` otherwise (the model then runs fp32). `vdpbf16ps` does two multiply-adds per lane, but
+/// on some cores it issues at a third of the FMA rate (this project's Emerald Rapids VM runs the
+/// bf16 blocks 1.5-2x slower than the f32 ones), so the fallback is timed once, not assumed.
+pub fn bf16_isa() -> Option<Isa> {
+    static CHOICE: OnceLock<Option<Isa>> = OnceLock::new();
+    *CHOICE.get_or_init(|| {
+        let c = caps();
+        if c.amx_bf16 {
+            Some(Isa::Amx)
+        } else if c.avx512_bf16 && avx512_bf16_beats_f32() {
+            Some(Isa::Avx512Bf16)
+        } else {
+            None
+        }
+    })
+}
+
+/// Times a 3×3-convolution-shaped block (9 taps of 64) through the AVX-512 BF16 and the f32
+/// kernels, best of 5 runs of 20 blocks each (a few milliseconds in all).
+fn avx512_bf16_beats_f32() -> bool {
+    let (k, lda) = (64, 64);
+    let taps: Vec<usize> = (0..9).map(|t| ((t / 3) * 40 + t % 3) * 64).collect();
+    let len = taps[8] + 40 * lda + k;
+    let af = vec![0.5f32; len];
+    let ab = vec![Bf16::from_f32(0.5); len];
+    let pf = vec![0.25f32; panel_len(9, k)];
+    let pb = vec![Bf16::from_f32(0.25); panel_len(9, k)];
+    let mut acc = [0f32; MB * NB];
+    let best = |run: &mut dyn FnMut()| {
+        (0..5)
+            .map(|_| {
+                let t0 = std::time::Instant::now();
+                for _ in 0..20 {
+                    run();
+                }
+                t0.elapsed()
+            })
+            .min()
+            .unwrap_or_default()
+    };
+    let tb = best(&mut || {
+        bf16_block(Isa::Avx512Bf16, &BlockA { a: &ab, base: [0, 16 * lda], lda, taps: &taps, k }, &pb, &mut acc)
+    });
+    let tf = best(&mut || {
+        f32_block(Isa::Avx512, &BlockA { a: &af, base: [0, 16 * lda], lda, taps: &taps, k }, &pf, &mut acc)
+    });
+    tracing::info!(
+        bf16_us = tb.as_secs_f64() * 1e6,
+        f32_us = tf.as_secs_f64() * 1e6,
+        "AVX-512 BF16 vs f32 block timing"
+    );
+    tb < tf
 }
 
 /// The A operand of one block.
@@ -185,14 +250,17 @@ pub fn f32_block(isa: Isa, a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; M
     }
 }
 
-/// The bf16 block ([`pack_bf16`] layout), accumulated in f32. `isa` is [`Isa::Amx`] or
-/// [`Isa::Portable`] (the reference, which reads the same packed panels).
+/// The bf16 block ([`pack_bf16`] layout), accumulated in f32. `isa` is [`Isa::Amx`],
+/// [`Isa::Avx512Bf16`] or [`Isa::Portable`] (the reference, which reads the same packed panels);
+/// an ISA the CPU lacks runs the reference.
 pub fn bf16_block(isa: Isa, a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut [f32; MB * NB]) {
     a.check(K_ALIGN);
     assert!(panel.len() >= panel_len(a.taps.len(), a.k), "bf16 panel too short");
     match isa {
         #[cfg(target_arch = "x86_64")]
         Isa::Amx if caps().amx_bf16 => amx::bf16_block(a, panel, acc),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512Bf16 if caps().avx512_bf16 => avx512::bf16_block(a, panel, acc),
         _ => portable::bf16_block(a, panel, acc),
     }
 }

@@ -79,6 +79,19 @@ fn amx_kernel_matches_the_reference() {
         eprintln!("no AMX bf16 on this CPU or kernel: the AMX kernel is not exercised");
         return;
     }
+    check_bf16_kernel(Isa::Amx);
+}
+
+#[test]
+fn avx512_bf16_kernel_matches_the_reference() {
+    if !caps().avx512_bf16 {
+        eprintln!("no AVX-512 BF16 on this CPU: that kernel is not exercised");
+        return;
+    }
+    check_bf16_kernel(Isa::Avx512Bf16);
+}
+
+fn check_bf16_kernel(isa: Isa) {
     for (k, lda, taps) in cases() {
         let n = 64;
         let len = taps.iter().max().unwrap() + 40 * lda + k + 64;
@@ -91,9 +104,9 @@ fn amx_kernel_matches_the_reference() {
             let panel = &packed[nb * panel_len(taps.len(), k)..];
             let mut got = [0f32; MB * NB];
             let mut want = [0f32; MB * NB];
-            bf16_block(Isa::Amx, &blk, panel, &mut got);
+            bf16_block(isa, &blk, panel, &mut got);
             portable::bf16_block(&blk, panel, &mut want);
-            assert!(max_rel(&got, &want) < 1e-5, "k={k} lda={lda}: {}", max_rel(&got, &want));
+            assert!(max_rel(&got, &want) < 1e-5, "{isa:?} k={k} lda={lda}: {}", max_rel(&got, &want));
             // The reference against the unpacked bf16-rounded weights.
             let i = 17;
             let j = 20;

@@ -77,13 +77,12 @@ pub enum PackedLinear {
 }
 
 impl PackedLinear {
-    /// Packs `w` (`[n, k]`, PyTorch layout) and the optional bias for `precision` (bf16 only
-    /// where AMX runs, else f32).
+    /// Packs `w` (`[n, k]`, PyTorch layout) and the optional bias for `precision` (bf16 where a
+    /// bf16 kernel runs, else f32).
     pub fn new(w: &[f32], shape: (usize, usize), bias: Option<&[f32]>, precision: Precision) -> Self {
-        if precision == Precision::Bf16 && kernels::caps().amx_bf16 {
-            Self::Bf16(Box::new(PackedT::new(w, shape, bias, Isa::Amx)))
-        } else {
-            Self::F32(Box::new(PackedT::new(w, shape, bias, kernels::f32_isa())))
+        match (precision, kernels::bf16_isa()) {
+            (Precision::Bf16, Some(isa)) => Self::Bf16(Box::new(PackedT::new(w, shape, bias, isa))),
+            _ => Self::F32(Box::new(PackedT::new(w, shape, bias, kernels::f32_isa()))),
         }
     }
 

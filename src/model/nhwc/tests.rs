@@ -112,7 +112,12 @@ fn bf16_convolutions_match_candle_on_bf16_values() {
     if kernels::caps().amx_bf16 {
         isas.push(Isa::Amx);
     } else {
-        eprintln!("no AMX here: only the portable bf16 kernel is checked");
+        eprintln!("no AMX here: the AMX kernel is not checked");
+    }
+    if kernels::caps().avx512_bf16 {
+        isas.push(Isa::Avx512Bf16);
+    } else {
+        eprintln!("no AVX-512 BF16 here: that kernel is not checked");
     }
     for isa in isas {
         for (dims, cout, k, s, p) in conv_shapes() {
@@ -236,7 +241,7 @@ fn bf16_model_stays_close_to_fp32() {
     let base = weights::model_from_tensors(&cfg, &t, BatchNormMode::Folded, &Device::Cpu).unwrap();
     let f32m = base.clone().with_conv_backend(ConvBackend::Nhwc, Precision::Fp32).unwrap();
     let bf16m = base.with_conv_backend(ConvBackend::Nhwc, Precision::Bf16).unwrap();
-    let expect = if kernels::caps().amx_bf16 { Precision::Bf16 } else { Precision::Fp32 };
+    let expect = if kernels::bf16_isa().is_some() { Precision::Bf16 } else { Precision::Fp32 };
     assert_eq!(bf16m.trunk_runtime().precision, expect);
     let (c, l, s) = small_inputs(&cfg, 1);
     let a = flat(&f32m.forward_trajectory(&c, &l, &s).unwrap());
@@ -244,4 +249,19 @@ fn bf16_model_stays_close_to_fp32() {
     let e = rel_err(&b, &a);
     assert!(e <= 0.05, "bf16 trajectory rel err {e}");
     assert!(b.iter().all(|v| v.is_finite()));
+    // Every bf16 kernel (the AVX-512 BF16 fallback and the portable reference too) gives the same
+    // network to f32 rounding: they multiply the same bf16 values.
+    let mut reference: Option<Vec<f32>> = None;
+    for isa in [Isa::Portable, Isa::Amx, Isa::Avx512Bf16] {
+        let mut m = f32m.clone();
+        m.fast =
+            Some(Arc::new(FastTrunks::build_for(&m.image_encoder, &m.lidar_encoder, Precision::Bf16, isa).unwrap()));
+        assert_eq!(m.trunk_runtime().precision, Precision::Bf16);
+        let out = flat(&m.forward_trajectory(&c, &l, &s).unwrap());
+        match &reference {
+            None => reference = Some(out),
+            Some(r) => assert!(rel_err(&out, r) <= 1e-4, "{isa:?}: {}", rel_err(&out, r)),
+        }
+    }
+    assert!(FastTrunks::build_for(&f32m.image_encoder, &f32m.lidar_encoder, Precision::Fp32, Isa::Amx).is_err());
 }

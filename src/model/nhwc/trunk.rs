@@ -115,28 +115,37 @@ pub enum FastTrunks {
 }
 
 impl FastTrunks {
-    /// Packs both trunks at `precision`. bf16 needs AMX: without it the f32 path is built and a
-    /// warning says so.
+    /// Packs both trunks at `precision`. bf16 runs on AMX, else on AVX-512 BF16; without either the
+    /// f32 path is built and a warning says so.
     pub fn build(image: &ResNet, lidar: &ResNet, precision: Precision) -> Result<Self> {
-        let caps = kernels::caps();
-        match precision {
-            Precision::Bf16 if caps.amx_bf16 => Ok(Self::Bf16(TrunkPair {
-                image: FastResNet::from_resnet(image, Isa::Amx)?,
-                lidar: FastResNet::from_resnet(lidar, Isa::Amx)?,
+        let isa = match precision {
+            Precision::Fp32 => kernels::f32_isa(),
+            Precision::Bf16 => kernels::bf16_isa().unwrap_or_else(|| {
+                tracing::warn!(
+                    "bf16 requested but this CPU or kernel offers neither AMX tiles nor AVX-512 BF16: the trunks \
+                     run in fp32 ({})",
+                    kernels::f32_isa().name()
+                );
+                kernels::f32_isa()
+            }),
+        };
+        let precision = if matches!(isa, Isa::Amx | Isa::Avx512Bf16) { Precision::Bf16 } else { Precision::Fp32 };
+        Self::build_for(image, lidar, precision, isa)
+    }
+
+    /// Packs both trunks at `precision` for kernel `isa` ([`Isa::Portable`] serves both; an ISA the
+    /// CPU lacks runs the portable kernels). A kernel of the other precision is an error.
+    pub fn build_for(image: &ResNet, lidar: &ResNet, precision: Precision, isa: Isa) -> Result<Self> {
+        match (precision, isa) {
+            (Precision::Bf16, Isa::Amx | Isa::Avx512Bf16 | Isa::Portable) => Ok(Self::Bf16(TrunkPair {
+                image: FastResNet::from_resnet(image, isa)?,
+                lidar: FastResNet::from_resnet(lidar, isa)?,
             })),
-            _ => {
-                if precision == Precision::Bf16 {
-                    tracing::warn!(
-                        "bf16 requested but this CPU or kernel offers no AMX tiles: the trunks run in fp32 ({})",
-                        kernels::f32_isa().name()
-                    );
-                }
-                let isa = kernels::f32_isa();
-                Ok(Self::F32(TrunkPair {
-                    image: FastResNet::from_resnet(image, isa)?,
-                    lidar: FastResNet::from_resnet(lidar, isa)?,
-                }))
-            }
+            (Precision::Fp32, Isa::Avx512 | Isa::Portable) => Ok(Self::F32(TrunkPair {
+                image: FastResNet::from_resnet(image, isa)?,
+                lidar: FastResNet::from_resnet(lidar, isa)?,
+            })),
+            _ => candle_core::bail!("kernel {} does not run {precision}", isa.name()),
         }
     }
 
