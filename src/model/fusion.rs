@@ -3,12 +3,15 @@
 //! blocks..., ln_f}`, `lidar_channel_to_img.{i}`, `img_channel_to_lidar.{i}`, `c5_conv`,
 //! `up_conv5`, `up_conv4`.
 
+use std::sync::Arc;
+
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::model::config::{FusionKind, ModelConfig};
 use crate::model::layers::{Conv2d, LayerNorm, Linear, attention, dropout, layer_norm, resize_bilinear};
 use crate::model::mamba2::Mamba2;
+use crate::model::nhwc::PackedLinear;
 
 /// TransFuser's `SelfAttention`: separate `key`, `query`, `value` and `proj` Linears.
 #[derive(Clone, Debug)]
@@ -30,6 +33,8 @@ struct GptBlock {
     attn: GptSelfAttention,
     mlp0: Linear,
     mlp2: Linear,
+    /// key, query, value, proj, mlp0, mlp2 packed for the block kernels (inference only).
+    packed: Option<Arc<[PackedLinear; 6]>>,
 }
 
 impl GptBlock {
@@ -49,25 +54,44 @@ impl GptBlock {
             },
             mlp0: Linear::new(c, cfg.gpt_block_exp * c, true, vb.pp("mlp.0"))?,
             mlp2: Linear::new(cfg.gpt_block_exp * c, c, true, vb.pp("mlp.2"))?,
+            packed: None,
         })
+    }
+
+    fn pack(&mut self, precision: Option<crate::model::Precision>) -> Result<()> {
+        self.packed = match precision {
+            None => None,
+            Some(p) => {
+                let a = &self.attn;
+                let f = |l: &Linear| PackedLinear::from_linear(l, p);
+                Some(Arc::new([f(&a.key)?, f(&a.query)?, f(&a.value)?, f(&a.proj)?, f(&self.mlp0)?, f(&self.mlp2)?]))
+            }
+        };
+        Ok(())
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let a = &self.attn;
+        // Eval runs the packed layers when there are any; training always the candle ones.
+        let packed = if train { None } else { self.packed.as_deref() };
+        let lin = |i: usize, l: &Linear, t: &Tensor| match packed {
+            Some(p) => p[i].forward_tensor(t),
+            None => l.forward(t),
+        };
         let h = self.ln1.forward_t(x, train)?;
         let y = attention(
-            &a.query.forward(&h)?,
-            &a.key.forward(&h)?,
-            &a.value.forward(&h)?,
+            &lin(1, &a.query, &h)?,
+            &lin(0, &a.key, &h)?,
+            &lin(2, &a.value, &h)?,
             a.n_head,
             None,
             a.attn_pdrop,
             train,
         )?;
-        let y = dropout(&a.proj.forward(&y)?, a.resid_pdrop, train)?;
+        let y = dropout(&lin(3, &a.proj, &y)?, a.resid_pdrop, train)?;
         let x = (x + y)?;
         let h = self.ln2.forward_t(&x, train)?;
-        let h = self.mlp2.forward(&self.mlp0.forward(&h)?.relu()?)?;
+        let h = lin(5, &self.mlp2, &lin(4, &self.mlp0, &h)?.relu()?)?;
         x + dropout(&h, a.resid_pdrop, train)?
     }
 }
@@ -127,7 +151,7 @@ impl FusionStage {
     pub fn pack_mixer(&mut self, precision: Option<crate::model::Precision>) -> Result<()> {
         match &mut self.mixer {
             Mixer::Mamba(m) => m.pack_projections(precision),
-            Mixer::Gpt(_) => Ok(()),
+            Mixer::Gpt(blocks) => blocks.iter_mut().try_for_each(|b| b.pack(precision)),
         }
     }
 

@@ -199,7 +199,8 @@ impl DramaModel {
                 Some(Arc::new(FastTrunks::build(&self.image_encoder, &self.lidar_encoder, precision)?))
             }
         };
-        // The fusion Mamba's projections run on the same kernels, at the precision the trunks got.
+        // The fusion's projections (Mamba's or the GPT's) run on the same kernels, at the precision
+        // the trunks got.
         let mixer_precision = self.fast.as_ref().map(|f| f.precision());
         for stage in &mut self.fusion {
             stage.pack_mixer(mixer_precision)?;

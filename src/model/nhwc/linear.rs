@@ -94,6 +94,25 @@ impl PackedLinear {
         }
     }
 
+    /// Packs a candle [`Linear`](crate::model::layers::Linear) (weight and bias).
+    pub fn from_linear(l: &crate::model::layers::Linear, precision: Precision) -> candle_core::Result<Self> {
+        let (n, k) = l.weight().dims2()?;
+        let w = l.weight().flatten_all()?.to_vec1::<f32>()?;
+        let b = l.bias().map(|b| b.to_vec1::<f32>()).transpose()?;
+        Ok(Self::new(&w, (n, k), b.as_deref(), precision))
+    }
+
+    /// The layer on a tensor `[..., k]` → `[..., n]` (f32).
+    pub fn forward_tensor(&self, x: &candle_core::Tensor) -> candle_core::Result<candle_core::Tensor> {
+        let mut dims = x.dims().to_vec();
+        let k = dims.pop().unwrap_or(1);
+        let m: usize = dims.iter().product();
+        let y = self.forward(&x.flatten_all()?.to_vec1::<f32>()?, m);
+        debug_assert_eq!(y.len(), m * self.out_dim(), "{k} -> {}", self.out_dim());
+        dims.push(self.out_dim());
+        candle_core::Tensor::from_vec(y, dims, x.device())
+    }
+
     /// Output width.
     pub fn out_dim(&self) -> usize {
         match self {
