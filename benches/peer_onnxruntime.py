@@ -137,42 +137,72 @@ def rel_err(a, b):
     return float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(b))), 1e-12))
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--drama", default="target/release/drama")
-    ap.add_argument("--weights", help="safetensors weights (default: `drama model init`, seed 0)")
-    ap.add_argument("--variant", default="drama")
-    ap.add_argument("--batch", type=int, default=1)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--iterations", type=int, default=5, help="timed runs per measurement")
-    args = ap.parse_args()
-    tmp = tempfile.mkdtemp(prefix="drama-peer-ort-")
-    weights = args.weights
-    if not weights:
-        weights = os.path.join(tmp, "weights.safetensors")
-        drama(args.drama, "model", "init", "--variant", args.variant, "--seed", "0", "--out", weights)
-    w = read_safetensors(weights)
-    rng = np.random.default_rng(1)
-    cam = rng.random((args.batch, 3, 256, 1024), dtype=np.float32)
-    lid_ch = w["_backbone.lidar_encoder.conv1.weight"].shape[1]
-    lid = rng.random((args.batch, lid_ch, 256, 256), dtype=np.float32)
-    inputs = os.path.join(tmp, "inputs.safetensors")
-    write_safetensors(inputs, {"camera_feature": cam, "lidar_feature": lid})
+class Setup:
+    """What both peer scripts share: the arguments, the weights (made by `drama model init` unless given),
+    random inputs written where `drama bench trunks` reads them, and the environment for the project's runs."""
 
+    def __init__(self, doc, prefix):
+        ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+        ap.add_argument("--drama", default="target/release/drama")
+        ap.add_argument("--weights", help="safetensors weights (default: `drama model init`, seed 0)")
+        ap.add_argument("--variant", default="drama")
+        ap.add_argument("--batch", type=int, default=1)
+        ap.add_argument("--threads", type=int, default=2)
+        ap.add_argument("--rounds", type=int, default=3)
+        ap.add_argument("--iterations", type=int, default=5, help="timed runs per measurement")
+        self.args = args = ap.parse_args()
+        self.tmp = tempfile.mkdtemp(prefix=prefix)
+        self.weights = args.weights
+        if not self.weights:
+            self.weights = os.path.join(self.tmp, "weights.safetensors")
+            drama(args.drama, "model", "init", "--variant", args.variant, "--seed", "0", "--out", self.weights)
+        self.w = read_safetensors(self.weights)
+        rng = np.random.default_rng(1)
+        self.cam = rng.random((args.batch, 3, 256, 1024), dtype=np.float32)
+        self.lid_ch = self.w["_backbone.lidar_encoder.conv1.weight"].shape[1]
+        self.lid = rng.random((args.batch, self.lid_ch, 256, 256), dtype=np.float32)
+        self.inputs = os.path.join(self.tmp, "inputs.safetensors")
+        write_safetensors(self.inputs, {"camera_feature": self.cam, "lidar_feature": self.lid})
+        self.env = dict(os.environ, RAYON_NUM_THREADS=str(args.threads))
+
+    def trunks(self, *extra):
+        """`drama bench trunks` on these weights and inputs."""
+        a = self.args
+        return drama(a.drama, "bench", "trunks", "--variant", a.variant, "--weights", self.weights, "--input",
+                     self.inputs, *extra, env=self.env)
+
+    def whole(self):
+        """Plan-only ms per sample of the whole network, per setting (`drama bench model`)."""
+        a = self.args
+        m = drama(a.drama, "bench", "model", "--variants", a.variant, "--batch-sizes", str(a.batch), "--iterations",
+                  str(a.iterations), "--conv-backends", "nhwc", "--precisions", "fp32,bf16", env=self.env)
+        return {x["setting"]: x["trajectory_only_ms_per_sample"] for x in m["results"]}
+
+    def trunk_times(self):
+        """Median ms per sample of the project's trunks, per setting."""
+        t = self.trunks("--iterations", str(self.args.iterations), "--precisions", "fp32,bf16")
+        return {x["setting"]: x["ms_per_sample_median"] for x in t["results"]}
+
+    def project_outputs(self, precision):
+        """The project's trunk outputs at `precision`: (image, LiDAR)."""
+        out = os.path.join(self.tmp, f"project-{precision}.safetensors")
+        self.trunks("--output", out, "--iterations", "1", "--precisions", precision)
+        r = read_safetensors(out)
+        return r["image_features"], r["lidar_features"]
+
+
+def main():
+    st = Setup(__doc__, "drama-peer-ort-")
+    args, w, cam, lid, lid_ch = st.args, st.w, st.cam, st.lid, st.lid_ch
     img_s = session(trunk_graph(w, "_backbone.image_encoder", 3, 256, 1024, args.batch), args.threads)
     lid_s = session(trunk_graph(w, "_backbone.lidar_encoder", lid_ch, 256, 256, args.batch), args.threads)
 
     def run_ort():
         return img_s.run(None, {"input": cam})[0], lid_s.run(None, {"input": lid})[0]
 
-    env = dict(os.environ, RAYON_NUM_THREADS=str(args.threads))
-    ref = os.path.join(tmp, "reference.safetensors")
-    drama(args.drama, "bench", "trunks", "--variant", args.variant, "--weights", weights, "--input", inputs,
-          "--output", ref, "--iterations", "1", "--precisions", "fp32", env=env)
-    r = read_safetensors(ref)
+    ri, rl = st.project_outputs("fp32")
     oi, ol = run_ort()
-    err = {"image": rel_err(r["image_features"], oi), "lidar": rel_err(r["lidar_features"], ol)}
+    err = {"image": rel_err(ri, oi), "lidar": rel_err(rl, ol)}
     print(f"outputs: project nhwc-fp32 vs onnxruntime, max relative difference: image {err['image']:.2e}, "
           f"LiDAR {err['lidar']:.2e}")
     if max(err.values()) > 1e-4:
@@ -180,12 +210,8 @@ def main():
 
     rows = []
     for rnd in range(args.rounds):
-        t = drama(args.drama, "bench", "trunks", "--variant", args.variant, "--weights", weights, "--input", inputs,
-                  "--iterations", str(args.iterations), "--precisions", "fp32,bf16", env=env)
-        trunks = {x["setting"]: x["ms_per_sample_median"] for x in t["results"]}
-        m = drama(args.drama, "bench", "model", "--variants", args.variant, "--batch-sizes", str(args.batch),
-                  "--iterations", str(args.iterations), "--conv-backends", "nhwc", "--precisions", "fp32,bf16", env=env)
-        whole = {x["setting"]: x["trajectory_only_ms_per_sample"] for x in m["results"]}
+        trunks = st.trunk_times()
+        whole = st.whole()
         run_ort()
         times = []
         for _ in range(args.iterations):

@@ -19,19 +19,17 @@ Needs numpy and torch (PyPI; the default wheel is large); the build and the test
     python3 benches/peer_torch.py --rounds 3
 """
 
-import argparse
 import json
 import os
 import statistics
 import sys
-import tempfile
 import time
 
 import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from peer_onnxruntime import BLOCKS, drama, read_safetensors, rel_err, write_safetensors  # noqa: E402
+from peer_onnxruntime import BLOCKS, Setup, rel_err  # noqa: E402
 
 
 class Trunk(torch.nn.Module):
@@ -83,36 +81,11 @@ def timed(fn, iterations):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--drama", default="target/release/drama")
-    ap.add_argument("--weights", help="safetensors weights (default: `drama model init`, seed 0)")
-    ap.add_argument("--variant", default="drama")
-    ap.add_argument("--batch", type=int, default=1)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--iterations", type=int, default=5)
-    args = ap.parse_args()
+    st = Setup(__doc__, "drama-peer-torch-")
+    args, w = st.args, st.w
     torch.set_num_threads(args.threads)
-    tmp = tempfile.mkdtemp(prefix="drama-peer-torch-")
-    weights = args.weights
-    if not weights:
-        weights = os.path.join(tmp, "weights.safetensors")
-        drama(args.drama, "model", "init", "--variant", args.variant, "--seed", "0", "--out", weights)
-    w = read_safetensors(weights)
-    rng = np.random.default_rng(1)
-    cam = rng.random((args.batch, 3, 256, 1024), dtype=np.float32)
-    lid_ch = w["_backbone.lidar_encoder.conv1.weight"].shape[1]
-    lid = rng.random((args.batch, lid_ch, 256, 256), dtype=np.float32)
-    inputs = os.path.join(tmp, "inputs.safetensors")
-    write_safetensors(inputs, {"camera_feature": cam, "lidar_feature": lid})
-    env = dict(os.environ, RAYON_NUM_THREADS=str(args.threads))
-
-    def project_outputs(precision):
-        out = os.path.join(tmp, f"project-{precision}.safetensors")
-        drama(args.drama, "bench", "trunks", "--variant", args.variant, "--weights", weights, "--input", inputs,
-              "--output", out, "--iterations", "1", "--precisions", precision, env=env)
-        r = read_safetensors(out)
-        return r["image_features"], r["lidar_features"]
+    cam, lid = st.cam, st.lid
+    project_outputs = st.project_outputs
 
     trunks = {}
     for dtype in (torch.float32, torch.float64):
@@ -149,12 +122,8 @@ def main():
 
     rows = []
     for rnd in range(args.rounds):
-        t = drama(args.drama, "bench", "trunks", "--variant", args.variant, "--weights", weights, "--input", inputs,
-                  "--iterations", str(args.iterations), "--precisions", "fp32,bf16", env=env)
-        proj = {x["setting"]: x["ms_per_sample_median"] for x in t["results"]}
-        m = drama(args.drama, "bench", "model", "--variants", args.variant, "--batch-sizes", str(args.batch),
-                  "--iterations", str(args.iterations), "--conv-backends", "nhwc", "--precisions", "fp32,bf16", env=env)
-        whole = {x["setting"]: x["trajectory_only_ms_per_sample"] for x in m["results"]}
+        proj = st.trunk_times()
+        whole = st.whole()
         f32 = timed(torch_fp32, args.iterations) / args.batch
         bf = timed(torch_bf16, args.iterations) / args.batch
         row = {"round": rnd + 1, "torch_fp32_trunks_ms": f32, "torch_bf16_trunks_ms": bf,
