@@ -19,6 +19,40 @@ pub(super) fn f32_block(a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; MB *
     unsafe { f32_block_avx512(a, panel, acc) }
 }
 
+/// Loads the accumulator rows `sub·8 .. sub·8 + 8` of a block into registers.
+///
+/// Safety: `cp` points at a 32 × 32 f32 block and `sub < 4`.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn load_tile(cp: *const f32, sub: usize) -> [[__m512; 2]; MR] {
+    let mut c = [[_mm512_setzero_ps(); 2]; MR];
+    for (i, ci) in c.iter_mut().enumerate() {
+        // SAFETY: row sub·8 + i < 32 of the block (caller's contract).
+        unsafe {
+            let row = cp.add((sub * MR + i) * NB);
+            ci[0] = _mm512_loadu_ps(row);
+            ci[1] = _mm512_loadu_ps(row.add(16));
+        }
+    }
+    c
+}
+
+/// Stores register rows back (the inverse of [`load_tile`]).
+///
+/// Safety: as [`load_tile`], with `cp` writable.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn store_tile(cp: *mut f32, sub: usize, c: &[[__m512; 2]; MR]) {
+    for (i, ci) in c.iter().enumerate() {
+        // SAFETY: row sub·8 + i < 32 of the block (caller's contract).
+        unsafe {
+            let row = cp.add((sub * MR + i) * NB);
+            _mm512_storeu_ps(row, ci[0]);
+            _mm512_storeu_ps(row.add(16), ci[1]);
+        }
+    }
+}
+
 /// Reduction steps per pass over the four register tiles: the panel slice they share
 /// (`KC × 32` f32 = 16 KiB) stays in L1 while all 32 rows use it.
 const KC: usize = 128;
@@ -40,12 +74,7 @@ unsafe fn f32_block_avx512(a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; M
                 // (checked by the caller); the panel of tap t spans [t·k·32, (t+1)·k·32); the
                 // accumulator rows sub·8..sub·8+8 lie inside `acc` (32 × 32).
                 unsafe {
-                    let mut c = [[_mm512_setzero_ps(); 2]; MR];
-                    for (i, ci) in c.iter_mut().enumerate() {
-                        let row = cp.add((sub * MR + i) * NB);
-                        ci[0] = _mm512_loadu_ps(row);
-                        ci[1] = _mm512_loadu_ps(row.add(16));
-                    }
+                    let mut c = load_tile(cp, sub);
                     let arow = ap.add(a.base[h] + off + r0 * lda);
                     let bt = bp.add(t * k * NB);
                     for kk in k0..k1 {
@@ -57,11 +86,7 @@ unsafe fn f32_block_avx512(a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; M
                             ci[1] = _mm512_fmadd_ps(av, b1, ci[1]);
                         }
                     }
-                    for (i, ci) in c.iter().enumerate() {
-                        let row = cp.add((sub * MR + i) * NB);
-                        _mm512_storeu_ps(row, ci[0]);
-                        _mm512_storeu_ps(row.add(16), ci[1]);
-                    }
+                    store_tile(cp, sub, &c);
                 }
             }
         }
@@ -98,12 +123,7 @@ unsafe fn bf16_block_avx512bf16(a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut 
                 // ((t·kc_n + kc)·2 + half)·512, inside the checked panel; the accumulator rows
                 // sub·8..sub·8+8 lie inside `acc`.
                 unsafe {
-                    let mut c = [[_mm512_setzero_ps(); 2]; MR];
-                    for (i, ci) in c.iter_mut().enumerate() {
-                        let row = cp.add((sub * MR + i) * NB);
-                        ci[0] = _mm512_loadu_ps(row);
-                        ci[1] = _mm512_loadu_ps(row.add(16));
-                    }
+                    let mut c = load_tile(cp, sub);
                     let arow = ap.add(a.base[h] + off + r0 * lda);
                     for kc in kc0..kc1 {
                         let tile0 = bp.add((t * kc_n + kc) * 2 * 512);
@@ -120,11 +140,7 @@ unsafe fn bf16_block_avx512bf16(a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut 
                             }
                         }
                     }
-                    for (i, ci) in c.iter().enumerate() {
-                        let row = cp.add((sub * MR + i) * NB);
-                        _mm512_storeu_ps(row, ci[0]);
-                        _mm512_storeu_ps(row.add(16), ci[1]);
-                    }
+                    store_tile(cp, sub, &c);
                 }
             }
         }

@@ -69,7 +69,9 @@ pub(super) fn epilogue_f32_body(acc: &[f32], bias: &[f32], res: Option<&[f32]>, 
     }
 }
 
-/// The bf16 epilogue body (see [`epilogue_f32_body`]).
+/// The bf16 epilogue body (see [`epilogue_f32_body`]). Written out rather than shared with the f32
+/// one through conversion closures: that generic form measured 1.5x slower in the AVX-512 build
+/// (the epilogue's share of the bf16 trunks went from 13 % to 18 % of the block kernel's time).
 #[inline(always)]
 pub(super) fn epilogue_bf16_body(acc: &[f32], bias: &[f32], res: Option<&[Bf16]>, relu: bool, out: &mut [Bf16]) {
     let n = out.len();
