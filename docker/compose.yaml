@@ -14,6 +14,9 @@ services:
       RUST_LOG: info
       DRAMA_DRAIN_GRACE_MS: "5000"
       DRAMA_SHUTDOWN_TIMEOUT_MS: "20000"
+      # `bf16` runs the network's trunks on AMX tiles where the host CPU has them (about 3x faster on a
+      # Sapphire/Emerald Rapids host); it falls back to fp32, with a warning, elsewhere.
+      DRAMA_PRECISION: "${DRAMA_PRECISION:-fp32}"
     # Longer than drain grace + shutdown timeout, so SIGKILL never cuts a drain short.
     stop_grace_period: 30s
     restart: unless-stopped
