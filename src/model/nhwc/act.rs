@@ -224,11 +224,12 @@ impl<T: Elem> Act<T> {
         let wp = act.wp();
         act.par_row_chunks(|bi, y0, y1, rows| {
             for y in y0..y1 {
-                for x in 0..w {
-                    let o = ((y - y0) * wp + x + pad) * cs;
-                    let px = &mut rows[o..o + cs];
-                    for (ch, v) in px.iter_mut().enumerate().take(c) {
-                        *v = T::from_f32(src[((bi * c + ch) * h + y) * w + x]);
+                // One contiguous source row per channel, scattered `cs` apart into the padded row.
+                let dst = &mut rows[((y - y0) * wp + pad) * cs..((y - y0) * wp + pad + w) * cs];
+                for ch in 0..c {
+                    let srow = &src[((bi * c + ch) * h + y) * w..][..w];
+                    for (d, v) in dst.chunks_exact_mut(cs).zip(srow) {
+                        d[ch] = T::from_f32(*v);
                     }
                 }
             }
