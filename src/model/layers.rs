@@ -186,6 +186,11 @@ impl Conv2d {
         Ok(Self { weight, bias, stride, padding })
     }
 
+    /// `(weight [out, in, k, k], bias)`.
+    pub(crate) fn parts(&self) -> (&Tensor, Option<&Tensor>) {
+        (&self.weight, self.bias.as_ref())
+    }
+
     /// Builds from explicit tensors.
     pub fn from_tensors(weight: Tensor, bias: Option<Tensor>, stride: usize, padding: usize) -> Self {
         Self { weight, bias, stride, padding }

@@ -41,7 +41,7 @@ use fusion::{Fpn, FusionStage};
 use heads::{AgentHead, BevSemanticHead, TrajectoryHead};
 use layers::{Conv2d, Linear};
 use msc::Msc;
-use nhwc::{Act, Elem, FastTrunks, TrunkPair};
+use nhwc::{Elem, FastTrunks, TrunkPair};
 use resnet::ResNet;
 
 /// Which outputs a forward pass computes.
@@ -196,7 +196,8 @@ impl DramaModel {
         self.fast = match backend {
             ConvBackend::Candle => None,
             ConvBackend::Nhwc => {
-                Some(Arc::new(FastTrunks::build(&self.image_encoder, &self.lidar_encoder, precision)?))
+                let msc = self.image_msc.as_ref().zip(self.lidar_msc.as_ref());
+                Some(Arc::new(FastTrunks::build(&self.image_encoder, &self.lidar_encoder, msc, precision)?))
             }
         };
         // The fusion's projections (Mamba's or the GPT's) run on the same kernels, at the precision
@@ -373,26 +374,20 @@ impl DramaModel {
         laps.lap("image_trunk");
         let mut lid = p.lidar.stem(lidar)?;
         laps.lap("lidar_trunk");
-        // MSC (a reconstruction, variants `*-msc` only) runs on candle tensors.
-        let through_msc = |m: &Msc, x: Act<T>, pool: &Arc<nhwc::ActPool<T>>| -> Result<Act<T>> {
-            let dims = (x.b(), x.c(), x.h(), x.w());
-            let t = Tensor::from_vec(x.to_nchw(), dims, dev)?;
-            let y = m.forward(&t)?.flatten_all()?.to_vec1::<f32>()?;
-            Ok(Act::from_nchw(Some(pool), &y, dims, x.cs(), 1))
-        };
         for i in 0..4 {
             img = p.image.stage(i, img);
+            // The (reconstructed) MSC sits after layer1, before the first fusion.
             if i == 0
-                && let Some(m) = &self.image_msc
+                && let Some((m, _)) = &p.msc
             {
-                img = through_msc(m, img, p.image.pool())?;
+                img = m.forward(p.image.isa(), &img, Some(p.image.pool()));
             }
             laps.lap("image_trunk");
             lid = p.lidar.stage(i, lid);
             if i == 0
-                && let Some(m) = &self.lidar_msc
+                && let Some((_, m)) = &p.msc
             {
-                lid = through_msc(m, lid, p.lidar.pool())?;
+                lid = m.forward(p.lidar.isa(), &lid, Some(p.lidar.pool()));
             }
             laps.lap("lidar_trunk");
             let ((iv, ih), (lv, lh)) = self.fusion[i].anchors();

@@ -63,6 +63,11 @@ impl Msc {
         Ok(Self { kernel: kernel.unwrap(), bias: bias.unwrap(), kmax, mlp1, mlp2 })
     }
 
+    /// `(combined depthwise kernel [C, K, K], its bias [C], K, (mlp1, mlp2))`, for packing.
+    pub(crate) fn parts(&self) -> (&Tensor, &Tensor, usize, (&Conv2d, &Conv2d)) {
+        (&self.kernel, &self.bias, self.kmax, (&self.mlp1, &self.mlp2))
+    }
+
     /// `x + MLP(Σ_k dw_k(x))` on `[B, C, H, W]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (_, c, h, w) = x.dims4()?;

@@ -17,6 +17,7 @@
 mod act;
 mod conv;
 mod linear;
+mod msc;
 mod ops;
 mod trunk;
 
@@ -28,6 +29,7 @@ use std::{fmt, str::FromStr};
 pub use act::{Act, ActPool, AlignedBuf};
 pub use conv::PackedConv;
 pub use linear::PackedLinear;
+pub use msc::FastMsc;
 pub use ops::{add_upsampled, avg_pool_to, maxpool_3x3_s2};
 pub use trunk::{FastResNet, FastTrunks, TrunkPair};
 

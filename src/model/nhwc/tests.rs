@@ -254,8 +254,9 @@ fn bf16_model_stays_close_to_fp32() {
     let mut reference: Option<Vec<f32>> = None;
     for isa in [Isa::Portable, Isa::Amx, Isa::Avx512Bf16] {
         let mut m = f32m.clone();
-        m.fast =
-            Some(Arc::new(FastTrunks::build_for(&m.image_encoder, &m.lidar_encoder, Precision::Bf16, isa).unwrap()));
+        m.fast = Some(Arc::new(
+            FastTrunks::build_for(&m.image_encoder, &m.lidar_encoder, None, Precision::Bf16, isa).unwrap(),
+        ));
         assert_eq!(m.trunk_runtime().precision, Precision::Bf16);
         let out = flat(&m.forward_trajectory(&c, &l, &s).unwrap());
         match &reference {
@@ -263,5 +264,5 @@ fn bf16_model_stays_close_to_fp32() {
             Some(r) => assert!(rel_err(&out, r) <= 1e-4, "{isa:?}: {}", rel_err(&out, r)),
         }
     }
-    assert!(FastTrunks::build_for(&f32m.image_encoder, &f32m.lidar_encoder, Precision::Fp32, Isa::Amx).is_err());
+    assert!(FastTrunks::build_for(&f32m.image_encoder, &f32m.lidar_encoder, None, Precision::Fp32, Isa::Amx).is_err());
 }

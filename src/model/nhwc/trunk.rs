@@ -4,9 +4,10 @@ use std::sync::Arc;
 
 use candle_core::{Result, Tensor};
 
-use super::{Act, ActPool, Elem, PackedConv, Precision, maxpool_3x3_s2};
+use super::{Act, ActPool, Elem, FastMsc, PackedConv, Precision, maxpool_3x3_s2};
 use crate::kernels::{self, Bf16, Isa};
 use crate::model::layers::ConvBn;
+use crate::model::msc::Msc;
 use crate::model::resnet::ResNet;
 
 /// One `BasicBlock` with packed weights.
@@ -103,6 +104,20 @@ pub struct TrunkPair<T> {
     pub image: FastResNet<T>,
     /// LiDAR trunk.
     pub lidar: FastResNet<T>,
+    /// The MSC blocks after layer1 (variants `*-msc`).
+    pub msc: Option<(FastMsc<T>, FastMsc<T>)>,
+}
+
+impl<T: Elem> TrunkPair<T> {
+    fn new(image: &ResNet, lidar: &ResNet, msc: Option<(&Msc, &Msc)>, isa: Isa) -> Result<Self> {
+        Ok(Self {
+            image: FastResNet::from_resnet(image, isa)?,
+            lidar: FastResNet::from_resnet(lidar, isa)?,
+            msc: msc
+                .map(|(i, l)| Ok::<_, candle_core::Error>((FastMsc::from_msc(i)?, FastMsc::from_msc(l)?)))
+                .transpose()?,
+        })
+    }
 }
 
 /// Both trunks, at the precision that runs.
@@ -117,7 +132,7 @@ pub enum FastTrunks {
 impl FastTrunks {
     /// Packs both trunks at `precision`. bf16 runs on AMX, else on AVX-512 BF16; without either the
     /// f32 path is built and a warning says so.
-    pub fn build(image: &ResNet, lidar: &ResNet, precision: Precision) -> Result<Self> {
+    pub fn build(image: &ResNet, lidar: &ResNet, msc: Option<(&Msc, &Msc)>, precision: Precision) -> Result<Self> {
         let isa = match precision {
             Precision::Fp32 => kernels::f32_isa(),
             Precision::Bf16 => kernels::bf16_isa().unwrap_or_else(|| {
@@ -130,21 +145,23 @@ impl FastTrunks {
             }),
         };
         let precision = if matches!(isa, Isa::Amx | Isa::Avx512Bf16) { Precision::Bf16 } else { Precision::Fp32 };
-        Self::build_for(image, lidar, precision, isa)
+        Self::build_for(image, lidar, msc, precision, isa)
     }
 
     /// Packs both trunks at `precision` for kernel `isa` ([`Isa::Portable`] serves both; an ISA the
     /// CPU lacks runs the portable kernels). A kernel of the other precision is an error.
-    pub fn build_for(image: &ResNet, lidar: &ResNet, precision: Precision, isa: Isa) -> Result<Self> {
+    pub fn build_for(
+        image: &ResNet,
+        lidar: &ResNet,
+        msc: Option<(&Msc, &Msc)>,
+        precision: Precision,
+        isa: Isa,
+    ) -> Result<Self> {
         match (precision, isa) {
-            (Precision::Bf16, Isa::Amx | Isa::Avx512Bf16 | Isa::Portable) => Ok(Self::Bf16(TrunkPair {
-                image: FastResNet::from_resnet(image, isa)?,
-                lidar: FastResNet::from_resnet(lidar, isa)?,
-            })),
-            (Precision::Fp32, Isa::Avx512 | Isa::Portable) => Ok(Self::F32(TrunkPair {
-                image: FastResNet::from_resnet(image, isa)?,
-                lidar: FastResNet::from_resnet(lidar, isa)?,
-            })),
+            (Precision::Bf16, Isa::Amx | Isa::Avx512Bf16 | Isa::Portable) => {
+                Ok(Self::Bf16(TrunkPair::new(image, lidar, msc, isa)?))
+            }
+            (Precision::Fp32, Isa::Avx512 | Isa::Portable) => Ok(Self::F32(TrunkPair::new(image, lidar, msc, isa)?)),
             _ => candle_core::bail!("kernel {} does not run {precision}", isa.name()),
         }
     }
