@@ -1,7 +1,7 @@
 # Multi-stage build of the DRAMA planning service. Build from the repository root:
 #   docker build -f docker/Dockerfile -t drama-planner .
 # The build step is the one .ci/run runs (cargo build --release --locked --bin drama), so CI exercises it.
-# protox compiles the protos in pure Rust: no protoc, no downloads besides crates.io.
+# protox compiles the protos in pure Rust: no protoc, no downloads besides the crate registry.
 
 FROM rust:1.95-bookworm AS build
 # nasm: libjpeg-turbo's SIMD JPEG decoder (mozjpeg-sys), as .ci/run installs it.
