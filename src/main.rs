@@ -251,6 +251,12 @@ enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "fp32,bf16")]
         precisions: Vec<drama::model::Precision>,
     },
+    /// The block GEMM kernels alone on one thread (every kernel this CPU runs): GFLOP/s per shape.
+    Kernels {
+        /// Blocks per shape and kernel (the portable kernels run a fiftieth of them).
+        #[arg(long, default_value_t = 2000)]
+        iterations: usize,
+    },
     /// The network's forward pass per variant and batch size: ms per sample and achieved GFLOP/s.
     Model {
         /// Variants, comma-separated.
@@ -329,6 +335,7 @@ fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
     let report = match what {
         BenchCommand::Features { iterations } => drama::features::bench::run(iterations),
         BenchCommand::Pdm { cases, iterations } => drama::pdm::bench::run(&cases, iterations),
+        BenchCommand::Kernels { iterations } => drama::model::bench::kernels(iterations)?,
         BenchCommand::Trunks { variant, weights, input, output, iterations, conv_backends, precisions } => {
             let settings = drama::model::bench::settings(&conv_backends, &precisions);
             drama::model::bench::trunks(&variant, weights.as_deref(), &input, output.as_deref(), iterations, &settings)?

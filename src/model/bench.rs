@@ -327,3 +327,62 @@ pub fn trunks(
         json!({ "variant": variant, "threads": rayon::current_num_threads(), "gflop_per_sample": flops / 1e9, "results": results }),
     )
 }
+
+/// `drama bench kernels`: the block GEMM alone, one thread, on the 3×3-convolution shapes of the
+/// trunks (9 taps of C = 64, 128, 256, 512 input channels, 32 output channels per block), for every
+/// kernel this CPU runs: GFLOP/s of the kernel with no epilogue, no memory traffic beyond L2 and no
+/// threading, i.e. the ceiling the convolutions work against.
+pub fn kernels(iterations: usize) -> Result<serde_json::Value> {
+    use crate::kernels::{self as k, Bf16, BlockA, Isa, MB, NB};
+    let caps = k::caps();
+    let mut isas = vec![(Isa::Portable, false), (Isa::Portable, true)];
+    if caps.avx512 {
+        isas.push((Isa::Avx512, false));
+    }
+    if caps.avx512_bf16 {
+        isas.push((Isa::Avx512Bf16, true));
+    }
+    if caps.amx_bf16 {
+        isas.push((Isa::Amx, true));
+    }
+    let mut rows = Vec::new();
+    for c in [64usize, 128, 256, 512] {
+        let wp = 66;
+        let taps: Vec<usize> = (0..9).map(|t| ((t / 3) * wp + t % 3) * c).collect();
+        let len = taps[8] + 32 * c + c;
+        let mut rng = Prng::new(c as u64);
+        let af: Vec<f32> = (0..len).map(|_| rng.uniform() as f32 - 0.5).collect();
+        let ab: Vec<Bf16> = af.iter().map(|&v| Bf16::from_f32(v)).collect();
+        let w: Vec<f32> = (0..9 * c * NB).map(|_| rng.uniform() as f32 - 0.5).collect();
+        let (pf, pb) = (k::pack_f32(&w, 9, c, NB), k::pack_bf16(&w, 9, c, NB));
+        let mut acc = [0f32; MB * NB];
+        for &(isa, bf16) in &isas {
+            // The portable kernels are slow: fewer runs.
+            let n = if isa == Isa::Portable { (iterations / 50).max(1) } else { iterations.max(1) };
+            let mut run = || {
+                if bf16 {
+                    k::bf16_block(isa, &BlockA { a: &ab, base: [0, 16 * c], lda: c, taps: &taps, k: c }, &pb, &mut acc)
+                } else {
+                    k::f32_block(isa, &BlockA { a: &af, base: [0, 16 * c], lda: c, taps: &taps, k: c }, &pf, &mut acc)
+                }
+            };
+            run();
+            let t0 = Instant::now();
+            for _ in 0..n {
+                run();
+            }
+            let s = t0.elapsed().as_secs_f64();
+            let flops = (n * MB * NB * 9 * c * 2) as f64;
+            rows.push(json!({
+                "isa": isa.name(),
+                "element": if bf16 { "bf16" } else { "f32" },
+                "in_channels": c,
+                "blocks": n,
+                "gflop_per_s": flops / s / 1e9,
+            }));
+        }
+    }
+    Ok(
+        json!({ "threads": 1, "amx_bf16": caps.amx_bf16, "avx512_bf16": caps.avx512_bf16, "avx512f": caps.avx512, "results": rows }),
+    )
+}
