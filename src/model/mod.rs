@@ -9,6 +9,9 @@
 //!   Mamba2 names), so official checkpoints load without a renaming table ([`weights::load`]).
 //! * The multi-scale convolution (MSC) is **a reconstruction**: it is not in the released code;
 //!   see [`msc`] for the form and how its size was fitted to the paper's Table 3.
+//! * Inference can run the trunks, the fusion projections and the MSC on the project's NHWC
+//!   kernels in fp32 or bf16 ([`nhwc`], [`DramaModel::set_conv_backend`]); models start on candle's
+//!   ops, which training always uses.
 //! * Inputs are NAVSIM's features: `camera` `[B, 3, 256, 1024]` RGB in [0, 1] (no mean/std
 //!   normalisation, as NAVSIM feeds it), `lidar` `[B, 1, 256, 256]`, `status` `[B, 8]`
 //!   (driving command one-hot 4, velocity 2, acceleration 2).
@@ -59,7 +62,7 @@ enum Outputs {
 pub struct TrunkRuntime {
     /// Convolution implementation.
     pub conv_backend: ConvBackend,
-    /// Precision that runs (bf16 falls back to fp32 without AMX).
+    /// Precision that runs (bf16 falls back to fp32 where no bf16 kernel runs).
     pub precision: Precision,
     /// Kernel instruction set (`candle` when the candle backend runs).
     pub isa: &'static str,
