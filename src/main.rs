@@ -192,11 +192,8 @@ enum ModelCommand {
     /// Run the network on feature tensors (`camera_feature`, `lidar_feature`, `status_feature`) and write
     /// `trajectory`, `agent_states`, `agent_labels`, `bev_semantic_map`.
     Run {
-        #[arg(long, default_value = "drama")]
-        variant: String,
-        /// Safetensors or PyTorch/Lightning checkpoint; default: the seeded initialisation (seed 0).
-        #[arg(long)]
-        weights: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelSource,
         #[arg(long)]
         input: PathBuf,
         #[arg(long)]
@@ -208,6 +205,16 @@ enum ModelCommand {
         #[arg(long, env = "DRAMA_CONV_BACKEND", default_value = "nhwc")]
         conv_backend: drama::model::ConvBackend,
     },
+}
+
+/// Which network, with which weights.
+#[derive(clap::Args)]
+struct ModelSource {
+    #[arg(long, default_value = "drama")]
+    variant: String,
+    /// Safetensors or PyTorch/Lightning checkpoint; default: the seeded initialisation (seed 0).
+    #[arg(long)]
+    weights: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -231,11 +238,8 @@ enum BenchCommand {
     /// The two ResNet34 trunks alone (no fusion), on given inputs: ms per sample per setting, and the first
     /// setting's outputs written for checking another runtime against (benches/peer_onnxruntime.py).
     Trunks {
-        #[arg(long, default_value = "drama")]
-        variant: String,
-        /// Safetensors or PyTorch/Lightning checkpoint; default: the seeded initialisation (seed 0).
-        #[arg(long)]
-        weights: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelSource,
         /// Safetensors with `camera_feature` and `lidar_feature`.
         #[arg(long)]
         input: PathBuf,
@@ -282,9 +286,9 @@ fn model(what: ModelCommand) -> anyhow::Result<ExitCode> {
     let out = match what {
         ModelCommand::Info { variant } => cli::info(&variant)?,
         ModelCommand::Init { variant, out, seed } => cli::init(&variant, seed, &out)?,
-        ModelCommand::Run { variant, weights, input, output, precision, conv_backend } => {
-            let cfg = drama::model::ModelConfig::variant(&variant)?;
-            cli::run_with_config(&cfg, weights.as_deref(), &input, &output, conv_backend, precision)?
+        ModelCommand::Run { model, input, output, precision, conv_backend } => {
+            let cfg = drama::model::ModelConfig::variant(&model.variant)?;
+            cli::run_with_config(&cfg, model.weights.as_deref(), &input, &output, conv_backend, precision)?
         }
     };
     println!("{}", serde_json::to_string_pretty(&out)?);
@@ -336,9 +340,10 @@ fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
         BenchCommand::Features { iterations } => drama::features::bench::run(iterations),
         BenchCommand::Pdm { cases, iterations } => drama::pdm::bench::run(&cases, iterations),
         BenchCommand::Kernels { iterations } => drama::model::bench::kernels(iterations)?,
-        BenchCommand::Trunks { variant, weights, input, output, iterations, conv_backends, precisions } => {
+        BenchCommand::Trunks { model, input, output, iterations, conv_backends, precisions } => {
             let settings = drama::model::bench::settings(&conv_backends, &precisions);
-            drama::model::bench::trunks(&variant, weights.as_deref(), &input, output.as_deref(), iterations, &settings)?
+            let weights = model.weights.as_deref();
+            drama::model::bench::trunks(&model.variant, weights, &input, output.as_deref(), iterations, &settings)?
         }
         BenchCommand::Model { variants, batch_sizes, iterations, conv_backends, precisions } => {
             let settings = drama::model::bench::settings(&conv_backends, &precisions);
