@@ -163,8 +163,43 @@ pub(super) fn epilogue_f32(acc: &[f32], bias: &[f32], res: Option<&[f32]>, relu:
 }
 
 pub(super) fn epilogue_bf16(acc: &[f32], bias: &[f32], res: Option<&[Bf16]>, relu: bool, out: &mut [Bf16]) {
+    let full_row = out.len() == NB && acc.len() >= NB && bias.len() >= NB && res.is_none_or(|r| r.len() >= NB);
+    if full_row && super::caps().avx512_bf16 {
+        // SAFETY: AVX-512 BF16 detected; every slice holds at least the 32 values read or written.
+        return unsafe { epilogue_bf16_row32(acc, bias, res, relu, out) };
+    }
     // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
     unsafe { epilogue_bf16_avx512(acc, bias, res, relu, out) }
+}
+
+/// A block's 32-channel output row in bf16 with the conversion instruction (`vcvtne2ps2bf16`,
+/// round to nearest even like `Bf16::from_f32`; it flushes f32 denormals to zero, which the
+/// plain build keeps as bf16 denormals, a difference below 1.2e-38).
+///
+/// Safety: AVX-512F/BW and AVX-512 BF16 are available; `acc`, `bias` (and `res`) hold at least
+/// 32 values and `out` exactly 32.
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn epilogue_bf16_row32(acc: &[f32], bias: &[f32], res: Option<&[Bf16]>, relu: bool, out: &mut [Bf16]) {
+    // SAFETY: the lengths are the caller's contract; the loads and the store are unaligned forms.
+    unsafe {
+        let mut v0 = _mm512_add_ps(_mm512_loadu_ps(acc.as_ptr()), _mm512_loadu_ps(bias.as_ptr()));
+        let mut v1 = _mm512_add_ps(_mm512_loadu_ps(acc.as_ptr().add(16)), _mm512_loadu_ps(bias.as_ptr().add(16)));
+        if let Some(r) = res {
+            // 32 bf16 → two vectors of f32: widen each 16-bit value into the top half of a lane.
+            let raw = _mm512_loadu_si512(r.as_ptr().cast());
+            let lo = _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(_mm512_castsi512_si256(raw)));
+            let hi = _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64::<1>(raw)));
+            v0 = _mm512_add_ps(v0, _mm512_castsi512_ps(lo));
+            v1 = _mm512_add_ps(v1, _mm512_castsi512_ps(hi));
+        }
+        if relu {
+            v0 = _mm512_max_ps(v0, _mm512_setzero_ps());
+            v1 = _mm512_max_ps(v1, _mm512_setzero_ps());
+        }
+        // Lanes 0-15 of the result come from the second operand.
+        let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(v1, v0));
+        _mm512_storeu_si512(out.as_mut_ptr().cast(), packed);
+    }
 }
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vl")]

@@ -161,6 +161,12 @@ fn epilogues_match_the_plain_build() {
     let resb: Vec<Bf16> = res.iter().copied().map(Bf16::from_f32).collect();
     for relu in [false, true] {
         for with_res in [false, true] {
+            // A block row (32 channels, the AVX-512 BF16 conversion where the CPU has it).
+            let mut c = vec![Bf16::default(); NB];
+            let mut d = vec![Bf16::default(); NB];
+            epilogue_bf16(&acc, &bias, with_res.then_some(&resb[..]), relu, &mut c);
+            portable::epilogue_bf16(&acc, &bias, with_res.then_some(&resb[..]), relu, &mut d);
+            assert_eq!(c, d, "32-channel row, relu {relu}, residual {with_res}");
             let mut a = vec![0f32; 37];
             let mut b = vec![0f32; 37];
             epilogue_f32(&acc, &bias, with_res.then_some(&res[..]), relu, &mut a);
