@@ -142,12 +142,6 @@ fn peak_rss_mib() -> Option<f64> {
     Some(kib / 1024.0)
 }
 
-fn max_abs_and_scale(a: &Tensor, b: &Tensor) -> Result<(f32, f32)> {
-    let d = (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
-    let s = b.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
-    Ok((d, s))
-}
-
 /// One configuration of the benchmark: which trunk implementation at which precision.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct TrunkSetting {
@@ -226,7 +220,8 @@ pub fn run(
                             ("agent_states", &out.agent_states, &r.agent_states),
                             ("bev_semantic_map", &out.bev_semantic_map, &r.bev_semantic_map),
                         ] {
-                            let (e, scale) = max_abs_and_scale(x, y)?;
+                            let e = crate::model::layers::max_abs_diff(x, y)?;
+                            let scale = y.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
                             d.insert(n.into(), json!({"max_abs": e, "max_rel": e / scale.max(1e-12), "scale": scale}));
                         }
                         serde_json::Value::Object(d)

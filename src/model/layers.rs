@@ -415,8 +415,7 @@ pub(crate) fn maxpool_3x3_s2(x: &Tensor, train: bool) -> Result<Tensor> {
     Ok(out.unwrap())
 }
 
-/// Sum over the last dim helper for f32 checks in tests.
-#[allow(dead_code)]
+/// The largest absolute difference between two tensors of the same shape, in f32.
 pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
     (a.to_dtype(DType::F32)? - b.to_dtype(DType::F32)?)?.abs()?.flatten_all()?.max(D::Minus1)?.to_scalar::<f32>()
 }

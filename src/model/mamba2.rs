@@ -114,14 +114,10 @@ impl Mamba2 {
     pub fn pack_projections(&mut self, precision: Option<Precision>) -> Result<()> {
         self.packed = match precision {
             None => None,
-            Some(p) => {
-                let pack = |l: &Linear| -> Result<PackedLinear> {
-                    let (n, k) = l.weight().dims2()?;
-                    let w = l.weight().flatten_all()?.to_vec1::<f32>()?;
-                    Ok(PackedLinear::new(&w, (n, k), None, p))
-                };
-                Some(Arc::new((pack(&self.in_proj)?, pack(&self.out_proj)?)))
-            }
+            Some(p) => Some(Arc::new((
+                PackedLinear::from_linear(&self.in_proj, p)?,
+                PackedLinear::from_linear(&self.out_proj, p)?,
+            ))),
         };
         Ok(())
     }
@@ -153,7 +149,8 @@ impl Mamba2 {
     }
 
     /// Inference with the recurrence on the host in f32, parallel over heads: the projections
-    /// are candle matmuls, everything between them one pass over plain slices.
+    /// run on the block kernels once packed (candle's matmul before), everything between them
+    /// is one pass over plain slices.
     pub fn forward_scan(&self, u: &Tensor) -> Result<Tensor> {
         use rayon::prelude::*;
         let Mamba2Dims { d_inner, nheads, headdim, d_state, ngroups, conv_dim, d_conv, .. } = self.dims;
