@@ -49,12 +49,20 @@ enum Command {
     },
     /// Score a NAVSIM case file's `trajectory` with the PDM Score and print the sub-scores as JSON (PDM-Closed
     /// supplies the reference when the file has none). Given several files, print each one's scores and their
-    /// average as NAVSIM's benchmark averages them.
+    /// average as NAVSIM's benchmark averages them. `--metric epdms` scores the files as one navtest batch
+    /// with NAVSIM v2's Extended PDM Score (adjacent frames found from `log_name` and `start_time_s`) and
+    /// always prints the batch shape.
     Score {
-        /// The case file(s) (tests/data/pdms/SCHEMA.md); `expected` and `debug` are ignored.
+        /// The case file(s) (tests/data/pdms/SCHEMA.md, EPDMS.md); `expected` and `debug` are ignored.
         #[arg(long, num_args = 1.., required = true)]
         navsim_case: Vec<PathBuf>,
-        /// Add the simulated states and per-step flags of both proposals.
+        /// `pdms` (NAVSIM v1's PDM Score) or `epdms` (NAVSIM v2's Extended PDM Score).
+        #[arg(long, default_value = "pdms", value_parser = ["pdms", "epdms"])]
+        metric: String,
+        /// The NAVSIM v2 release whose EPDMS aggregation to reproduce: `2.2` or `2.1.2` (only with epdms).
+        #[arg(long, default_value = "2.2", value_parser = ["2.2", "2.1.2"])]
+        navsim_version: String,
+        /// Add the simulated states and per-step flags of the proposals.
         #[arg(long)]
         debug: bool,
     },
@@ -164,6 +172,54 @@ fn score_cases(cases: &[PathBuf]) -> anyhow::Result<ExitCode> {
     });
     println!("{}", serde_json::to_string_pretty(&out)?);
     Ok(if scored == cases.len() { ExitCode::SUCCESS } else { ExitCode::from(2) })
+}
+
+fn score_epdms_cases(cases: &[PathBuf], version: &str, debug: bool) -> anyhow::Result<ExitCode> {
+    use drama::pdm::epdms;
+    let version = epdms::NavsimVersion::from_name(version)
+        .ok_or_else(|| anyhow::anyhow!("--navsim-version: unknown NAVSIM release {version}"))?;
+    let loaded: Vec<Result<_, String>> =
+        cases.iter().map(|c| drama::pdm::case::load(c).map_err(|e| e.to_string())).collect();
+    let frames: Vec<Result<epdms::FrameScore, String>> = loaded
+        .iter()
+        .map(|l| {
+            let (scene, plan) = l.as_ref().map_err(Clone::clone)?;
+            epdms::score_frame(scene, plan, version).map_err(|e| e.to_string())
+        })
+        .collect();
+    let scored: Vec<Result<epdms::FrameScore, drama::pdm::PdmError>> =
+        frames.iter().map(|f| f.clone().map_err(drama::pdm::PdmError::NoRoute)).collect();
+    let results = epdms::finish_batch(&scored);
+    let mut per_scene = serde_json::Map::new();
+    for ((case, result), frame) in cases.iter().zip(&results).zip(&frames) {
+        let entry = match (result, frame) {
+            (Ok(r), Ok(f)) => {
+                let mut v = r.to_json();
+                if debug && let Some(obj) = v.as_object_mut() {
+                    let mut d = serde_json::to_value(&f.debug)?;
+                    if let Some(d) = d.as_object_mut() {
+                        d.insert("prediction_states_10hz".into(), serde_json::to_value(&f.simulated_states)?);
+                    }
+                    obj.insert("debug".into(), d);
+                }
+                v
+            }
+            (_, Err(e)) => serde_json::json!({ "error": e }),
+            (Err(e), _) => serde_json::json!({ "error": e.to_string() }),
+        };
+        per_scene.insert(case.display().to_string(), entry);
+    }
+    let n_ok = results.iter().filter(|r| r.is_ok()).count();
+    let out = serde_json::json!({
+        "metric": "epdms",
+        "navsim_version": version.name(),
+        "scenes": cases.len(),
+        "scored": n_ok,
+        "average": epdms::average(&results).map(|a| a.to_json()),
+        "per_scene": per_scene,
+    });
+    println!("{}", serde_json::to_string_pretty(&out)?);
+    Ok(if n_ok == cases.len() { ExitCode::SUCCESS } else { ExitCode::from(2) })
 }
 
 fn print_error(e: serve::ServiceError) -> anyhow::Result<ExitCode> {
@@ -473,10 +529,13 @@ fn main() -> ExitCode {
                 (None, None) => Err(anyhow::anyhow!("give --request or --navsim-case")),
             }
         }
-        Command::Score { navsim_case, debug } => match navsim_case.as_slice() {
-            [one] => score_case(one, debug),
-            many => score_cases(many),
-        },
+        Command::Score { navsim_case, metric, navsim_version, debug } => {
+            match (metric.as_str(), navsim_case.as_slice()) {
+                ("epdms", cases) => score_epdms_cases(cases, &navsim_version, debug),
+                (_, [one]) => score_case(one, debug),
+                (_, many) => score_cases(many),
+            }
+        }
         Command::Healthcheck { url, timeout_ms } => healthcheck(&url, timeout_ms),
         Command::Loadgen { request, planner, load } => loadgen(request, planner, load),
         Command::Features { request, output, png, lidar_ground_plane } => {

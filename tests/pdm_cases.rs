@@ -99,6 +99,80 @@ fn score_debug_adds_the_simulated_states() {
     }
 }
 
+/// EPDMS values: {0, 0.5, 1} sub-scores and EC exactly (null where NAVSIM has none), EP to 1e-6, EPDMS to 1e-9,
+/// and exactly the keys of `expected`.
+fn assert_epdms_matches(name: &str, got: &Value, expected: &Value) {
+    let want = expected.as_object().unwrap();
+    assert_eq!(got.as_object().unwrap().len(), want.len(), "{name}: exactly the keys of expected: {got}");
+    for (key, e) in want {
+        match (got[key].as_f64(), e.as_f64()) {
+            (Some(g), Some(e)) => {
+                let tol = match key.as_str() {
+                    "ego_progress" => 1e-6,
+                    "epdms" => 1e-9,
+                    _ => 0.0,
+                };
+                assert!((g - e).abs() <= tol, "{name}: {key} = {g}, NAVSIM {e}");
+            }
+            _ => assert!(got[key].is_null() && e.is_null(), "{name}: {key} = {}, NAVSIM {e}", got[key]),
+        }
+    }
+}
+
+#[test]
+fn epdms_score_command_scores_the_cases_as_one_batch() {
+    let paths = cases("epdms-cases");
+    for (version, key) in [(None, "expected"), (Some("2.2"), "expected"), (Some("2.1.2"), "expected_navsim_v2_1_2")] {
+        let mut cmd = Command::new(BIN);
+        cmd.args(["score", "--metric", "epdms"]);
+        if let Some(v) = version {
+            cmd.args(["--navsim-version", v]);
+        }
+        let out = cmd.arg("--navsim-case").args(&paths).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let got: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(got["scenes"].as_u64(), Some(paths.len() as u64));
+        assert_eq!(got["scored"].as_u64(), Some(paths.len() as u64));
+        assert_eq!(got["navsim_version"], version.unwrap_or("2.2"));
+        for path in &paths {
+            let name = path.display().to_string();
+            assert_epdms_matches(&name, &got["per_scene"][&name], &read(path)[key]);
+        }
+        let mean = paths.iter().map(|p| read(p)[key]["epdms"].as_f64().unwrap()).sum::<f64>() / paths.len() as f64;
+        assert!((got["average"]["epdms"].as_f64().unwrap() - mean).abs() < 1e-9);
+        // EC averages over the frames that have it (one here)
+        assert_eq!(got["average"]["two_frame_extended_comfort"].as_f64(), Some(1.0));
+    }
+    // one frame alone has no predecessor: EC null, its weight removed
+    let later = paths.iter().find(|p| p.ends_with("clean_straight_frame1.json")).unwrap();
+    let out = Command::new(BIN).args(["score", "--metric", "epdms", "--navsim-case"]).arg(later).output().unwrap();
+    let got: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let scene = &got["per_scene"][later.display().to_string()];
+    assert!(scene["two_frame_extended_comfort"].is_null(), "{got}");
+    assert_eq!(scene["epdms"].as_f64(), Some(1.0));
+}
+
+#[test]
+fn epdms_scores_a_v1_case_and_pdms_ignores_the_v2_fields() {
+    let v1 = &cases("cases")[0];
+    let out = Command::new(BIN).args(["score", "--metric", "epdms", "--navsim-case"]).arg(v1).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let got: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(got["per_scene"][v1.display().to_string()]["history_comfort"].as_f64(), Some(1.0));
+    // an EPDMS case is a valid v1 case: `--metric pdms` (the default) prints the v1 keys
+    let v2 = &cases("epdms-cases")[0];
+    let out = Command::new(BIN).args(["score", "--navsim-case"]).arg(v2).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let got: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(got.as_object().unwrap().len(), KEYS.len());
+    let bad = Command::new(BIN)
+        .args(["score", "--metric", "epdms", "--navsim-version", "3.0", "--navsim-case"])
+        .arg(v2)
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+}
+
 #[test]
 fn pdm_closed_command_reproduces_every_case() {
     for path in cases("pdm-closed-cases") {

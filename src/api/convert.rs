@@ -675,7 +675,15 @@ pub fn scoring_context(
             .collect();
         ReferenceTrajectory { states, replace_first_with_ego: !r.keep_first_state }
     });
-    (v.0.len() == before).then_some(ScoringScene { ego, polygons, lane_graph: graph, route, agents, reference })
+    (v.0.len() == before).then_some(ScoringScene {
+        ego,
+        polygons,
+        lane_graph: graph,
+        route,
+        agents,
+        reference,
+        epdms: Default::default(),
+    })
 }
 
 /// Validates a plan found at `path`: exactly [`PLAN_POSES`] finite poses.

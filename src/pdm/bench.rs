@@ -100,6 +100,7 @@ pub fn dense_scene() -> (ScoringScene, Trajectory) {
         route: Route { centerline, route_lane_ids, speed_limit_mps: Some(13.4112), roadblock_ids: Vec::new() },
         agents,
         reference: Some(reference),
+        epdms: Default::default(),
     };
     (scene, plan)
 }

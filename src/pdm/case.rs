@@ -3,8 +3,9 @@
 //! state; in PDM-Closed cases (with a `pdm_closed` key) it is kept, as the real metric cache keeps it.
 
 use crate::scene::scoring::{
-    AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, GraphArea, GraphLane, GraphRoadblock, LaneGraph,
-    MapLayer, MapPolygon, Pose, ReferenceTrajectory, Route, ScoringScene, Trajectory,
+    AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, EpdmsInputs, FrameId, GraphArea, GraphLane,
+    GraphRoadblock, LaneGraph, MapLayer, MapPolygon, PastEgoState, Pose, ReferenceTrajectory, Route, SceneType,
+    ScoringScene, TrafficLightStatus, Trajectory,
 };
 use serde_json::Value;
 use std::path::Path;
@@ -166,7 +167,79 @@ pub fn from_value(v: &Value) -> Result<(ScoringScene, Trajectory), CaseError> {
     };
     let t = v.get("trajectory").ok_or_else(|| CaseError("trajectory: missing".into()))?;
     let poses: Vec<Pose> = rows::<3>(arr(t, "poses")?, "trajectory.poses")?;
-    Ok((ScoringScene { ego, polygons, lane_graph, route, agents, reference }, Trajectory { poses }))
+    let epdms = epdms_inputs(v)?;
+    Ok((ScoringScene { ego, polygons, lane_graph, route, agents, reference, epdms }, Trajectory { poses }))
+}
+
+/// The NAVSIM v2 fields (`EPDMS.md`); every one is optional, so a v1 case stays valid.
+fn epdms_inputs(v: &Value) -> Result<EpdmsInputs, CaseError> {
+    let scene_type = match v.get("scene_type") {
+        None | Some(Value::Null) => SceneType::Original,
+        Some(_) => {
+            let s = string(v, "scene_type")?;
+            SceneType::from_name(&s).ok_or_else(|| CaseError(format!("scene_type: unknown {s}")))?
+        }
+    };
+    let mut past_states = Vec::new();
+    for (i, p) in arr_or_empty(v, "ego_past_states").iter().enumerate() {
+        let f = |name: &str| num(p, name).map_err(|e| CaseError(format!("ego_past_states[{i}].{}", e.0)));
+        let zero = |name: &str| num_or(p, name, 0.0).map_err(|e| CaseError(format!("ego_past_states[{i}].{}", e.0)));
+        past_states.push(PastEgoState {
+            t: f("t")?,
+            x: f("x")?,
+            y: f("y")?,
+            heading: f("heading")?,
+            vx: zero("vx")?,
+            vy: zero("vy")?,
+            ax: zero("ax")?,
+            ay: zero("ay")?,
+        });
+    }
+    let human_trajectory = match v.get("human_trajectory") {
+        Some(h) if h.is_object() => Some(Trajectory { poses: rows::<3>(arr(h, "poses")?, "human_trajectory.poses")? }),
+        _ => None,
+    };
+    let mut traffic_lights = Vec::new();
+    // `{"keyframes_2hz": [...]}` (EPDMS cases) or a bare list of keyframes (PDM-Closed cases: `[]`)
+    let keyframes: &[Value] = match v.get("traffic_lights") {
+        None | Some(Value::Null) => &[],
+        Some(Value::Array(a)) => a,
+        Some(tl) => arr(tl, "keyframes_2hz").map_err(|e| CaseError(format!("traffic_lights.{}", e.0)))?,
+    };
+    {
+        for (k, frame) in keyframes.iter().enumerate() {
+            let what = format!("traffic_lights.keyframes_2hz[{k}]");
+            let entries = frame.as_array().ok_or_else(|| CaseError(format!("{what}: not an array")))?;
+            let mut statuses = Vec::with_capacity(entries.len());
+            for (j, e) in entries.iter().enumerate() {
+                let pair = e.as_array().filter(|a| a.len() == 2);
+                let Some([id, red]) = pair.map(|a| [&a[0], &a[1]]) else {
+                    return err(format!("{what}[{j}]: needs [lane_connector_id, is_red]"));
+                };
+                let lane_connector_id = match id {
+                    Value::String(s) => s.clone(),
+                    Value::Number(n) => n.to_string(),
+                    _ => return err(format!("{what}[{j}][0]: not a lane connector id")),
+                };
+                let is_red = match red {
+                    Value::Bool(b) => *b,
+                    Value::Number(n) if n.as_f64() == Some(0.0) || n.as_f64() == Some(1.0) => n.as_f64() == Some(1.0),
+                    _ => return err(format!("{what}[{j}][1]: not a boolean")),
+                };
+                statuses.push(TrafficLightStatus { lane_connector_id, is_red });
+            }
+            traffic_lights.push(statuses);
+        }
+    }
+    let frame = match (v.get("log_name"), v.get("start_time_s")) {
+        (Some(Value::String(log)), Some(_)) => Some(FrameId {
+            token: v.get("token").and_then(Value::as_str).unwrap_or_default().to_string(),
+            log_name: log.clone(),
+            start_time_s: num(v, "start_time_s")?,
+        }),
+        _ => None,
+    };
+    Ok(EpdmsInputs { scene_type, past_states, human_trajectory, traffic_lights, frame })
 }
 
 fn lane_graph(g: &Value) -> Result<LaneGraph, CaseError> {

@@ -25,6 +25,7 @@
 pub mod bench;
 pub mod case;
 pub mod closed;
+pub mod epdms;
 pub mod geometry;
 pub mod observation;
 pub mod path;
@@ -265,24 +266,9 @@ pub fn score(scene: &ScoringScene, plan: &Trajectory) -> Result<PdmResult, PdmEr
     if !violations.is_empty() {
         return Err(PdmError::Invalid(violations));
     }
-    let derived;
-    let scene_ref: &ScoringScene = if closed::needs_derivation(scene) {
-        derived = closed::derive_map(scene)?;
-        &derived
-    } else {
-        scene
-    };
-    let (reference_poses, from_closed) = match &scene_ref.reference {
-        Some(r) => (
-            simulation::resample::rows_reference(&scene_ref.ego, &r.states, r.replace_first_with_ego, START_TIME_US),
-            false,
-        ),
-        None => {
-            let p = closed::plan(scene_ref)?;
-            let rows: Vec<[f64; 4]> = p.trajectory.iter().take(41).copied().collect();
-            (simulation::resample::rows_reference(&scene_ref.ego, &rows, false, START_TIME_US), true)
-        }
-    };
+    let prepared = Prepared::new(scene)?;
+    let (scene_ref, reference_poses, from_closed) =
+        (prepared.scene(), prepared.reference_poses.clone(), prepared.from_closed);
     let ctx = ScoringContext::new(scene_ref);
     let plan_poses = simulation::resample::plan_reference(&scene_ref.ego, &plan.poses, START_TIME_US);
     let (sims, mut scores) = ctx.score_references(&reference_poses, &plan_poses);
@@ -304,6 +290,46 @@ pub fn score(scene: &ScoringScene, plan: &Trajectory) -> Result<PdmResult, PdmEr
             reference_from_pdm_closed: from_closed,
         })),
     })
+}
+
+/// A validated scene made ready for scoring: the map derived from the lane graph where needed and the
+/// reference (proposal 0) resampled to the 41 poses the tracker follows.
+pub(crate) struct Prepared<'a> {
+    given: &'a ScoringScene,
+    derived: Option<ScoringScene>,
+    /// The reference's 41 poses.
+    pub reference_poses: Vec<[f64; 3]>,
+    /// Whether PDM-Closed supplied the reference.
+    pub from_closed: bool,
+}
+
+impl<'a> Prepared<'a> {
+    /// Derives what the scene lacks (see [`score`]).
+    pub fn new(scene: &'a ScoringScene) -> Result<Self, PdmError> {
+        Self::at(scene, START_TIME_US)
+    }
+
+    /// [`Prepared::new`] with the ego's timestamp `start_us` (µs), which decides the sample times' rounding.
+    pub fn at(scene: &'a ScoringScene, start_us: i64) -> Result<Self, PdmError> {
+        let derived = if closed::needs_derivation(scene) { Some(closed::derive_map(scene)?) } else { None };
+        let s = derived.as_ref().unwrap_or(scene);
+        let (reference_poses, from_closed) = match &s.reference {
+            Some(r) => {
+                (simulation::resample::rows_reference(&s.ego, &r.states, r.replace_first_with_ego, start_us), false)
+            }
+            None => {
+                let p = closed::plan(s)?;
+                let rows: Vec<[f64; 4]> = p.trajectory.iter().take(41).copied().collect();
+                (simulation::resample::rows_reference(&s.ego, &rows, false, start_us), true)
+            }
+        };
+        Ok(Self { given: scene, derived, reference_poses, from_closed })
+    }
+
+    /// The scene with its derived map.
+    pub fn scene(&self) -> &ScoringScene {
+        self.derived.as_ref().unwrap_or(self.given)
+    }
 }
 
 /// NAVSIM's benchmark aggregation (`run_pdm_score.py`): the arithmetic mean of each column over the scenes

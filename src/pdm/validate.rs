@@ -1,7 +1,7 @@
 //! Semantic checks of scoring input before any work, reported as [`FieldViolation`]s with paths relative
 //! to the scoring message (`polygons[3].exterior`, `agents[2].keyframes`, `trajectory.poses`).
 
-use crate::scene::scoring::{AGENT_KEYFRAMES, PLAN_POSES, ScoringScene, Trajectory};
+use crate::scene::scoring::{AGENT_KEYFRAMES, MapLayer, PLAN_POSES, ScoringScene, TRAFFIC_LIGHT_KEYFRAMES, Trajectory};
 use crate::scene::{FieldViolation, Violations};
 
 fn finite_all(v: &mut Violations, field: &str, xs: &[f64]) -> bool {
@@ -130,6 +130,7 @@ pub fn validate(scene: &ScoringScene, plan: Option<&Trajectory>) -> Vec<FieldVio
             prev = s[0];
         }
     }
+    validate_epdms(&mut v, scene);
     if let Some(p) = plan {
         if p.poses.len() != PLAN_POSES {
             v.push("trajectory.poses", format!("must have {PLAN_POSES} poses (0.5 .. 4 s), has {}", p.poses.len()));
@@ -141,4 +142,54 @@ pub fn validate(scene: &ScoringScene, plan: Option<&Trajectory>) -> Vec<FieldVio
         }
     }
     v.0
+}
+
+/// The NAVSIM v2 inputs: past states finite, before t = 0 and in time order; the expert's 8 finite poses; at
+/// most 9 traffic-light keyframes, every red on-route connector with a LANE / LANE_CONNECTOR polygon.
+fn validate_epdms(v: &mut Violations, scene: &ScoringScene) {
+    let x = &scene.epdms;
+    let mut prev = f64::NEG_INFINITY;
+    for (i, p) in x.past_states.iter().enumerate() {
+        let f = format!("epdms.past_states[{i}]");
+        if !finite_all(v, &f, &[p.t, p.x, p.y, p.heading, p.vx, p.vy, p.ax, p.ay]) {
+            continue;
+        }
+        if p.t >= 0.0 {
+            v.push(format!("{f}.t"), format!("must be before t = 0, got {}", p.t));
+        } else if p.t <= prev {
+            v.push(format!("{f}.t"), "times must increase");
+        }
+        prev = p.t;
+    }
+    if let Some(h) = &x.human_trajectory {
+        if h.poses.len() != PLAN_POSES {
+            v.push("epdms.human_trajectory.poses", format!("must have {PLAN_POSES} poses, has {}", h.poses.len()));
+        }
+        for (i, p) in h.poses.iter().enumerate() {
+            if !finite_all(v, &format!("epdms.human_trajectory.poses[{i}]"), p) {
+                break;
+            }
+        }
+    }
+    if x.traffic_lights.len() > TRAFFIC_LIGHT_KEYFRAMES {
+        v.push(
+            "epdms.traffic_lights",
+            format!("at most {TRAFFIC_LIGHT_KEYFRAMES} keyframes (t = 0..4 s), has {}", x.traffic_lights.len()),
+        );
+    }
+    for (k, frame) in x.traffic_lights.iter().enumerate() {
+        for (j, s) in frame.iter().enumerate() {
+            let on_route = scene.route.route_lane_ids.contains(&s.lane_connector_id);
+            let has_polygon = scene
+                .polygons
+                .iter()
+                .any(|p| p.token == s.lane_connector_id && matches!(p.layer, MapLayer::Lane | MapLayer::LaneConnector));
+            if s.is_red && on_route && !has_polygon {
+                v.push(
+                    format!("epdms.traffic_lights[{k}][{j}].lane_connector_id"),
+                    format!("on-route connector {:?} has no LANE or LANE_CONNECTOR polygon", s.lane_connector_id),
+                );
+            }
+        }
+    }
 }

@@ -314,6 +314,102 @@ pub struct ScoringScene {
     pub agents: Vec<Agent>,
     /// Reference trajectory; `None` means PDM-Closed supplies it.
     pub reference: Option<ReferenceTrajectory>,
+    /// What NAVSIM v2's EPDMS reads beyond the v1 scene (empty for a v1-only scene).
+    pub epdms: EpdmsInputs,
+}
+
+/// NAVSIM v2's frame types: the human-penalty filter runs only for logged (`Original`) frames, and only
+/// those are paired into two-frame extended comfort.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SceneType {
+    /// A logged frame.
+    #[default]
+    Original,
+    /// A synthetic frame (navhard's second stage).
+    Synthetic,
+}
+
+impl SceneType {
+    /// Parses NAVSIM's name (`"ORIGINAL"`, `"SYNTHETIC"`).
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "ORIGINAL" => Some(Self::Original),
+            "SYNTHETIC" => Some(Self::Synthetic),
+            _ => None,
+        }
+    }
+
+    /// NAVSIM's upper-case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Original => "ORIGINAL",
+            Self::Synthetic => "SYNTHETIC",
+        }
+    }
+}
+
+/// A logged past ego state (rear axle, global pose; body-frame velocity and acceleration). Steering and
+/// yaw rate are 0, as NAVSIM's ego-status conversion sets them.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PastEgoState {
+    /// Time relative to the frame (s, negative).
+    pub t: f64,
+    /// Rear-axle x (m).
+    pub x: f64,
+    /// Rear-axle y (m).
+    pub y: f64,
+    /// Heading (rad).
+    pub heading: f64,
+    /// Longitudinal velocity (m/s).
+    pub vx: f64,
+    /// Lateral velocity (m/s).
+    pub vy: f64,
+    /// Longitudinal acceleration (m/s²).
+    pub ax: f64,
+    /// Lateral acceleration (m/s²).
+    pub ay: f64,
+}
+
+/// One traffic light's status at one keyframe.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrafficLightStatus {
+    /// The lane connector the light governs (matched against [`Route::route_lane_ids`] and the map polygons).
+    pub lane_connector_id: String,
+    /// Red (only red lights count).
+    pub is_red: bool,
+}
+
+/// Which frame of which log a scene is: frames of one log at most 0.55 s apart are adjacent, and the later
+/// one gets two-frame extended comfort.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct FrameId {
+    /// The frame's token.
+    pub token: String,
+    /// The log it belongs to.
+    pub log_name: String,
+    /// Its start time in the log (s).
+    pub start_time_s: f64,
+}
+
+/// Number of traffic-light keyframes EPDMS reads: t = 0, 0.5, ..., 4.0 s.
+pub const TRAFFIC_LIGHT_KEYFRAMES: usize = 9;
+
+/// The inputs only NAVSIM v2's EPDMS reads.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct EpdmsInputs {
+    /// Logged or synthetic frame.
+    pub scene_type: SceneType,
+    /// Logged past ego states before t = 0 (NAVSIM: t = −1.5, −1.0, −0.5 s), oldest first; with the initial
+    /// state they form the history of history comfort. Empty: history comfort is 1, as NAVSIM scores a
+    /// proposal without a past.
+    pub past_states: Vec<PastEgoState>,
+    /// The logged expert's 8 poses (plan frame), for the human-penalty filter; `None` skips the filter.
+    pub human_trajectory: Option<Trajectory>,
+    /// Traffic-light statuses per 2 Hz keyframe from t = 0 (up to [`TRAFFIC_LIGHT_KEYFRAMES`]); step k of
+    /// the 10 Hz simulation reads keyframe k / 5. Missing keyframes mean no red light.
+    pub traffic_lights: Vec<Vec<TrafficLightStatus>>,
+    /// The frame's place in its log, for pairing adjacent frames; `None`: an isolated frame.
+    pub frame: Option<FrameId>,
 }
 
 /// A plan: 8 poses at t = 0.5 .. 4.0 s in the frame of the ego's rear axle at t = 0 (x forward, y left).

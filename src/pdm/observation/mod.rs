@@ -5,6 +5,7 @@
 //! `pdm_object_manager.py`).
 
 pub mod occupancy;
+pub mod traffic_lights;
 
 use super::geometry::{Aabb, P2, aabb, polygons_intersect};
 use super::util::{normalize_angle, unwrap};
@@ -77,16 +78,52 @@ impl Observation {
         &self.frames[i]
     }
 
-    /// The ground-truth observation: 2 Hz keyframes interpolated linearly to 51 steps at 10 Hz (heading
-    /// unwrapped first), only inside each object's observed span; an object seen once is repeated as is.
+    /// The ground-truth observation of NAVSIM v1: all 11 keyframes (5 s) at 51 steps of 10 Hz.
     pub fn from_ground_truth(agents: &[Agent]) -> Self {
-        let mut frames: Vec<Vec<ObjBox>> = (0..51).map(|_| Vec::with_capacity(agents.len())).collect();
+        Self::from_keyframes(agents, 11, 51)
+    }
+
+    /// The ground-truth observation of NAVSIM v2: the keyframes up to the 4 s horizon (9) at 41 steps.
+    pub fn from_ground_truth_v2(agents: &[Agent]) -> Self {
+        Self::from_keyframes(agents, 9, 41)
+    }
+
+    /// NAVSIM v2's log-replay policy: objects whose box meets the ego's at t = 0 leave every frame.
+    pub fn without_overlapping_ego(mut self, ego: &EgoState) -> Self {
+        let center = [ego.x + REAR_AXLE_TO_CENTER * ego.heading.cos(), ego.y + REAR_AXLE_TO_CENTER * ego.heading.sin()];
+        let ego_poly = box_corners(center, ego.heading, HALF_LENGTH, HALF_WIDTH);
+        let ego_bb = aabb(&ego_poly);
+        let removed: Vec<usize> = self
+            .frames
+            .first()
+            .map(|f| {
+                f.iter()
+                    .filter(|b| {
+                        super::geometry::aabb_overlap(&ego_bb, &b.aabb) && polygons_intersect(&ego_poly, &b.corners)
+                    })
+                    .map(|b| b.obj)
+                    .collect()
+            })
+            .unwrap_or_default();
+        if !removed.is_empty() {
+            for f in &mut self.frames {
+                f.retain(|b| !removed.contains(&b.obj));
+            }
+        }
+        self
+    }
+
+    /// The ground-truth observation: the first `keyframes` 2 Hz keyframes interpolated linearly to `steps`
+    /// steps at 10 Hz (heading unwrapped first), only inside each object's observed span; an object seen
+    /// once is repeated as is.
+    fn from_keyframes(agents: &[Agent], keyframes: usize, steps: usize) -> Self {
+        let mut frames: Vec<Vec<ObjBox>> = (0..steps).map(|_| Vec::with_capacity(agents.len())).collect();
         let mut objects = Vec::new();
         for agent in agents {
             let dynamic = !agent.agent_type.is_static();
             let mut ts = Vec::new();
             let mut cols: [Vec<f64>; 5] = Default::default();
-            for (m, kf) in agent.keyframes.iter().enumerate() {
+            for (m, kf) in agent.keyframes.iter().enumerate().take(keyframes) {
                 if let Some(k) = kf {
                     ts.push(m as f64 * 0.5);
                     let (vx, vy) = if dynamic { (k.vx, k.vy) } else { (0.0, 0.0) };

@@ -3,7 +3,7 @@
 //! `convolve1d`, and `mode='interp'` edges (`np.polyfit` on the first/last window, `np.polyval`).
 
 use crate::pdm::util::{lstsq, round8, solve};
-use crate::pdm::{StateArray, si};
+use crate::pdm::{REAR_AXLE_TO_CENTER, StateArray, si};
 
 /// Bounds of the six checks (NAVSIM's constants).
 const MAX_ABS_YAW_ACCEL: f64 = 1.93;
@@ -189,33 +189,126 @@ fn within(v: &[f64], lo: f64, hi: f64) -> bool {
     v.iter().all(|&x| x > lo && x < hi)
 }
 
-/// `ego_is_comfortable` for one proposal's simulated states (time axis 0.1·k).
-pub fn comfort_checks(states: &[StateArray]) -> ComfortChecks {
+/// Which version of NAVSIM's comfort extraction runs (the windows and the acceleration's reference point).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ComfortVersion {
+    /// navsim v1: every savgol window is the whole sequence (the jerk's inner acceleration uses 8, the yaw
+    /// derivatives 5); accelerations at the rear axle.
+    V1,
+    /// navsim v2: the default windows (acceleration 8, jerk 15, yaw 5); longitudinal and lateral
+    /// acceleration at the centre of gravity.
+    V2,
+}
+
+/// `_phase_unwrap`ped headings and the mean time step of `ego_is_comfortable` (time axis 0.1·k).
+fn headings_and_delta(states: &[StateArray]) -> (Vec<f64>, f64) {
     let n = states.len();
     let times: Vec<f64> = (0..n).map(|k| k as f64 * 0.1).collect();
     let diffs: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
     let delta = if diffs.is_empty() { 0.1 } else { numpy_sum(&diffs) / diffs.len() as f64 };
+    (phase_unwrap(&states.iter().map(|s| s[si::HEADING]).collect::<Vec<_>>()), delta)
+}
+
+/// `_extract_ego_acceleration`: savgol (order 2) of `sig` over `min(window, n)`, rounded to 8 decimals.
+fn smoothed(sig: &[f64], window: usize) -> Vec<f64> {
+    savgol_filter(sig, window.min(sig.len()), 2, 0, 1.0).into_iter().map(round8).collect()
+}
+
+/// `_extract_ego_jerk`: the derivative (order 2, window `min(window, n)`) of the acceleration smoothed over 8.
+fn jerk(sig: &[f64], window: usize, delta: f64) -> Vec<f64> {
+    let a = smoothed(sig, 8);
+    savgol_filter(&a, window.min(sig.len()), 2, 1, delta).into_iter().map(round8).collect()
+}
+
+/// `_extract_ego_yaw_rate`: derivative `deriv` of the unwrapped heading (window 5, order `poly`).
+fn yaw_derivative(heading: &[f64], deriv: usize, poly: usize, delta: f64) -> Vec<f64> {
+    savgol_filter(heading, 5.min(heading.len()), poly, deriv, delta).into_iter().map(round8).collect()
+}
+
+/// Rear-axle acceleration magnitude per state.
+fn acceleration_magnitude(states: &[StateArray]) -> Vec<f64> {
+    states.iter().map(|s| s[si::AX].hypot(s[si::AY])).collect()
+}
+
+/// `ego_is_comfortable` for one proposal's simulated states (time axis 0.1·k).
+pub fn comfort_checks(states: &[StateArray]) -> ComfortChecks {
+    comfort_checks_for(states, ComfortVersion::V1)
+}
+
+/// `ego_is_comfortable` of the given NAVSIM version.
+pub fn comfort_checks_for(states: &[StateArray], version: ComfortVersion) -> ComfortChecks {
+    let n = states.len();
+    let (heading, delta) = headings_and_delta(states);
     let ax: Vec<f64> = states.iter().map(|s| s[si::AX]).collect();
     let ay: Vec<f64> = states.iter().map(|s| s[si::AY]).collect();
-    let mag: Vec<f64> = ax.iter().zip(&ay).map(|(a, b)| a.hypot(*b)).collect();
-    let heading = phase_unwrap(&states.iter().map(|s| s[si::HEADING]).collect::<Vec<_>>());
-
-    let acc = |sig: &[f64], window: usize| -> Vec<f64> {
-        savgol_filter(sig, window.min(n), 2, 0, 1.0).into_iter().map(round8).collect()
-    };
-    let jerk = |sig: &[f64]| -> Vec<f64> {
-        let a = acc(sig, 8);
-        savgol_filter(&a, n.min(n), 2, 1, delta).into_iter().map(round8).collect()
-    };
-    let yaw = |deriv: usize, poly: usize| -> Vec<f64> {
-        savgol_filter(&heading, 5.min(n), poly, deriv, delta).into_iter().map(round8).collect()
+    let mag = acceleration_magnitude(states);
+    let (lon, lat, acc_window, jerk_window) = match version {
+        ComfortVersion::V1 => (ax.clone(), ay, n, n),
+        ComfortVersion::V2 => {
+            // state_array_to_center_state_array: get_acceleration_shifted with displacement (d, 0) adds
+            // d·ω² + d·α to x and nothing to y
+            let d = REAR_AXLE_TO_CENTER;
+            let lon = states.iter().map(|s| s[si::AX] + d * s[si::YAW_RATE].powi(2) + d * s[si::YAW_ACCEL]).collect();
+            (lon, ay, 8, 15)
+        }
     };
     ComfortChecks {
-        lon_accel: within(&acc(&ax, n), MIN_LON_ACCEL, MAX_LON_ACCEL),
-        lat_accel: within(&acc(&ay, n), -MAX_ABS_LAT_ACCEL, MAX_ABS_LAT_ACCEL),
-        jerk_magnitude: within(&jerk(&mag), -MAX_ABS_MAG_JERK, MAX_ABS_MAG_JERK),
-        lon_jerk: within(&jerk(&ax), -MAX_ABS_LON_JERK, MAX_ABS_LON_JERK),
-        yaw_accel: within(&yaw(2, 3), -MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL),
-        yaw_rate: within(&yaw(1, 2), -MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE),
+        lon_accel: within(&smoothed(&lon, acc_window), MIN_LON_ACCEL, MAX_LON_ACCEL),
+        lat_accel: within(&smoothed(&lat, acc_window), -MAX_ABS_LAT_ACCEL, MAX_ABS_LAT_ACCEL),
+        jerk_magnitude: within(&jerk(&mag, jerk_window, delta), -MAX_ABS_MAG_JERK, MAX_ABS_MAG_JERK),
+        lon_jerk: within(&jerk(&lon, jerk_window, delta), -MAX_ABS_LON_JERK, MAX_ABS_LON_JERK),
+        yaw_accel: within(&yaw_derivative(&heading, 2, 3, delta), -MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL),
+        yaw_rate: within(&yaw_derivative(&heading, 1, 2, delta), -MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE),
     }
+}
+
+/// Two-frame extended comfort's bounds on the RMS differences.
+const EC_MAX_ACCEL_RMS: f64 = 0.7;
+const EC_MAX_JERK_RMS: f64 = 0.5;
+const EC_MAX_YAW_RATE_RMS: f64 = 0.1;
+const EC_MAX_YAW_ACCEL_RMS: f64 = 0.1;
+
+/// `ego_is_two_frame_extended_comfort`'s RMS differences of the overlapping states of two frames.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ExtendedComfort {
+    /// RMS difference of the acceleration magnitude (bound 0.7 m/s²).
+    pub acceleration_rms: f64,
+    /// RMS difference of the jerk magnitude (bound 0.5 m/s³).
+    pub jerk_rms: f64,
+    /// RMS difference of the yaw rate (bound 0.1 rad/s).
+    pub yaw_rate_rms: f64,
+    /// RMS difference of the yaw acceleration (bound 0.1 rad/s²).
+    pub yaw_accel_rms: f64,
+}
+
+impl ExtendedComfort {
+    /// EC: all four RMS differences within their bounds (inclusive).
+    pub fn passes(&self) -> bool {
+        self.acceleration_rms <= EC_MAX_ACCEL_RMS
+            && self.jerk_rms <= EC_MAX_JERK_RMS
+            && self.yaw_rate_rms <= EC_MAX_YAW_RATE_RMS
+            && self.yaw_accel_rms <= EC_MAX_YAW_ACCEL_RMS
+    }
+}
+
+/// `ego_is_two_frame_extended_comfort(current, previous)`: acceleration and jerk magnitude, yaw rate and yaw
+/// acceleration (`extract_features`: yaw acceleration with order 2, unlike comfort's 3) of both state
+/// sequences (same length), and the RMS of their differences.
+pub fn extended_comfort(current: &[StateArray], previous: &[StateArray]) -> ExtendedComfort {
+    let features = |states: &[StateArray]| {
+        let (heading, delta) = headings_and_delta(states);
+        let mag = acceleration_magnitude(states);
+        [
+            smoothed(&mag, 8),
+            jerk(&mag, 15, delta),
+            yaw_derivative(&heading, 1, 2, delta),
+            yaw_derivative(&heading, 2, 2, delta),
+        ]
+    };
+    let (a, b) = (features(current), features(previous));
+    let rms = |i: usize| {
+        let sq: Vec<f64> = a[i].iter().zip(&b[i]).map(|(x, y)| (x - y) * (x - y)).collect();
+        if sq.is_empty() { 0.0 } else { (numpy_sum(&sq) / sq.len() as f64).sqrt() }
+    };
+    ExtendedComfort { acceleration_rms: rms(0), jerk_rms: rms(1), yaw_rate_rms: rms(2), yaw_accel_rms: rms(3) }
 }

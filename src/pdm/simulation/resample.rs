@@ -2,7 +2,8 @@
 //! transform_trajectory, get_trajectory_as_array` with nuPlan's `InterpolatedTrajectory`).
 
 use crate::pdm::util::{interp1d, principal_value, unwrap};
-use crate::scene::scoring::{EgoState, Pose};
+use crate::pdm::{StateArray, ego_state_array};
+use crate::scene::scoring::{EgoState, PastEgoState, Pose};
 
 /// The ego's timestamp (µs) the shared NAVSIM cases were generated with. It matters: NAVSIM samples at
 /// `int((t + t0) * 1e6)`, and the float sum truncates some samples by 1 µs (for t0 = 1 s: the 3.1 s sample
@@ -74,4 +75,41 @@ pub fn rows_reference(ego: &EgoState, rows: &[[f64; 4]], replace_first: bool, st
         })
         .collect();
     sample_knots(&knots, start_us)
+}
+
+/// History comfort's past states (`PDMScorer._calculate_history_comfort`): nuPlan's `InterpolatedTrajectory`
+/// over the past states and the initial state (linear in everything but heading, yaw rate and yaw
+/// acceleration, which are unwrapped, interpolated and wrapped back), sampled every 0.1 s from the oldest
+/// state up to but excluding t = 0, and the last sample dropped (NAVSIM: 14 states for −1.5 … −0.2 s).
+/// Empty when there are no past states.
+pub fn history_states(ego: &EgoState, past: &[PastEgoState]) -> Vec<StateArray> {
+    let Some(first) = past.first() else { return Vec::new() };
+    let mut knots: Vec<(f64, StateArray)> = past
+        .iter()
+        .map(|p| {
+            let t = (p.t * 1e6).round();
+            (t, [p.x, p.y, p.heading, p.vx, p.vy, p.ax, p.ay, 0.0, 0.0, 0.0, 0.0])
+        })
+        .collect();
+    knots.push((0.0, ego_state_array(ego)));
+    let ts: Vec<f64> = knots.iter().map(|k| k.0).collect();
+    let column = |i: usize| -> Vec<f64> { knots.iter().map(|k| k.1[i]).collect() };
+    let mut cols: Vec<Vec<f64>> = (0..11).map(column).collect();
+    // AngularInterpolator: heading, angular velocity and acceleration
+    for i in [2usize, 9, 10] {
+        cols[i] = unwrap(&cols[i]);
+    }
+    let start = (first.t * 1e6).round() as i64;
+    let times: Vec<i64> = (start..0).step_by(100_000).collect();
+    let keep = times.len().saturating_sub(1);
+    times[..keep]
+        .iter()
+        .map(|&t| {
+            let t = t as f64;
+            std::array::from_fn(|i| {
+                let v = interp1d(&ts, &cols[i], t);
+                if matches!(i, 2 | 9 | 10) { principal_value(v) } else { v }
+            })
+        })
+        .collect()
 }
