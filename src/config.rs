@@ -71,6 +71,10 @@ pub struct ServeConfig {
     #[arg(long, env = "DRAMA_MAX_POLYGONS", default_value_t = 20_000)]
     pub max_polygons: usize,
 
+    /// Most items in one ScoreBatch request.
+    #[arg(long, env = "DRAMA_MAX_BATCH_ITEMS", default_value_t = 256)]
+    pub max_batch_items: usize,
+
     /// Largest batch a model worker runs.
     #[arg(long, env = "DRAMA_MAX_BATCH_SIZE", default_value_t = 8)]
     pub max_batch_size: usize,

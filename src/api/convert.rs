@@ -8,12 +8,14 @@
 use std::{collections::HashSet, time::Duration};
 
 use super::pb;
+use crate::pdm::{Metric, epdms::NavsimVersion};
 use crate::planner::PlannerNeeds;
 use crate::scene::{
     Violations,
     scoring::{
-        AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, GraphArea, GraphLane, GraphRoadblock, LaneGraph,
-        MapLayer, MapPolygon, PLAN_POSES, Pose, ReferenceTrajectory, Route, ScoringScene, Trajectory,
+        AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, EpdmsInputs, FrameId, GraphArea, GraphLane,
+        GraphRoadblock, LaneGraph, MapLayer, MapPolygon, PLAN_POSES, PastEgoState, Pose, PreviousFrame,
+        ReferenceTrajectory, Route, SceneType, ScoringScene, TRAFFIC_LIGHT_KEYFRAMES, TrafficLightStatus, Trajectory,
     },
     sensors::{CameraId, CameraImage, DrivingCommand, EgoStatus, ImageEncoding, LidarPointCloud, SensorScene},
 };
@@ -34,6 +36,8 @@ pub struct Limits {
     pub max_agents: usize,
     /// Most polygons in a scoring context.
     pub max_polygons: usize,
+    /// Most items in one ScoreBatch.
+    pub max_batch_items: usize,
 }
 
 impl Default for Limits {
@@ -44,6 +48,7 @@ impl Default for Limits {
             max_image_pixels: 4096 * 4096,
             max_agents: 2_000,
             max_polygons: 20_000,
+            max_batch_items: 256,
         }
     }
 }
@@ -59,6 +64,10 @@ pub struct ValidPlanRequest {
     pub planner: String,
     /// Whether to score the plan.
     pub score: bool,
+    /// The metric to score with.
+    pub metric: Metric,
+    /// With EPDMS: the previous frame, for two-frame extended comfort.
+    pub previous_frame: Option<PreviousFrame>,
     /// Whether missing cameras may be zero-filled.
     pub allow_missing_cameras: bool,
     /// The request's own deadline, if it set one.
@@ -78,8 +87,68 @@ pub struct ValidScoreRequest {
     pub scoring: ScoringScene,
     /// The plan to score.
     pub trajectory: Trajectory,
+    /// The metric to score with.
+    pub metric: Metric,
+    /// With EPDMS: the previous frame, for two-frame extended comfort.
+    pub previous_frame: Option<PreviousFrame>,
     /// The request's own deadline, if it set one.
     pub timeout: Option<Duration>,
+}
+
+/// A score-batch request whose envelope passed validation; each item is valid or carries its violations
+/// (paths from the request root, `items[3].scene.scoring...`).
+#[derive(Debug, Clone)]
+pub struct ValidScoreBatchRequest {
+    /// The client's id, or a fresh one.
+    pub request_id: String,
+    /// The frames, in request order.
+    pub items: Vec<Result<(ScoringScene, Trajectory), Vec<crate::scene::FieldViolation>>>,
+    /// The metric to score with.
+    pub metric: Metric,
+    /// The request's own deadline, if it set one.
+    pub timeout: Option<Duration>,
+}
+
+/// The metric a request chose (`metric` and `navsim_version` at `path`).
+fn metric(raw_metric: i32, raw_version: i32, path: &str, v: &mut Violations) -> Metric {
+    let version = match pb::NavsimVersion::try_from(raw_version) {
+        Ok(pb::NavsimVersion::Unspecified | pb::NavsimVersion::V22) => NavsimVersion::V2_2,
+        Ok(pb::NavsimVersion::V212) => NavsimVersion::V2_1_2,
+        Err(_) => {
+            v.push(format!("{path}navsim_version"), format!("unknown NAVSIM version {raw_version}"));
+            NavsimVersion::V2_2
+        }
+    };
+    match pb::ScoreMetric::try_from(raw_metric) {
+        Ok(pb::ScoreMetric::Unspecified | pb::ScoreMetric::Pdms) => Metric::Pdms,
+        Ok(pb::ScoreMetric::Epdms) => Metric::Epdms(version),
+        Err(_) => {
+            v.push(format!("{path}metric"), format!("unknown metric {raw_metric}"));
+            Metric::Pdms
+        }
+    }
+}
+
+/// The previous frame at `path` (only read with EPDMS).
+fn previous_frame(p: &pb::PreviousFrame, path: &str, v: &mut Violations) -> Option<PreviousFrame> {
+    let before = v.0.len();
+    let ego = match p.ego_state.as_ref() {
+        Some(e) => ego_state(e, &format!("{path}.ego_state"), v),
+        None => {
+            v.push(format!("{path}.ego_state"), "required");
+            EgoState::default()
+        }
+    };
+    let trajectory = match p.trajectory.as_ref() {
+        Some(t) => trajectory(t, &format!("{path}.trajectory"), v),
+        None => {
+            v.push(format!("{path}.trajectory"), "required");
+            None
+        }
+    };
+    v.check_finite(format!("{path}.start_time_s"), p.start_time_s);
+    let trajectory = trajectory?;
+    (v.0.len() == before).then_some(PreviousFrame { ego, trajectory, start_time_s: p.start_time_s })
 }
 
 fn request_id_or_new(id: String) -> String {
@@ -140,11 +209,25 @@ pub fn plan_request(
     let (Some((planner, _)), Some(status), true) = (resolved, status, v.is_empty()) else {
         return Err(v.0);
     };
+    let chosen = metric(options.metric, options.navsim_version, "options.", &mut v);
+    let previous = match (&chosen, options.previous_frame.as_ref()) {
+        (Metric::Epdms(_), Some(p)) => previous_frame(p, "options.previous_frame", &mut v),
+        (Metric::Pdms, Some(_)) => {
+            v.push("options.previous_frame", "only read with metric SCORE_METRIC_EPDMS");
+            None
+        }
+        _ => None,
+    };
+    if !v.is_empty() {
+        return Err(v.0);
+    }
     Ok(ValidPlanRequest {
         request_id: request_id_or_new(req.request_id),
         scene_id: scene.scene_id,
         planner,
         score: options.score,
+        metric: chosen,
+        previous_frame: previous,
         allow_missing_cameras: options.allow_missing_cameras,
         timeout: timeout(options.timeout_ms),
         sensors: SensorScene { cameras, lidar, status },
@@ -179,15 +262,84 @@ pub fn score_request(
             None
         }
     };
+    let chosen = metric(req.metric, req.navsim_version, "", &mut v);
+    let previous = match (&chosen, req.previous_frame.as_ref()) {
+        (Metric::Epdms(_), Some(p)) => previous_frame(p, "previous_frame", &mut v),
+        (Metric::Pdms, Some(_)) => {
+            v.push("previous_frame", "only read with metric SCORE_METRIC_EPDMS");
+            None
+        }
+        _ => None,
+    };
     match (scoring, trajectory, v.is_empty()) {
         (Some(scoring), Some(trajectory), true) => Ok(ValidScoreRequest {
             request_id: request_id_or_new(req.request_id),
             scoring,
             trajectory,
+            metric: chosen,
+            previous_frame: previous,
             timeout: timeout(req.timeout_ms),
         }),
         _ => Err(v.0),
     }
+}
+
+/// Validates a score-batch request: the envelope (id, item count, metric) as a whole, each item on its own.
+pub fn score_batch_request(
+    req: pb::ScoreBatchRequest,
+    limits: &Limits,
+) -> Result<ValidScoreBatchRequest, Vec<crate::scene::FieldViolation>> {
+    let mut v = Violations::new();
+    if req.request_id.len() > 256 {
+        v.push("request_id", "must be at most 256 bytes");
+    }
+    if req.items.is_empty() {
+        v.push("items", "at least one item");
+    }
+    if req.items.len() > limits.max_batch_items {
+        v.push("items", format!("at most {} items, got {}", limits.max_batch_items, req.items.len()));
+    }
+    let chosen = metric(req.metric, req.navsim_version, "", &mut v);
+    if !v.is_empty() {
+        return Err(v.0);
+    }
+    let items = req
+        .items
+        .iter()
+        .enumerate()
+        .map(|(i, item)| {
+            let mut iv = Violations::new();
+            let path = format!("items[{i}]");
+            let scoring = match item.scene.as_ref().map(|s| s.scoring.as_ref()) {
+                None => {
+                    iv.push(format!("{path}.scene"), "required");
+                    None
+                }
+                Some(None) => {
+                    iv.push(format!("{path}.scene.scoring"), "required");
+                    None
+                }
+                Some(Some(s)) => scoring_context(s, &format!("{path}.scene.scoring"), limits, &mut iv),
+            };
+            let plan = match item.trajectory.as_ref() {
+                Some(t) => trajectory(t, &format!("{path}.trajectory"), &mut iv),
+                None => {
+                    iv.push(format!("{path}.trajectory"), "required");
+                    None
+                }
+            };
+            match (scoring, plan, iv.is_empty()) {
+                (Some(s), Some(t), true) => Ok((s, t)),
+                _ => Err(iv.0),
+            }
+        })
+        .collect();
+    Ok(ValidScoreBatchRequest {
+        request_id: request_id_or_new(req.request_id),
+        items,
+        metric: chosen,
+        timeout: timeout(req.timeout_ms),
+    })
 }
 
 fn finite2(vec: Option<&pb::Vector2>, path: &str, v: &mut Violations) -> Option<[f32; 2]> {
@@ -675,15 +827,91 @@ pub fn scoring_context(
             .collect();
         ReferenceTrajectory { states, replace_first_with_ego: !r.keep_first_state }
     });
-    (v.0.len() == before).then_some(ScoringScene {
-        ego,
-        polygons,
-        lane_graph: graph,
-        route,
-        agents,
-        reference,
-        epdms: Default::default(),
-    })
+    let epdms = s.epdms.as_ref().map(|e| epdms_context(e, &format!("{path}.epdms"), v)).unwrap_or_default();
+    (v.0.len() == before).then_some(ScoringScene { ego, polygons, lane_graph: graph, route, agents, reference, epdms })
+}
+
+/// Most past states accepted (NAVSIM sends 3; the history is sampled every 0.1 s from the oldest).
+const MAX_PAST_STATES: usize = 64;
+/// Oldest past state accepted (s before t = 0).
+const MAX_HISTORY_S: f64 = 10.0;
+/// Most traffic lights per keyframe.
+const MAX_LIGHTS_PER_KEYFRAME: usize = 1_000;
+
+fn epdms_context(e: &pb::EpdmsContext, path: &str, v: &mut Violations) -> EpdmsInputs {
+    let scene_type = match pb::SceneType::try_from(e.scene_type) {
+        Ok(pb::SceneType::Unspecified | pb::SceneType::Original) => SceneType::Original,
+        Ok(pb::SceneType::Synthetic) => SceneType::Synthetic,
+        Err(_) => {
+            v.push(format!("{path}.scene_type"), format!("unknown scene type {}", e.scene_type));
+            SceneType::Original
+        }
+    };
+    if e.past_states.len() > MAX_PAST_STATES {
+        v.push(format!("{path}.past_states"), format!("at most {MAX_PAST_STATES}, got {}", e.past_states.len()));
+    }
+    let past_states: Vec<PastEgoState> = e
+        .past_states
+        .iter()
+        .take(MAX_PAST_STATES)
+        .enumerate()
+        .map(|(i, p)| {
+            let pp = format!("{path}.past_states[{i}]");
+            for (name, x) in [
+                ("t", p.t),
+                ("x", p.x),
+                ("y", p.y),
+                ("heading", p.heading),
+                ("vx", p.vx),
+                ("vy", p.vy),
+                ("ax", p.ax),
+                ("ay", p.ay),
+            ] {
+                v.check_finite(format!("{pp}.{name}"), x);
+            }
+            if p.t.is_finite() && p.t < -MAX_HISTORY_S {
+                v.push(format!("{pp}.t"), format!("at most {MAX_HISTORY_S} s before t = 0, got {}", p.t));
+            }
+            PastEgoState { t: p.t, x: p.x, y: p.y, heading: p.heading, vx: p.vx, vy: p.vy, ax: p.ax, ay: p.ay }
+        })
+        .collect();
+    let human_trajectory =
+        e.human_trajectory.as_ref().and_then(|t| trajectory(t, &format!("{path}.human_trajectory"), v));
+    if e.traffic_lights.len() > TRAFFIC_LIGHT_KEYFRAMES {
+        v.push(
+            format!("{path}.traffic_lights"),
+            format!(
+                "at most {TRAFFIC_LIGHT_KEYFRAMES} keyframes (t = 0, 0.5, ..., 4 s), got {}",
+                e.traffic_lights.len()
+            ),
+        );
+    }
+    let traffic_lights = e
+        .traffic_lights
+        .iter()
+        .take(TRAFFIC_LIGHT_KEYFRAMES)
+        .enumerate()
+        .map(|(k, f)| {
+            if f.lights.len() > MAX_LIGHTS_PER_KEYFRAME {
+                v.push(
+                    format!("{path}.traffic_lights[{k}].lights"),
+                    format!("at most {MAX_LIGHTS_PER_KEYFRAME}, got {}", f.lights.len()),
+                );
+            }
+            f.lights
+                .iter()
+                .take(MAX_LIGHTS_PER_KEYFRAME)
+                .map(|l| TrafficLightStatus { lane_connector_id: l.lane_connector_id.clone(), is_red: l.is_red })
+                .collect()
+        })
+        .collect();
+    let has_frame = !e.log_name.is_empty() || e.start_time_s != 0.0;
+    if has_frame {
+        v.check_finite(format!("{path}.start_time_s"), e.start_time_s);
+    }
+    let frame =
+        has_frame.then(|| FrameId { token: String::new(), log_name: e.log_name.clone(), start_time_s: e.start_time_s });
+    EpdmsInputs { scene_type, past_states, human_trajectory, traffic_lights, frame }
 }
 
 /// Validates a plan found at `path`: exactly [`PLAN_POSES`] finite poses.
@@ -739,6 +967,48 @@ fn agent_type_pb(t: AgentType) -> pb::AgentType {
     }
 }
 
+fn epdms_to_pb(e: &EpdmsInputs) -> Option<pb::EpdmsContext> {
+    if *e == EpdmsInputs::default() {
+        return None;
+    }
+    Some(pb::EpdmsContext {
+        scene_type: match e.scene_type {
+            SceneType::Original => pb::SceneType::Original,
+            SceneType::Synthetic => pb::SceneType::Synthetic,
+        } as i32,
+        past_states: e
+            .past_states
+            .iter()
+            .map(|p| pb::PastEgoState {
+                t: p.t,
+                x: p.x,
+                y: p.y,
+                heading: p.heading,
+                vx: p.vx,
+                vy: p.vy,
+                ax: p.ax,
+                ay: p.ay,
+            })
+            .collect(),
+        human_trajectory: e.human_trajectory.as_ref().map(trajectory_to_pb),
+        traffic_lights: e
+            .traffic_lights
+            .iter()
+            .map(|f| pb::TrafficLightKeyframe {
+                lights: f
+                    .iter()
+                    .map(|l| pb::TrafficLightStatus {
+                        lane_connector_id: l.lane_connector_id.clone(),
+                        is_red: l.is_red,
+                    })
+                    .collect(),
+            })
+            .collect(),
+        log_name: e.frame.as_ref().map(|f| f.log_name.clone()).unwrap_or_default(),
+        start_time_s: e.frame.as_ref().map_or(0.0, |f| f.start_time_s),
+    })
+}
+
 /// The wire form of a scoring context.
 pub fn scoring_to_pb(s: &ScoringScene) -> pb::ScoringContext {
     let e = &s.ego;
@@ -792,6 +1062,7 @@ pub fn scoring_to_pb(s: &ScoringScene) -> pb::ScoringContext {
                     .collect(),
             })
             .collect(),
+        epdms: epdms_to_pb(&s.epdms),
         reference: s.reference.as_ref().map(|r| pb::ReferenceTrajectory {
             states: r.states.iter().map(|s| pb::TimedPose { t: s[0], x: s[1], y: s[2], heading: s[3] }).collect(),
             keep_first_state: !r.replace_first_with_ego,

@@ -128,6 +128,26 @@ pub fn ego_state_array(e: &EgoState) -> StateArray {
     ]
 }
 
+/// The metric a request scores with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Metric {
+    /// NAVSIM v1's PDM Score.
+    #[default]
+    Pdms,
+    /// NAVSIM v2's Extended PDM Score, with the release whose aggregation to reproduce.
+    Epdms(epdms::NavsimVersion),
+}
+
+impl Metric {
+    /// The metric's name as metrics and logs label it: `pdms` or `epdms`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Pdms => "pdms",
+            Self::Epdms(_) => "epdms",
+        }
+    }
+}
+
 /// Why a scene could not be scored.
 #[derive(Debug, Clone, PartialEq)]
 pub enum PdmError {

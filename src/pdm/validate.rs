@@ -171,6 +171,11 @@ fn validate_epdms(v: &mut Violations, scene: &ScoringScene) {
             }
         }
     }
+    if let Some(f) = &x.frame
+        && !(f.start_time_s.is_finite() && f.start_time_s.abs() < 1e9)
+    {
+        v.push("epdms.start_time_s", format!("must be a finite time below 1e9 s, got {}", f.start_time_s));
+    }
     if x.traffic_lights.len() > TRAFFIC_LIGHT_KEYFRAMES {
         v.push(
             "epdms.traffic_lights",
@@ -186,7 +191,7 @@ fn validate_epdms(v: &mut Violations, scene: &ScoringScene) {
                 .any(|p| p.token == s.lane_connector_id && matches!(p.layer, MapLayer::Lane | MapLayer::LaneConnector));
             if s.is_red && on_route && !has_polygon {
                 v.push(
-                    format!("epdms.traffic_lights[{k}][{j}].lane_connector_id"),
+                    format!("epdms.traffic_lights[{k}].lights[{j}].lane_connector_id"),
                     format!("on-route connector {:?} has no LANE or LANE_CONNECTOR polygon", s.lane_connector_id),
                 );
             }

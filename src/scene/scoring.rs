@@ -391,6 +391,18 @@ pub struct FrameId {
     pub start_time_s: f64,
 }
 
+/// The frame before this one in the same log, as a client sends it for two-frame extended comfort: the
+/// scorer simulates its plan from its initial state as it did when scoring that frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PreviousFrame {
+    /// That frame's initial ego state.
+    pub ego: EgoState,
+    /// That frame's plan.
+    pub trajectory: Trajectory,
+    /// That frame's start time in the log (s).
+    pub start_time_s: f64,
+}
+
 /// Number of traffic-light keyframes EPDMS reads: t = 0, 0.5, ..., 4.0 s.
 pub const TRAFFIC_LIGHT_KEYFRAMES: usize = 9;
 

@@ -137,6 +137,17 @@ impl PlannerService for GrpcPlanner {
         result.map(Response::new).map_err(|e| e.to_status())
     }
 
+    async fn score_batch(
+        &self,
+        req: Request<pb::ScoreBatchRequest>,
+    ) -> Result<Response<pb::ScoreBatchResponse>, Status> {
+        let start = Instant::now();
+        let ctx = Self::ctx(&req);
+        let result = self.svc.score_batch(req.into_inner(), ctx).await;
+        self.record("score_batch", start, &result);
+        result.map(Response::new).map_err(|e| e.to_status())
+    }
+
     async fn get_model_info(&self, _req: Request<pb::GetModelInfoRequest>) -> Result<Response<pb::ModelInfo>, Status> {
         let start = Instant::now();
         let info = self.svc.model_info();

@@ -26,6 +26,7 @@ pub fn router(svc: Service) -> Router {
     Router::new()
         .route("/v1/plan", post(plan))
         .route("/v1/score", post(score))
+        .route("/v1/score/batch", post(score_batch))
         .route("/v1/models", get(model_info))
         .route("/v1/info", get(model_info))
         .route("/v1/planners", get(list_planners))
@@ -114,6 +115,13 @@ async fn plan(State(svc): State<Service>, headers: HeaderMap, body: Result<Bytes
 async fn score(State(svc): State<Service>, headers: HeaderMap, body: Result<Bytes, BytesRejection>) -> Response {
     handle(svc, "score", headers, body, |svc, req: pb::ScoreRequest, ctx| async move { svc.score(req, ctx).await })
         .await
+}
+
+async fn score_batch(State(svc): State<Service>, headers: HeaderMap, body: Result<Bytes, BytesRejection>) -> Response {
+    handle(svc, "score_batch", headers, body, |svc, req: pb::ScoreBatchRequest, ctx| async move {
+        svc.score_batch(req, ctx).await
+    })
+    .await
 }
 
 async fn model_info(State(svc): State<Service>) -> Response {

@@ -3,8 +3,7 @@
 //! base units, `_total` counters.
 
 use prometheus::{
-    Encoder, GaugeVec, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
-    TextEncoder,
+    Encoder, GaugeVec, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry, TextEncoder,
 };
 
 /// Latency buckets, seconds: 0.5 ms to 10 s.
@@ -13,7 +12,7 @@ const LATENCY_BUCKETS: &[f64] = &[0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.0
 /// The protocols requests arrive on.
 pub const PROTOCOLS: &[&str] = &["grpc", "http"];
 /// The methods, as metric label values.
-pub const METHODS: &[&str] = &["plan", "plan_stream", "score", "model_info", "list_planners"];
+pub const METHODS: &[&str] = &["plan", "plan_stream", "score", "score_batch", "model_info", "list_planners"];
 /// The status codes pre-created on `drama_requests_total`.
 pub const CODES: &[&str] = &[
     "OK",
@@ -60,8 +59,8 @@ pub struct Metrics {
     pub ready: IntGauge,
     /// Warm-up duration per planner, seconds.
     pub warmup_duration: GaugeVec,
-    /// PDM Score of scored plans.
-    pub pdm_score: Histogram,
+    /// Score of scored plans, by metric (`pdms`, `epdms`).
+    pub pdm_score: HistogramVec,
     /// Build information: one series (always 1) with the version and the served model and weights.
     pub build_info: GaugeVec,
 }
@@ -137,11 +136,15 @@ impl Metrics {
             &["planner"],
         )
         .expect("valid metric");
-        let pdm_score = Histogram::with_opts(
-            HistogramOpts::new("drama_pdm_score", "NAVSIM PDM Score of scored plans.")
+        let pdm_score = HistogramVec::new(
+            HistogramOpts::new("drama_pdm_score", "NAVSIM score of scored plans: PDMS (v1) or EPDMS (v2), by metric.")
                 .buckets((1..=10).map(|i| f64::from(i) / 10.0).collect()),
+            &["metric"],
         )
         .expect("valid metric");
+        for m in ["pdms", "epdms"] {
+            pdm_score.with_label_values(&[m]);
+        }
         let build_info = GaugeVec::new(
             Opts::new("drama_build_info", "Build information and the served model; always 1."),
             &["version", "model_variant", "weights_sha256", "precision", "conv_backend", "kernel"],

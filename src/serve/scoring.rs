@@ -1,20 +1,180 @@
-//! The PDM scorer as the service calls it: validation with request paths, and the domain result →
-//! `drama.v1.PdmScore`.
+//! The PDM scorer as the service calls it: validation with request paths, the metric the request chose
+//! (v1 PDMS or v2 EPDMS), and the domain results → `drama.v1.PdmScore` / `drama.v1.EpdmsScore`.
 
 use super::errors::ServiceError;
 use crate::{
     api::pb,
-    pdm::{self, PdmError},
+    pdm::{
+        self, Metric, PdmError,
+        epdms::{self, EpdmsResult, NavsimVersion},
+    },
     scene::{
         FieldViolation,
-        scoring::{ScoringScene, Trajectory},
+        scoring::{PreviousFrame, ScoringScene, Trajectory},
     },
 };
 
-/// Puts the scorer's paths (relative to the scoring message, or `trajectory.*` for the plan) where they are
-/// in a request: `scene.scoring.route.centerline`, `trajectory.poses[2]`.
+/// A scored plan in the metric its request chose.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Scored {
+    /// NAVSIM v1's PDMS.
+    Pdms(pb::PdmScore),
+    /// NAVSIM v2's EPDMS.
+    Epdms(pb::EpdmsScore),
+}
+
+impl Scored {
+    /// The headline number (PDMS or EPDMS), for the score histogram.
+    pub fn value(&self) -> f64 {
+        match self {
+            Scored::Pdms(s) => s.score,
+            Scored::Epdms(s) => s.epdms,
+        }
+    }
+
+    /// The metric's label.
+    pub fn metric_name(&self) -> &'static str {
+        match self {
+            Scored::Pdms(_) => "pdms",
+            Scored::Epdms(_) => "epdms",
+        }
+    }
+}
+
+fn reference_source(scene: &ScoringScene) -> String {
+    if scene.reference.is_some() { "request" } else { "pdm-closed" }.into()
+}
+
+/// The wire form of an EPDMS result.
+pub fn epdms_to_pb(
+    r: &EpdmsResult,
+    reference_source: String,
+    version: NavsimVersion,
+    human_filter: bool,
+) -> pb::EpdmsScore {
+    pb::EpdmsScore {
+        no_at_fault_collisions: r.no_at_fault_collisions,
+        drivable_area_compliance: r.drivable_area_compliance,
+        driving_direction_compliance: r.driving_direction_compliance,
+        traffic_light_compliance: r.traffic_light_compliance,
+        ego_progress: r.ego_progress,
+        time_to_collision_within_bound: r.time_to_collision_within_bound,
+        lane_keeping: r.lane_keeping,
+        history_comfort: r.history_comfort,
+        two_frame_extended_comfort: r.two_frame_extended_comfort,
+        epdms: r.epdms,
+        reference_source,
+        navsim_version: version.name().into(),
+        human_filter_applied: human_filter,
+    }
+}
+
+/// Scores `trajectory` on `scene` with `metric` (`previous` feeds EPDMS's extended comfort).
+pub fn score_with(
+    scene: &ScoringScene,
+    trajectory: &Trajectory,
+    metric: Metric,
+    previous: Option<&PreviousFrame>,
+) -> Result<Scored, ServiceError> {
+    match metric {
+        Metric::Pdms => score(scene, trajectory).map(Scored::Pdms),
+        Metric::Epdms(version) => {
+            let (r, f) = epdms::score_single(scene, trajectory, version, previous).map_err(error)?;
+            Ok(Scored::Epdms(epdms_to_pb(&r, reference_source(scene), version, f.debug.human.is_some())))
+        }
+    }
+}
+
+/// Scores a batch as navtest does (EPDMS pairs adjacent frames); each item its own result, in order.
+pub fn score_batch(items: &[(&ScoringScene, &Trajectory)], metric: Metric) -> Vec<Result<Scored, ServiceError>> {
+    match metric {
+        Metric::Pdms => items.iter().map(|(s, t)| score(s, t).map(Scored::Pdms)).collect(),
+        Metric::Epdms(version) => {
+            let frames: Vec<_> = items.iter().map(|(s, t)| epdms::score_frame(s, t, version)).collect();
+            let results = epdms::finish_batch(&frames);
+            results
+                .into_iter()
+                .zip(&frames)
+                .zip(items)
+                .map(|((r, f), (scene, _))| {
+                    let human = f.as_ref().is_ok_and(|f| f.debug.human.is_some());
+                    r.map(|r| Scored::Epdms(epdms_to_pb(&r, reference_source(scene), version, human))).map_err(error)
+                })
+                .collect()
+        }
+    }
+}
+
+/// The column means of a batch's results, as NAVSIM's benchmark averages them.
+pub fn batch_average(
+    results: &[Result<Scored, ServiceError>],
+    metric: Metric,
+) -> (Option<pb::PdmScore>, Option<pb::EpdmsScore>) {
+    let ok = results.iter().filter_map(|r| r.as_ref().ok());
+    match metric {
+        Metric::Pdms => {
+            let rows: Vec<Result<pdm::PdmResult, PdmError>> = ok
+                .filter_map(|s| match s {
+                    Scored::Pdms(p) => Some(Ok(pdm::PdmResult {
+                        no_at_fault_collisions: p.no_at_fault_collisions,
+                        drivable_area_compliance: p.drivable_area_compliance,
+                        ego_progress: p.ego_progress,
+                        time_to_collision_within_bound: p.time_to_collision_within_bound,
+                        comfort: p.comfort,
+                        driving_direction_compliance: p.driving_direction_compliance,
+                        score: p.score,
+                        debug: None,
+                    })),
+                    Scored::Epdms(_) => None,
+                })
+                .collect();
+            let avg = pdm::average(&rows).map(|a| pb::PdmScore {
+                no_at_fault_collisions: a.no_at_fault_collisions,
+                drivable_area_compliance: a.drivable_area_compliance,
+                ego_progress: a.ego_progress,
+                time_to_collision_within_bound: a.time_to_collision_within_bound,
+                comfort: a.comfort,
+                driving_direction_compliance: a.driving_direction_compliance,
+                score: a.score,
+                reference_source: String::new(),
+            });
+            (avg, None)
+        }
+        Metric::Epdms(version) => {
+            let rows: Vec<Result<EpdmsResult, PdmError>> = ok
+                .filter_map(|s| match s {
+                    Scored::Epdms(e) => Some(Ok(EpdmsResult {
+                        no_at_fault_collisions: e.no_at_fault_collisions,
+                        drivable_area_compliance: e.drivable_area_compliance,
+                        driving_direction_compliance: e.driving_direction_compliance,
+                        traffic_light_compliance: e.traffic_light_compliance,
+                        ego_progress: e.ego_progress,
+                        time_to_collision_within_bound: e.time_to_collision_within_bound,
+                        lane_keeping: e.lane_keeping,
+                        history_comfort: e.history_comfort,
+                        two_frame_extended_comfort: e.two_frame_extended_comfort,
+                        epdms: e.epdms,
+                    })),
+                    Scored::Pdms(_) => None,
+                })
+                .collect();
+            (None, epdms::average(&rows).map(|a| epdms_to_pb(&a, String::new(), version, false)))
+        }
+    }
+}
+
+/// Puts the scorer's paths (relative to the scoring message, or `trajectory.*` / `previous_frame.*` at the
+/// request's top level) where they are in a request: `scene.scoring.route.centerline`, `trajectory.poses[2]`.
 fn request_paths(v: Vec<FieldViolation>) -> Vec<FieldViolation> {
-    v.into_iter().map(|f| if f.field.starts_with("trajectory") { f } else { f.prefixed("scene.scoring") }).collect()
+    v.into_iter()
+        .map(|f| {
+            if f.field.starts_with("trajectory") || f.field.starts_with("previous_frame") {
+                f
+            } else {
+                f.prefixed("scene.scoring")
+            }
+        })
+        .collect()
 }
 
 /// The scorer's semantic checks of a scene (and a plan), with request paths; empty when all is well.
@@ -41,6 +201,6 @@ pub fn score(scene: &ScoringScene, trajectory: &Trajectory) -> Result<pb::PdmSco
         comfort: r.comfort,
         driving_direction_compliance: r.driving_direction_compliance,
         score: r.score,
-        reference_source: if scene.reference.is_some() { "request" } else { "pdm-closed" }.into(),
+        reference_source: reference_source(scene),
     })
 }

@@ -16,12 +16,15 @@ use super::{
     batcher::{Job, PlannerPool, PoolConfig},
     errors::ServiceError,
     metrics::Metrics,
+    scoring::Scored,
 };
 use crate::{
     api::{self, Limits, pb},
     config::ServeConfig,
     features::{FeatureBuilder, FeatureConfig},
+    pdm::Metric,
     planner::{PlanInput, PlannerInfo, Planners, Registered},
+    scene::scoring::{PreviousFrame, ScoringScene, Trajectory},
 };
 
 /// Where a call came from and what deadline its transport set.
@@ -133,6 +136,7 @@ impl Service {
             max_image_pixels: cfg.max_image_pixels,
             max_agents: cfg.max_agents,
             max_polygons: cfg.max_polygons,
+            max_batch_items: cfg.max_batch_items,
         };
         let features = FeatureConfig {
             max_lidar_points: cfg.max_lidar_points,
@@ -363,15 +367,27 @@ impl Service {
         self.inner.metrics.observe_stage("queue", out.queue_wait.as_secs_f64());
 
         let mut scoring_ms = 0.0;
-        let score = match (valid.score, scoring) {
-            (true, Some(scene)) => {
-                let started = Instant::now();
-                let s = self.score_scene(scene, out.trajectory.clone(), deadline).await?;
-                scoring_ms = ms(started.elapsed());
-                Some(s)
+        let (mut score, mut epdms) = (None, None);
+        if let (true, Some(scene)) = (valid.score, scoring) {
+            let started = Instant::now();
+            let s = self
+                .score_scene(scene, out.trajectory.clone(), valid.metric, valid.previous_frame, deadline)
+                .await
+                .map_err(|e| match e {
+                    // the previous frame sits in the options of a plan request
+                    ServiceError::InvalidArgument(v) => ServiceError::InvalidArgument(
+                        v.into_iter()
+                            .map(|f| if f.field.starts_with("previous_frame") { f.prefixed("options") } else { f })
+                            .collect(),
+                    ),
+                    other => other,
+                })?;
+            scoring_ms = ms(started.elapsed());
+            match s {
+                Scored::Pdms(p) => score = Some(p),
+                Scored::Epdms(e) => epdms = Some(e),
             }
-            _ => None,
-        };
+        }
         let model = info.model.as_ref();
         Ok(pb::PlanResponse {
             request_id: valid.request_id,
@@ -390,6 +406,7 @@ impl Service {
             }),
             warnings,
             batch_size: out.batch_size as u32,
+            epdms,
         })
     }
 
@@ -410,10 +427,100 @@ impl Service {
         self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
         let deadline = self.deadline(&ctx, valid.timeout, start);
         let started = Instant::now();
-        let score = self.score_scene(Arc::new(valid.scoring), valid.trajectory, deadline).await?;
+        let scored = self
+            .score_scene(Arc::new(valid.scoring), valid.trajectory, valid.metric, valid.previous_frame, deadline)
+            .await?;
+        let (score, epdms) = match scored {
+            Scored::Pdms(p) => (Some(p), None),
+            Scored::Epdms(e) => (None, Some(e)),
+        };
         Ok(pb::ScoreResponse {
             request_id: valid.request_id,
-            score: Some(score),
+            score,
+            epdms,
+            timings: Some(pb::StageTimings {
+                decode_ms: ms(decode),
+                scoring_ms: ms(started.elapsed()),
+                total_ms: ms(start.elapsed()),
+                ..Default::default()
+            }),
+        })
+    }
+
+    /// Scores many frames as one batch (EPDMS pairs adjacent frames of a log).
+    pub async fn score_batch(
+        &self,
+        req: pb::ScoreBatchRequest,
+        ctx: CallContext,
+    ) -> Result<pb::ScoreBatchResponse, ServiceError> {
+        self.counting_cancellation(self.score_batch_inner(req, ctx)).await
+    }
+
+    async fn score_batch_inner(
+        &self,
+        req: pb::ScoreBatchRequest,
+        ctx: CallContext,
+    ) -> Result<pb::ScoreBatchResponse, ServiceError> {
+        let start = Instant::now();
+        let _admission = self.admit()?;
+        let valid = api::convert::score_batch_request(req, &self.inner.limits).map_err(|v| self.invalid(v))?;
+        let decode = start.elapsed();
+        self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
+        let deadline = self.deadline(&ctx, valid.timeout, start);
+        let started = Instant::now();
+        let metric = valid.metric;
+        let items = valid.items;
+        let work = self.offload(move || {
+            let ok: Vec<(usize, &(ScoringScene, Trajectory))> =
+                items.iter().enumerate().filter_map(|(i, r)| r.as_ref().ok().map(|x| (i, x))).collect();
+            let pairs: Vec<(&ScoringScene, &Trajectory)> = ok.iter().map(|(_, (s, t))| (s, t)).collect();
+            let scored = super::scoring::score_batch(&pairs, metric);
+            let mut out: Vec<Result<Scored, ServiceError>> = items
+                .iter()
+                .map(|r| match r {
+                    Ok(_) => Err(ServiceError::Internal("not scored".into())),
+                    Err(v) => Err(ServiceError::InvalidArgument(v.clone())),
+                })
+                .collect();
+            for ((i, _), r) in ok.iter().zip(scored) {
+                // the scorer's paths are relative to the item
+                out[*i] = r.map_err(|e| match e {
+                    ServiceError::InvalidArgument(v) => ServiceError::InvalidArgument(
+                        v.into_iter().map(|f| f.prefixed(&format!("items[{i}]"))).collect(),
+                    ),
+                    other => other,
+                });
+            }
+            out
+        });
+        let results = match tokio::time::timeout_at(deadline.into(), work).await {
+            Ok(r) => r?,
+            Err(_) => {
+                self.inner.metrics.reject("deadline");
+                return Err(ServiceError::DeadlineExceeded(start.elapsed()));
+            }
+        };
+        self.inner.metrics.observe_stage("scoring", started.elapsed().as_secs_f64());
+        for r in results.iter().flatten() {
+            self.inner.metrics.pdm_score.with_label_values(&[r.metric_name()]).observe(r.value());
+        }
+        let (average_score, average_epdms) = super::scoring::batch_average(&results, metric);
+        let scored = results.iter().filter(|r| r.is_ok()).count() as u32;
+        Ok(pb::ScoreBatchResponse {
+            request_id: valid.request_id,
+            results: results
+                .into_iter()
+                .map(|r| pb::ScoreBatchResult {
+                    result: Some(match r {
+                        Ok(Scored::Pdms(p)) => pb::score_batch_result::Result::Score(p),
+                        Ok(Scored::Epdms(e)) => pb::score_batch_result::Result::Epdms(e),
+                        Err(e) => pb::score_batch_result::Result::Error(e.to_pb()),
+                    }),
+                })
+                .collect(),
+            average_score,
+            average_epdms,
+            scored,
             timings: Some(pb::StageTimings {
                 decode_ms: ms(decode),
                 scoring_ms: ms(started.elapsed()),
@@ -425,12 +532,14 @@ impl Service {
 
     async fn score_scene(
         &self,
-        scene: Arc<crate::scene::scoring::ScoringScene>,
-        trajectory: crate::scene::scoring::Trajectory,
+        scene: Arc<ScoringScene>,
+        trajectory: Trajectory,
+        metric: Metric,
+        previous: Option<PreviousFrame>,
         deadline: Instant,
-    ) -> Result<pb::PdmScore, ServiceError> {
+    ) -> Result<Scored, ServiceError> {
         let started = Instant::now();
-        let work = self.offload(move || super::scoring::score(&scene, &trajectory));
+        let work = self.offload(move || super::scoring::score_with(&scene, &trajectory, metric, previous.as_ref()));
         let result = match tokio::time::timeout_at(deadline.into(), work).await {
             Ok(r) => r??,
             Err(_) => {
@@ -439,7 +548,7 @@ impl Service {
             }
         };
         self.inner.metrics.observe_stage("scoring", started.elapsed().as_secs_f64());
-        self.inner.metrics.pdm_score.observe(result.score);
+        self.inner.metrics.pdm_score.with_label_values(&[result.metric_name()]).observe(result.value());
         Ok(result)
     }
 
@@ -488,6 +597,7 @@ impl Service {
                 max_queue_size: cfg.max_queue_size as u32,
                 default_timeout_ms: cfg.default_timeout_ms as u32,
                 max_image_pixels: cfg.max_image_pixels as u32,
+                max_batch_items: cfg.max_batch_items as u32,
             }),
             workers: cfg.workers as u32,
             threads_per_worker: cfg.resolved_threads_per_worker() as u32,

@@ -26,7 +26,7 @@ use super::scoring::comfort::{ExtendedComfort, extended_comfort};
 use super::scoring::epdms::{EpdmsProposalScore, ScoringInputs, WEIGHTS, score_proposals, weighted_average};
 use super::simulation::resample::{history_states, plan_reference};
 use super::{PdmError, Prepared, START_TIME_US, StateArray, ego_state_array, simulation, validate};
-use crate::scene::scoring::{FrameId, SceneType, ScoringScene, Trajectory};
+use crate::scene::scoring::{FrameId, PreviousFrame, SceneType, ScoringScene, Trajectory};
 
 /// Frames of one log at most this far apart (s) are adjacent (`infer_start_adjacent_mapping`).
 pub const ADJACENT_FRAME_GAP_S: f64 = 0.55;
@@ -255,9 +255,14 @@ pub fn score_frame(scene: &ScoringScene, plan: &Trajectory, version: NavsimVersi
 /// The ego's timestamp (µs): the frame's start time in its log, else the v1 cases' 1 s. NAVSIM samples at
 /// `int((t + t0) * 1e6)`, so the timestamp decides which samples lose a microsecond.
 fn frame_start_us(scene: &ScoringScene) -> i64 {
-    match &scene.epdms.frame {
-        Some(f) if f.start_time_s.is_finite() && f.start_time_s.abs() < 1e9 => (f.start_time_s * 1e6).round() as i64,
-        _ => START_TIME_US,
+    scene.epdms.frame.as_ref().map_or(START_TIME_US, |f| start_us_of(f.start_time_s))
+}
+
+fn start_us_of(start_time_s: f64) -> i64 {
+    if start_time_s.is_finite() && start_time_s.abs() < 1e9 {
+        (start_time_s * 1e6).round() as i64
+    } else {
+        START_TIME_US
     }
 }
 
@@ -282,6 +287,69 @@ fn apply_human_filter(plan: &mut EpdmsProposalScore, human: &EpdmsProposalScore)
         }
     }
     changed
+}
+
+/// The simulated states of a previous frame's plan, exactly as [`score_frame`] simulated them.
+pub fn previous_states(prev: &PreviousFrame) -> Vec<StateArray> {
+    let start_us = start_us_of(prev.start_time_s);
+    let poses = plan_reference(&prev.ego, &prev.trajectory.poses, start_us);
+    simulation::simulate(&poses, &ego_state_array(&prev.ego))
+}
+
+/// Scores one frame on its own, with extended comfort against `previous` when given (the frame then needs its
+/// start time: `epdms.start_time_s`).
+pub fn score_single(
+    scene: &ScoringScene,
+    plan: &Trajectory,
+    version: NavsimVersion,
+    previous: Option<&PreviousFrame>,
+) -> Result<(EpdmsResult, FrameScore), PdmError> {
+    let mut violations = Vec::new();
+    if let Some(p) = previous {
+        if scene.epdms.frame.is_none() {
+            violations.push(crate::scene::FieldViolation::new(
+                "epdms.start_time_s",
+                "required with previous_frame (the gap between the frames decides the overlap)",
+            ));
+        }
+        for (name, x) in p.ego.named_fields() {
+            if !x.is_finite() {
+                violations.push(crate::scene::FieldViolation::new(
+                    format!("previous_frame.ego_state.{name}"),
+                    format!("must be a finite number, got {x}"),
+                ));
+            }
+        }
+        if p.trajectory.poses.len() != crate::scene::scoring::PLAN_POSES
+            || p.trajectory.poses.iter().flatten().any(|x| !x.is_finite())
+        {
+            violations.push(crate::scene::FieldViolation::new(
+                "previous_frame.trajectory.poses",
+                format!("must be {} finite poses", crate::scene::scoring::PLAN_POSES),
+            ));
+        }
+    }
+    if !violations.is_empty() {
+        return Err(PdmError::Invalid(violations));
+    }
+    let f = score_frame(scene, plan, version)?;
+    let ec = match (previous, &f.frame) {
+        (Some(p), Some(id)) => {
+            let e = extended_comfort_between(&f.simulated_states, &previous_states(p), id.start_time_s - p.start_time_s)
+                .ok_or_else(|| {
+                    PdmError::Invalid(vec![crate::scene::FieldViolation::new(
+                        "previous_frame.start_time_s",
+                        format!(
+                            "must be 0 to {ADJACENT_FRAME_GAP_S} s (exclusive) before epdms.start_time_s {}, and at least                              0.05 s, got {}",
+                            id.start_time_s, p.start_time_s
+                        ),
+                    )])
+                })?;
+            Some(if e.passes() { 1.0 } else { 0.0 })
+        }
+        _ => None,
+    };
+    Ok((f.finish(ec), f))
 }
 
 /// Two-frame extended comfort of `current` against `previous` (`SceneAggregator._compute_two_frame_comfort`):

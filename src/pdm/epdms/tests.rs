@@ -338,5 +338,5 @@ fn bad_epdms_inputs_are_named() {
     let fields: Vec<&str> = v.iter().map(|x| x.field.as_str()).collect();
     assert!(fields.contains(&"epdms.past_states[1].t"), "{fields:?}");
     assert!(fields.contains(&"epdms.human_trajectory.poses"), "{fields:?}");
-    assert!(fields.iter().any(|f| f.starts_with("epdms.traffic_lights[0][")), "{fields:?}");
+    assert!(fields.iter().any(|f| f.starts_with("epdms.traffic_lights[0].lights[")), "{fields:?}");
 }
