@@ -213,8 +213,209 @@ fn score_request(path: &PathBuf) -> pb::ScoreRequest {
         request_id: path.file_stem().unwrap().to_string_lossy().into_owned(),
         scene: Some(pb::SceneBundle { scoring: Some(convert::scoring_to_pb(&scene)), ..Default::default() }),
         trajectory: Some(convert::trajectory_to_pb(&trajectory)),
+        ..Default::default()
+    }
+}
+
+fn epdms_json(s: &pb::EpdmsScore) -> Value {
+    serde_json::json!({
+        "no_at_fault_collisions": s.no_at_fault_collisions,
+        "drivable_area_compliance": s.drivable_area_compliance,
+        "driving_direction_compliance": s.driving_direction_compliance,
+        "traffic_light_compliance": s.traffic_light_compliance,
+        "ego_progress": s.ego_progress,
+        "time_to_collision_within_bound": s.time_to_collision_within_bound,
+        "lane_keeping": s.lane_keeping,
+        "history_comfort": s.history_comfort,
+        "two_frame_extended_comfort": s.two_frame_extended_comfort,
+        "epdms": s.epdms,
+    })
+}
+
+fn batch_request(paths: &[PathBuf], version: pb::NavsimVersion) -> pb::ScoreBatchRequest {
+    pb::ScoreBatchRequest {
+        request_id: "navtest".into(),
+        items: paths
+            .iter()
+            .map(|p| {
+                let r = score_request(p);
+                pb::ScoreBatchItem { scene: r.scene, trajectory: r.trajectory }
+            })
+            .collect(),
+        metric: pb::ScoreMetric::Epdms as i32,
+        navsim_version: version as i32,
         timeout_ms: 0,
     }
+}
+
+#[tokio::test]
+async fn score_batch_rpc_and_rest_reproduce_every_epdms_case() {
+    let running = start(test_config()).await;
+    let mut client = grpc(&running).await;
+    let paths = cases("epdms-cases");
+    for (version, key, name) in [
+        (pb::NavsimVersion::Unspecified, "expected", "2.2"),
+        (pb::NavsimVersion::V212, "expected_navsim_v2_1_2", "2.1.2"),
+    ] {
+        let req = batch_request(&paths, version);
+        let resp = client.score_batch(req.clone()).await.unwrap().into_inner();
+        assert_eq!(resp.scored as usize, paths.len());
+        assert_eq!(resp.results.len(), paths.len());
+        for (path, r) in paths.iter().zip(&resp.results) {
+            let Some(pb::score_batch_result::Result::Epdms(e)) = &r.result else { panic!("{r:?}") };
+            assert_eq!(e.navsim_version, name);
+            assert!(e.human_filter_applied, "every shared case is an ORIGINAL frame with an expert");
+            assert_epdms_matches(&path.display().to_string(), &epdms_json(e), &read(path)[key]);
+        }
+        let avg = resp.average_epdms.clone().unwrap();
+        let mean = paths.iter().map(|p| read(p)[key]["epdms"].as_f64().unwrap()).sum::<f64>() / paths.len() as f64;
+        assert!((avg.epdms - mean).abs() < 1e-9);
+        let (status, body) = post_json(&running, "/v1/score/batch", &req).await;
+        assert_eq!(status, 200, "{body}");
+        let rest: pb::ScoreBatchResponse = serde_json::from_value(body).unwrap();
+        assert_eq!(rest.results, resp.results, "REST and gRPC disagree");
+    }
+    let metrics = http().get(url(&running, "/metrics")).send().await.unwrap().text().await.unwrap();
+    // 8 frames, two releases, both surfaces
+    let count = metrics.lines().find(|l| l.starts_with("drama_pdm_score_count{metric=\"epdms\"}"));
+    assert_eq!(count.and_then(|l| l.rsplit(' ').next()), Some("32"), "{metrics}");
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn score_rpc_gives_epdms_and_extended_comfort_from_the_previous_frame() {
+    let running = start(test_config()).await;
+    let mut client = grpc(&running).await;
+    for path in cases("epdms-cases") {
+        let case = read(&path);
+        let name = path.display().to_string();
+        let req = pb::ScoreRequest { metric: pb::ScoreMetric::Epdms as i32, ..score_request(&path) };
+        let resp = client.score(req.clone()).await.unwrap_or_else(|e| panic!("{name}: {e:?}")).into_inner();
+        assert!(resp.score.is_none());
+        let e = resp.epdms.unwrap();
+        // a lone frame has no predecessor: EC is absent (the one frame with EC scores 1 everywhere, so its
+        // EPDMS is 1 either way)
+        let mut want = case["expected"].clone();
+        want["two_frame_extended_comfort"] = Value::Null;
+        assert_epdms_matches(&name, &epdms_json(&e), &want);
+        let (status, body) = post_json(&running, "/v1/score", &req).await;
+        assert_eq!(status, 200, "{name}: {body}");
+        let rest: pb::ScoreResponse = serde_json::from_value(body).unwrap();
+        assert_eq!(rest.epdms.unwrap(), e, "{name}: REST and gRPC disagree");
+    }
+    // frame 1 with frame 0 as its previous frame: EC = 1 as in the batch
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/pdms/epdms-cases");
+    let (f0, t0) = drama::pdm::case::load(dir.join("clean_straight_frame0.json")).unwrap();
+    let previous = pb::PreviousFrame {
+        ego_state: convert::scoring_to_pb(&f0).ego_state,
+        trajectory: Some(convert::trajectory_to_pb(&t0)),
+        start_time_s: 100.0,
+    };
+    let frame1 = dir.join("clean_straight_frame1.json");
+    let req = pb::ScoreRequest {
+        metric: pb::ScoreMetric::Epdms as i32,
+        previous_frame: Some(previous.clone()),
+        ..score_request(&frame1)
+    };
+    let e = client.score(req.clone()).await.unwrap().into_inner().epdms.unwrap();
+    assert_epdms_matches("frame1 with previous", &epdms_json(&e), &read(&frame1)["expected"]);
+    // a previous frame too far back is the client's error, named
+    let far = pb::ScoreRequest {
+        previous_frame: Some(pb::PreviousFrame { start_time_s: 99.0, ..previous.clone() }),
+        ..req.clone()
+    };
+    let status = client.score(far.clone()).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    assert_eq!(grpc_fields(&status), vec!["previous_frame.start_time_s".to_string()]);
+    let (code, body) = post_json(&running, "/v1/score", &far).await;
+    assert_eq!(code, 400);
+    assert_eq!(http_fields(&body), vec!["previous_frame.start_time_s".to_string()]);
+    // previous_frame is only read with EPDMS
+    let pdms = pb::ScoreRequest { metric: pb::ScoreMetric::Pdms as i32, ..req };
+    let status = client.score(pdms).await.unwrap_err();
+    assert_eq!(grpc_fields(&status), vec!["previous_frame".to_string()]);
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn score_batch_answers_a_bad_item_in_place() {
+    let running = start(test_config()).await;
+    let mut client = grpc(&running).await;
+    let paths = cases("epdms-cases");
+    let mut req = batch_request(&paths[..3], pb::NavsimVersion::V22);
+    // item 1: a past state after t = 0 (the scorer's check); item 2: no trajectory (the API's check)
+    let ctx = req.items[1].scene.as_mut().unwrap().scoring.as_mut().unwrap();
+    ctx.epdms.as_mut().unwrap().past_states[0].t = 0.5;
+    req.items[2].trajectory = None;
+    let resp = client.score_batch(req.clone()).await.unwrap().into_inner();
+    assert_eq!(resp.scored, 1);
+    let fields = |r: &pb::ScoreBatchResult| match &r.result {
+        Some(pb::score_batch_result::Result::Error(e)) => {
+            assert_eq!(e.code, "INVALID_ARGUMENT");
+            e.details.iter().map(|d| d.field.clone()).collect::<Vec<_>>()
+        }
+        other => panic!("{other:?}"),
+    };
+    assert!(matches!(resp.results[0].result, Some(pb::score_batch_result::Result::Epdms(_))));
+    assert!(fields(&resp.results[1]).contains(&"items[1].scene.scoring.epdms.past_states[0].t".to_string()));
+    assert_eq!(fields(&resp.results[2]), vec!["items[2].trajectory".to_string()]);
+    // the envelope is checked as a whole
+    let empty = pb::ScoreBatchRequest { items: Vec::new(), ..req.clone() };
+    let status = client.score_batch(empty.clone()).await.unwrap_err();
+    assert_eq!(grpc_fields(&status), vec!["items".to_string()]);
+    let (code, body) = post_json(&running, "/v1/score/batch", &empty).await;
+    assert_eq!(code, 400);
+    assert_eq!(http_fields(&body), vec!["items".to_string()]);
+    let mut cfg = test_config();
+    cfg.max_batch_items = 2;
+    let small = start(cfg).await;
+    let status = grpc(&small).await.score_batch(req).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    small.shutdown();
+    small.wait().await.unwrap();
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn plan_with_pdm_closed_scored_with_epdms() {
+    let running = start(test_config()).await;
+    let mut client = grpc(&running).await;
+    let path = &cases("epdms-cases")[0];
+    let (mut scene, _) = drama::pdm::case::load(path).unwrap();
+    scene.reference = None;
+    let req = pb::PlanRequest {
+        request_id: "epdms-plan".into(),
+        scene: Some(pb::SceneBundle {
+            ego: Some(ego(scene.ego.vx, scene.ego.vy)),
+            scoring: Some(convert::scoring_to_pb(&scene)),
+            ..Default::default()
+        }),
+        options: Some(pb::PlanOptions {
+            planner: "pdm-closed".into(),
+            score: true,
+            metric: pb::ScoreMetric::Epdms as i32,
+            ..Default::default()
+        }),
+    };
+    let resp = client.plan(req.clone()).await.unwrap().into_inner();
+    assert!(resp.score.is_none());
+    let e = resp.epdms.unwrap();
+    assert_eq!(e.reference_source, "pdm-closed");
+    assert_eq!(e.two_frame_extended_comfort, None);
+    // PDM-Closed planning the clean straight road, scored against its own 10 Hz trajectory: every discrete
+    // sub-score 1, EP a hair below (its 8 poses are resampled)
+    let discrete = [e.no_at_fault_collisions, e.drivable_area_compliance, e.driving_direction_compliance];
+    assert!(
+        discrete.iter().chain([&e.traffic_light_compliance, &e.lane_keeping, &e.history_comfort]).all(|&x| x == 1.0)
+    );
+    assert!(e.epdms > 0.99 && e.human_filter_applied, "{e:?}");
+    let (code, body) = post_json(&running, "/v1/plan", &req).await;
+    assert_eq!(code, 200, "{body}");
+    running.shutdown();
+    running.wait().await.unwrap();
 }
 
 #[tokio::test]
