@@ -55,7 +55,15 @@ fn scoring() -> pb::ScoringContext {
         }],
         reference: None,
         lane_graph: None,
+        epdms: None,
     }
+}
+
+fn with_epdms(r: &mut pb::PlanRequest) -> &mut pb::EpdmsContext {
+    with_scoring(r).epdms.get_or_insert_with(|| pb::EpdmsContext {
+        past_states: vec![pb::PastEgoState { t: -0.5, ..Default::default() }],
+        ..Default::default()
+    })
 }
 
 fn with_scoring(r: &mut pb::PlanRequest) -> &mut pb::ScoringContext {
@@ -218,6 +226,49 @@ const CASES: &[(&str, Mutate, &str)] = &[
                 Some(pb::ReferenceTrajectory { states: vec![pb::TimedPose::default(); 40], keep_first_state: false })
         },
         "scene.scoring.reference.states",
+    ),
+    ("NaN past state", |r| with_epdms(r).past_states[0].vx = f64::NAN, "scene.scoring.epdms.past_states[0].vx"),
+    ("past state after t = 0", |r| with_epdms(r).past_states[0].t = 0.5, "scene.scoring.epdms.past_states[0].t"),
+    (
+        "expert with 3 poses",
+        |r| {
+            with_epdms(r).human_trajectory = Some(pb::Trajectory { poses: vec![pb::Pose2::default(); 3] });
+        },
+        "scene.scoring.epdms.human_trajectory.poses",
+    ),
+    (
+        "ten traffic-light keyframes",
+        |r| with_epdms(r).traffic_lights = vec![pb::TrafficLightKeyframe::default(); 10],
+        "scene.scoring.epdms.traffic_lights",
+    ),
+    (
+        "red on-route light without a polygon",
+        |r| {
+            let lights = vec![pb::TrafficLightStatus { lane_connector_id: "lane".into(), is_red: true }];
+            with_scoring(r).polygons[0].token = "other".into();
+            with_epdms(r).traffic_lights = vec![pb::TrafficLightKeyframe { lights }];
+        },
+        "scene.scoring.epdms.traffic_lights[0].lights[0].lane_connector_id",
+    ),
+    (
+        "previous frame with PDMS",
+        |r| {
+            with_scoring(r);
+            let o = r.options.get_or_insert_with(Default::default);
+            o.previous_frame = Some(pb::PreviousFrame::default());
+        },
+        "options.previous_frame",
+    ),
+    (
+        "previous frame without its plan",
+        |r| {
+            with_scoring(r);
+            let o = r.options.get_or_insert_with(Default::default);
+            o.score = true;
+            o.metric = pb::ScoreMetric::Epdms as i32;
+            o.previous_frame = Some(pb::PreviousFrame { ego_state: Some(Default::default()), ..Default::default() });
+        },
+        "options.previous_frame.trajectory",
     ),
 ];
 
