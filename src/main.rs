@@ -281,10 +281,10 @@ enum BenchCommand {
         #[arg(long, default_value_t = 20)]
         iterations: usize,
     },
-    /// PDM scoring (two proposals) and PDM-Closed plans per second on one thread: the NAVSIM cases and a
-    /// dense scene (100 agents, 200 polygons).
+    /// PDM scoring (two proposals), EPDMS per scene (human filter included) and as one batch, and PDM-Closed
+    /// plans per second on one thread: the NAVSIM cases and a dense scene (100 agents, 200 polygons).
     Pdm {
-        /// Folder holding `cases/` and `pdm-closed-cases/`.
+        /// Folder holding `cases/`, `pdm-closed-cases/` and `epdms-cases/`.
         #[arg(long, default_value = "tests/data/pdms")]
         cases: PathBuf,
         /// Timed iterations per scene.

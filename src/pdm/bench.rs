@@ -1,5 +1,5 @@
-//! Single-thread throughput of the scorer (one scene = two proposals) and of PDM-Closed, on the shared
-//! cases and on a synthetic dense scene (100 agents, 200 polygons).
+//! Single-thread throughput of the scorer (one scene = two proposals; EPDMS adds the expert for the human
+//! filter) and of PDM-Closed, on the shared cases and on a synthetic dense scene (100 agents, 200 polygons).
 
 use crate::scene::scoring::{
     AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, MapLayer, MapPolygon, Pose, ReferenceTrajectory, Route,
@@ -113,11 +113,17 @@ pub fn run(cases_dir: &Path, iterations: usize) -> Value {
     collect_cases(cases_dir, &mut files, 1);
     let mut per_case = Vec::new();
     let (mut score_total, mut score_n, mut plan_total, mut plan_n) = (0.0, 0usize, 0.0, 0usize);
+    let mut epdms_total = 0.0;
+    let mut loaded = Vec::new();
     for f in &files {
         let Ok((scene, plan)) = super::case::load(f) else { continue };
         let s = time_it(iterations, || {
             let _ = super::score(&scene, &plan);
         });
+        let e = time_it(iterations, || {
+            let _ = super::epdms::score_frame(&scene, &plan, super::epdms::NavsimVersion::V2_2);
+        });
+        epdms_total += e;
         let p = time_it(iterations, || {
             let _ = super::closed::plan(&scene);
         });
@@ -128,15 +134,40 @@ pub fn run(cases_dir: &Path, iterations: usize) -> Value {
         per_case.push(json!({
             "case": f.file_name().map(|n| n.to_string_lossy().to_string()),
             "score_ms": s * 1e3,
+            "epdms_ms": e * 1e3,
+            "human_filter": scene.epdms.human_trajectory.is_some(),
             "pdm_closed_ms": p * 1e3,
         }));
+        loaded.push((scene, plan));
     }
+    // the whole set as one navtest batch: every frame, then the pairing and extended comfort
+    let items: Vec<_> = loaded.iter().map(|(s, t)| (s, t)).collect();
+    let batch = time_it(iterations, || {
+        let _ = super::epdms::score_batch(&items, super::epdms::NavsimVersion::V2_2);
+    });
     let (dense, dense_plan) = dense_scene();
     let ds = time_it(iterations, || {
         let _ = super::score(&dense, &dense_plan);
     });
     let dp = time_it(iterations, || {
         let _ = super::closed::plan(&dense);
+    });
+    // EPDMS on the dense scene with a 1.5 s history and the plan as the expert (so the human filter runs)
+    let mut dense_v2 = dense.clone();
+    dense_v2.epdms.human_trajectory = Some(dense_plan.clone());
+    dense_v2.epdms.past_states = [-1.5, -1.0, -0.5]
+        .iter()
+        .map(|&t| crate::scene::scoring::PastEgoState {
+            t,
+            x: dense.ego.x + dense.ego.vx * t,
+            y: dense.ego.y,
+            heading: dense.ego.heading,
+            vx: dense.ego.vx,
+            ..Default::default()
+        })
+        .collect();
+    let de = time_it(iterations, || {
+        let _ = super::epdms::score_frame(&dense_v2, &dense_plan, super::epdms::NavsimVersion::V2_2);
     });
     let mut no_ref = dense.clone();
     no_ref.reference = None;
@@ -152,6 +183,9 @@ pub fn run(cases_dir: &Path, iterations: usize) -> Value {
             "count": score_n,
             "score_ms_mean": mean(score_total, score_n) * 1e3,
             "scenes_scored_per_s": 1.0 / mean(score_total, score_n),
+            "epdms_ms_mean": mean(epdms_total, score_n) * 1e3,
+            "epdms_batch_ms": batch * 1e3,
+            "epdms_batch_ms_per_scene": batch * 1e3 / score_n.max(1) as f64,
             "pdm_closed_ms_mean": mean(plan_total, plan_n) * 1e3,
             "pdm_closed_plans_per_s": 1.0 / mean(plan_total, plan_n),
             "per_case": per_case,
@@ -161,6 +195,7 @@ pub fn run(cases_dir: &Path, iterations: usize) -> Value {
             "polygons": dense.polygons.len(),
             "score_ms": ds * 1e3,
             "scenes_scored_per_s": 1.0 / ds,
+            "epdms_ms": de * 1e3,
             "pdm_closed_ms": dp * 1e3,
             "pdm_closed_plans_per_s": 1.0 / dp,
             "score_with_pdm_closed_reference_ms": dsr * 1e3,

@@ -371,12 +371,15 @@ pub fn extended_comfort_between(
 }
 
 /// `infer_start_adjacent_mapping`: for each frame, the index of its predecessor (logged frames of the same
-/// log, ordered by start time, consecutive ones at most 0.55 s apart). `None` entries take no part.
+/// log, ordered by start time, consecutive ones at most 0.55 s apart). `None` entries and frames without a
+/// log name take no part.
 pub fn predecessors(frames: &[Option<(&FrameId, SceneType)>]) -> Vec<Option<usize>> {
     let mut out = vec![None; frames.len()];
     let mut by_log: std::collections::BTreeMap<&str, Vec<usize>> = std::collections::BTreeMap::new();
     for (i, f) in frames.iter().enumerate() {
-        if let Some((id, SceneType::Original)) = f {
+        if let Some((id, SceneType::Original)) = f
+            && !id.log_name.is_empty()
+        {
             by_log.entry(id.log_name.as_str()).or_default().push(i);
         }
     }

@@ -199,7 +199,7 @@ fn id(log: &str, t: f64) -> FrameId {
 #[test]
 fn adjacent_frames_are_logged_frames_of_one_log_at_most_055_s_apart() {
     let (a0, a1, a2, a3) = (id("a", 100.0), id("a", 100.5), id("a", 101.5), id("a", 102.05));
-    let (b0, s0) = (id("b", 100.0), id("a", 100.55));
+    let (b0, s0, n0, n1) = (id("b", 100.0), id("a", 100.55), id("", 100.0), id("", 100.5));
     let frames = vec![
         Some((&a2, SceneType::Original)),
         Some((&a0, SceneType::Original)),
@@ -208,10 +208,12 @@ fn adjacent_frames_are_logged_frames_of_one_log_at_most_055_s_apart() {
         None,
         Some((&a3, SceneType::Original)),
         Some((&s0, SceneType::Synthetic)),
+        Some((&n0, SceneType::Original)),
+        Some((&n1, SceneType::Original)),
     ];
-    // a1 follows a0; a2 is 1 s after a1; a3 is 0.55 s after a2 (inclusive); other logs and synthetic frames
-    // take no part
-    assert_eq!(predecessors(&frames), vec![None, None, None, Some(1), None, Some(0), None]);
+    // a1 follows a0; a2 is 1 s after a1; a3 is 0.55 s after a2 (inclusive); other logs, synthetic frames and
+    // frames without a log name take no part
+    assert_eq!(predecessors(&frames), vec![None, None, None, Some(1), None, Some(0), None, None, None]);
 }
 
 fn straight_states(n: usize, speed: f64) -> Vec<StateArray> {
