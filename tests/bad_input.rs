@@ -433,6 +433,19 @@ async fn bad_score_requests_name_their_fields() {
             },
             "trajectory.poses[2].x",
         ),
+        (
+            // finite, but 1e300 m squared overflows in the tracker
+            pb::ScoreRequest {
+                scene: Some(pb::SceneBundle { scoring: Some(scoring()), ..Default::default() }),
+                trajectory: Some(pb::Trajectory {
+                    poses: (0..8)
+                        .map(|i| pb::Pose2 { x: if i == 5 { 1e300 } else { 1.0 }, y: 0.0, heading: 0.0 })
+                        .collect(),
+                }),
+                ..Default::default()
+            },
+            "trajectory.poses[5].x",
+        ),
     ];
     for (req, field) in cases {
         let status = client.score(req.clone()).await.unwrap_err();

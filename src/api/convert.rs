@@ -18,6 +18,7 @@ use crate::scene::{
         ReferenceTrajectory, Route, SceneType, ScoringScene, TRAFFIC_LIGHT_KEYFRAMES, TrafficLightStatus, Trajectory,
     },
     sensors::{CameraId, CameraImage, DrivingCommand, EgoStatus, ImageEncoding, LidarPointCloud, SensorScene},
+    validation::ranges,
 };
 
 /// Rows of a reference trajectory: 4 s at 10 Hz, both ends included.
@@ -342,12 +343,14 @@ pub fn score_batch_request(
     })
 }
 
-fn finite2(vec: Option<&pb::Vector2>, path: &str, v: &mut Violations) -> Option<[f32; 2]> {
+/// A vector the network reads as f32: finite and within ±`max` (so narrowing and the arithmetic after it stay
+/// finite).
+fn bounded2(vec: Option<&pb::Vector2>, path: &str, max: f64, v: &mut Violations) -> Option<[f32; 2]> {
     let Some(vec) = vec else {
         v.push(path, "required");
         return None;
     };
-    let ok = v.check_finite(format!("{path}.x"), vec.x) & v.check_finite(format!("{path}.y"), vec.y);
+    let ok = v.check_range(format!("{path}.x"), vec.x, max) & v.check_range(format!("{path}.y"), vec.y, max);
     ok.then_some([vec.x as f32, vec.y as f32])
 }
 
@@ -356,8 +359,8 @@ fn ego_status(ego: Option<&pb::EgoStatus>, path: &str, v: &mut Violations) -> Op
         v.push(path, "required (velocity, acceleration and driving_command)");
         return None;
     };
-    let velocity = finite2(ego.velocity.as_ref(), &format!("{path}.velocity"), v);
-    let acceleration = finite2(ego.acceleration.as_ref(), &format!("{path}.acceleration"), v);
+    let velocity = bounded2(ego.velocity.as_ref(), &format!("{path}.velocity"), ranges::MAX_SPEED_MPS, v);
+    let acceleration = bounded2(ego.acceleration.as_ref(), &format!("{path}.acceleration"), ranges::MAX_ACCEL_MPS2, v);
     let command = match pb::DrivingCommand::try_from(ego.driving_command) {
         Ok(pb::DrivingCommand::Left) => Some(DrivingCommand::Left),
         Ok(pb::DrivingCommand::Straight) => Some(DrivingCommand::Straight),

@@ -33,6 +33,25 @@ impl fmt::Display for FieldViolation {
     }
 }
 
+/// Physical ranges every number a client sends must lie in: beyond them the arithmetic downstream (f32
+/// narrowing, squares in the tracker, the network's inputs) could overflow into a non-finite plan or score.
+pub mod ranges {
+    /// Largest speed component (m/s; 540 km/h).
+    pub const MAX_SPEED_MPS: f64 = 150.0;
+    /// Largest acceleration component (m/s²).
+    pub const MAX_ACCEL_MPS2: f64 = 100.0;
+    /// Largest map coordinate (m; UTM-sized frames fit).
+    pub const MAX_COORD_M: f64 = 1e7;
+    /// Largest ego-frame plan coordinate (m).
+    pub const MAX_PLAN_COORD_M: f64 = 1e4;
+    /// Largest angle (rad; headings may be unwrapped).
+    pub const MAX_ANGLE_RAD: f64 = 1e3;
+    /// Largest angular rate or acceleration (rad/s, rad/s²).
+    pub const MAX_ANGULAR_RATE: f64 = 100.0;
+    /// Largest object size (m).
+    pub const MAX_SIZE_M: f64 = 1e3;
+}
+
 /// A collector of violations, so validators can keep going after the first one.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct Violations(pub Vec<FieldViolation>);
@@ -60,6 +79,19 @@ impl Violations {
             self.push(field, format!("must be a finite number, got {value}"));
         }
         ok
+    }
+
+    /// Records a violation of `field` unless `value` is finite and |value| ≤ `max`; returns whether it was.
+    pub fn check_range(&mut self, field: impl Into<String>, value: f64, max: f64) -> bool {
+        if !value.is_finite() {
+            self.push(field, format!("must be a finite number, got {value}"));
+            return false;
+        }
+        if value.abs() > max {
+            self.push(field, format!("must be within ±{max}, got {value}"));
+            return false;
+        }
+        true
     }
 
     /// Whether nothing was recorded.

@@ -284,6 +284,12 @@ impl WorkerCtx {
                 for (job, out) in jobs.into_iter().zip(outputs) {
                     let queue_wait = started.saturating_duration_since(job.enqueued);
                     let answer = match out {
+                        // No response may carry a non-finite number: such a plan fails its request.
+                        Ok(trajectory) if trajectory.poses.iter().flatten().any(|x| !x.is_finite()) => {
+                            self.metrics.reject("non_finite");
+                            tracing::error!(planner = %self.name, "planner produced a non-finite pose");
+                            Err(ServiceError::Internal(format!("planner {} produced a non-finite pose", self.name)))
+                        }
                         Ok(trajectory) if Instant::now() < job.deadline => {
                             Ok(JobOutput { trajectory, queue_wait, inference, batch_size: n })
                         }
@@ -345,6 +351,45 @@ mod tests {
             assert!(input.status.velocity[0] != 13.0, "poisoned scene");
             ConstantVelocity.plan(input)
         }
+    }
+
+    /// Constant velocity, except that a scene at exactly 7 m/s yields NaN poses: a stand-in for a planner
+    /// whose arithmetic overflowed.
+    struct NanAt7;
+
+    impl Planner for NanAt7 {
+        fn info(&self) -> PlannerInfo {
+            PlannerInfo { name: "nan-at-7".into(), ..PanicsAt13.info() }
+        }
+
+        fn plan(&self, input: &PlanInput) -> Result<Trajectory, PlanError> {
+            let mut t = ConstantVelocity.plan(input)?;
+            if input.status.velocity[0] == 7.0 {
+                t.poses[3][1] = f64::NAN;
+            }
+            Ok(t)
+        }
+    }
+
+    #[tokio::test]
+    async fn a_non_finite_plan_fails_its_request_counted() {
+        let metrics = Metrics::new(&["nan-at-7".to_string()]);
+        let cfg = PoolConfig {
+            workers: 1,
+            threads_per_worker: 1,
+            max_batch_size: 4,
+            max_batch_delay: Duration::from_millis(100),
+            max_queue_size: 16,
+        };
+        let pool = PlannerPool::start(Arc::new(NanAt7), cfg, metrics.clone()).unwrap();
+        let (bad, good) = (submit(&pool, 7.0), submit(&pool, 5.0));
+        match bad.await.unwrap() {
+            Err(ServiceError::Internal(msg)) => assert!(msg.contains("non-finite"), "{msg}"),
+            other => panic!("expected INTERNAL, got {other:?}"),
+        }
+        let out = good.await.unwrap().expect("the batch mate is answered");
+        assert!(out.trajectory.poses.iter().flatten().all(|x| x.is_finite()));
+        assert_eq!(metrics.rejections.with_label_values(&["non_finite"]).get(), 1);
     }
 
     fn input(v: f32) -> PlanInput {

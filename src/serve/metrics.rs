@@ -29,7 +29,7 @@ pub const CODES: &[&str] = &[
 pub const STAGES: &[&str] = &["decode", "features", "queue", "inference", "scoring"];
 /// Why requests are refused or dropped (`drama_rejections_total`).
 pub const REJECTIONS: &[&str] =
-    &["queue_full", "inflight_limit", "deadline", "cancelled", "invalid", "too_large", "unavailable"];
+    &["queue_full", "inflight_limit", "deadline", "cancelled", "invalid", "too_large", "unavailable", "non_finite"];
 
 /// All metrics of the service.
 #[derive(Clone)]

@@ -32,6 +32,34 @@ impl Scored {
         }
     }
 
+    /// Whether every number of the score is finite (no response may carry NaN or infinity).
+    pub fn all_finite(&self) -> bool {
+        let v = match self {
+            Scored::Pdms(s) => vec![
+                s.no_at_fault_collisions,
+                s.drivable_area_compliance,
+                s.ego_progress,
+                s.time_to_collision_within_bound,
+                s.comfort,
+                s.driving_direction_compliance,
+                s.score,
+            ],
+            Scored::Epdms(s) => vec![
+                s.no_at_fault_collisions,
+                s.drivable_area_compliance,
+                s.driving_direction_compliance,
+                s.traffic_light_compliance,
+                s.ego_progress,
+                s.time_to_collision_within_bound,
+                s.lane_keeping,
+                s.history_comfort,
+                s.two_frame_extended_comfort.unwrap_or(0.0),
+                s.epdms,
+            ],
+        };
+        v.iter().all(|x| x.is_finite())
+    }
+
     /// The metric's label.
     pub fn metric_name(&self) -> &'static str {
         match self {

@@ -501,6 +501,16 @@ impl Service {
             }
         };
         self.inner.metrics.observe_stage("scoring", started.elapsed().as_secs_f64());
+        let results: Vec<Result<Scored, ServiceError>> = results
+            .into_iter()
+            .map(|r| match r {
+                Ok(s) if !s.all_finite() => {
+                    self.inner.metrics.reject("non_finite");
+                    Err(ServiceError::Internal("the scorer produced a non-finite score".into()))
+                }
+                other => other,
+            })
+            .collect();
         for r in results.iter().flatten() {
             self.inner.metrics.pdm_score.with_label_values(&[r.metric_name()]).observe(r.value());
         }
@@ -548,6 +558,10 @@ impl Service {
             }
         };
         self.inner.metrics.observe_stage("scoring", started.elapsed().as_secs_f64());
+        if !result.all_finite() {
+            self.inner.metrics.reject("non_finite");
+            return Err(ServiceError::Internal("the scorer produced a non-finite score".into()));
+        }
         self.inner.metrics.pdm_score.with_label_values(&[result.metric_name()]).observe(result.value());
         Ok(result)
     }
