@@ -380,6 +380,9 @@ async fn malformed_json_gets_the_same_error_shape() {
         (r#"{"scene": {"ego": {"velocity": {"x": "fast"}}}}"#, "scene.ego.velocity.x"),
         (r#"{"scene": {"lidar": {"numPoints": -3}}}"#, "scene.lidar.num_points"),
         (r#"{"scene": [1, 2]}"#, "scene"),
+        // a valid object followed by trailing garbage is not planned
+        (r#"{"requestId": "a"} garbage"#, ""),
+        (r#"{"requestId": "a"}{"requestId": "b"}"#, ""),
     ];
     for (body, field) in cases {
         let resp = http()
@@ -402,6 +405,60 @@ async fn malformed_json_gets_the_same_error_shape() {
         .await
         .unwrap();
     assert_eq!(resp.status(), 400);
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn a_body_declared_as_not_json_is_refused_415() {
+    let running = start(test_config()).await;
+    for ct in ["text/plain", "application/x-www-form-urlencoded", "application/xml"] {
+        let resp = http()
+            .post(url(&running, "/v1/plan"))
+            .header("content-type", ct)
+            .body(to_json(&base()))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(resp.status(), 415, "{ct}");
+        let json: serde_json::Value = resp.json().await.unwrap();
+        assert_eq!(json["error"]["code"], "INVALID_ARGUMENT", "{ct}: {json}");
+    }
+    // JSON with parameters, a +json type, and no content type at all are read as JSON
+    for ct in [Some("application/json; charset=utf-8"), Some("application/vnd.drama+json"), None] {
+        let mut req = http().post(url(&running, "/v1/plan")).body(to_json(&base()));
+        if let Some(ct) = ct {
+            req = req.header("content-type", ct);
+        }
+        assert_eq!(req.send().await.unwrap().status(), 200, "{ct:?}");
+    }
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn a_million_bad_values_make_a_bounded_error() {
+    let running = start(test_config()).await;
+    let mut client = grpc(&running).await;
+    let mut req = base();
+    let ctx = with_scoring(&mut req);
+    // 10,000 polygons with 100 non-finite vertices each: one violation per polygon, at most 100 reported
+    let bad: Vec<pb::Point2> = (0..100).map(|_| pb::Point2 { x: f64::NAN, y: f64::INFINITY }).collect();
+    ctx.polygons = (0..10_000)
+        .map(|i| pb::MapPolygon { token: format!("p{i}"), layer: pb::MapLayer::Lane as i32, exterior: bad.clone() })
+        .collect();
+    let status = client.plan(req.clone()).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    let fields = grpc_fields(&status);
+    assert_eq!(fields.len(), 101, "first 100 and the count: {:?}", &fields[..5]);
+    assert!(status.details().len() < 64 * 1024, "the trailer stays small: {} bytes", status.details().len());
+    // polygon 0's x and y, then the next polygons: the count names what is left
+    let (code, body) = post_json(&running, "/v1/plan", &req).await;
+    assert_eq!(code, 400);
+    let details = body["error"]["details"].as_array().unwrap();
+    assert_eq!(details.len(), 101);
+    let last = details[100]["description"].as_str().unwrap();
+    assert!(last.starts_with("19900 more"), "{last}");
     running.shutdown();
     running.wait().await.unwrap();
 }

@@ -548,10 +548,13 @@ fn ring(points: &[pb::Point2], path: &str, v: &mut Violations) -> Vec<[f64; 2]> 
     }
     let mut out = Vec::with_capacity(points.len());
     for (i, p) in points.iter().enumerate() {
-        let ok = v.check_finite(format!("{path}[{i}].x"), p.x) & v.check_finite(format!("{path}[{i}].y"), p.y);
-        if ok {
-            out.push([p.x, p.y]);
+        if !(p.x.is_finite() && p.y.is_finite()) {
+            // the first bad vertex is named; the ring is refused as a whole
+            v.check_finite(format!("{path}[{i}].x"), p.x);
+            v.check_finite(format!("{path}[{i}].y"), p.y);
+            return out;
         }
+        out.push([p.x, p.y]);
     }
     out
 }

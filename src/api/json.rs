@@ -6,15 +6,18 @@ use serde::de::DeserializeOwned;
 use crate::scene::FieldViolation;
 
 /// Parses a proto3-JSON body into `T`, reporting the failing field by its proto (snake_case) path.
+/// The body must be exactly one JSON value (whitespace around it allowed, nothing after it).
 pub fn parse<T: DeserializeOwned>(body: &[u8]) -> Result<T, FieldViolation> {
     let de = &mut serde_json::Deserializer::from_slice(body);
-    serde_path_to_error::deserialize(de).map_err(|err| {
+    let value = serde_path_to_error::deserialize(&mut *de).map_err(|err| {
         let path = snake_path(&err.path().to_string());
         let inner = err.into_inner();
         // serde_path_to_error writes `.` for the root and `?` for a position it could not name.
         let field = path.trim_end_matches('?').trim_end_matches('.').to_string();
         FieldViolation::new(field, format!("malformed JSON: {inner}"))
-    })
+    })?;
+    de.end().map_err(|e| FieldViolation::new("", format!("malformed JSON: {e} after the request object")))?;
+    Ok(value)
 }
 
 /// `scene.cameras[0].drivingCommand` → `scene.cameras[0].driving_command`; `.` (the root) stays as is.
@@ -60,6 +63,14 @@ mod tests {
     fn unknown_field_is_rejected() {
         let err = parse::<pb::PlanRequest>(br#"{"scene": {"egoo": {}}}"#).unwrap_err();
         assert!(err.description.contains("unknown field"), "{err}");
+    }
+
+    #[test]
+    fn trailing_garbage_is_refused() {
+        let err = parse::<pb::PlanRequest>(br#"{"requestId": "a"} {"requestId": "b"}"#).unwrap_err();
+        assert_eq!(err.field, "");
+        assert!(err.description.contains("trailing"), "{err}");
+        assert!(parse::<pb::PlanRequest>(b" {\"requestId\": \"a\"}\n\t ").is_ok(), "whitespace is fine");
     }
 
     #[test]

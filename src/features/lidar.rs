@@ -36,11 +36,11 @@ pub fn lidar_feature(pc: &LidarPointCloud, cfg: &FeatureConfig, violations: &mut
     let before = violations.0.len();
     let stride = pc.stride_floats;
     if stride < 3 {
-        violations.push("lidar.stride_floats", format!("must be at least 3 (x, y, z), got {stride}"));
+        violations.push("lidar.layout", format!("must be at least 3 (x, y, z), got {stride}"));
     }
     if let Some(&o) = pc.xyz_offsets.iter().find(|&&o| o >= stride).filter(|_| stride >= 3) {
         violations.push(
-            "lidar.xyz_offsets",
+            "lidar.layout",
             format!("offset {o} is outside a record of {stride} floats (offsets {:?})", pc.xyz_offsets),
         );
     }
@@ -51,7 +51,7 @@ pub fn lidar_feature(pc: &LidarPointCloud, cfg: &FeatureConfig, violations: &mut
     let len = pc.data.len();
     if !len.is_multiple_of(record) {
         violations.push(
-            "lidar.data",
+            "lidar.points",
             format!(
                 "length {len} bytes is not a multiple of the record size {record} (stride_floats {stride} × 4 bytes)"
             ),
@@ -60,14 +60,14 @@ pub fn lidar_feature(pc: &LidarPointCloud, cfg: &FeatureConfig, violations: &mut
     }
     let n = len / record;
     if n > cfg.max_lidar_points {
-        violations.push("lidar.data", format!("{n} points is more than the limit of {}", cfg.max_lidar_points));
+        violations.push("lidar.points", format!("{n} points is more than the limit of {}", cfg.max_lidar_points));
         return None;
     }
     match rasterize(&pc.data, stride, pc.xyz_offsets, cfg.lidar_ground_plane) {
         Ok(raster) => Some(raster),
         Err(bad) => {
             violations.push(
-                "lidar.data",
+                "lidar.points",
                 format!(
                     "{} point(s) have a non-finite coordinate, the first is point {} (x, y, z) = ({}, {}, {})",
                     bad.count, bad.first, bad.xyz[0], bad.xyz[1], bad.xyz[2]
@@ -290,13 +290,13 @@ mod tests {
             stride_floats: stride,
             xyz_offsets: xyz,
         };
-        check(pc(vec![0; 24], 2, [0, 1, 1]), "lidar.stride_floats", "at least 3");
-        check(pc(vec![0; 24], 0, [0, 1, 2]), "lidar.stride_floats", "at least 3");
-        check(pc(vec![0; 24], 3, [0, 1, 3]), "lidar.xyz_offsets", "offset 3");
-        check(pc(vec![0; 13], 3, [0, 1, 2]), "lidar.data", "not a multiple");
-        check(pc(vec![0; 36], 3, [0, 1, 2]), "lidar.data", "3 points is more than the limit of 2");
-        check(pc(pack(&[[1.0, 1.0, 1.0], [0.0, f32::NAN, 1.0]]), 3, [0, 1, 2]), "lidar.data", "point 1");
-        check(pc(pack(&[[f32::INFINITY, 1.0, 1.0]]), 3, [0, 1, 2]), "lidar.data", "non-finite");
+        check(pc(vec![0; 24], 2, [0, 1, 1]), "lidar.layout", "at least 3");
+        check(pc(vec![0; 24], 0, [0, 1, 2]), "lidar.layout", "at least 3");
+        check(pc(vec![0; 24], 3, [0, 1, 3]), "lidar.layout", "offset 3");
+        check(pc(vec![0; 13], 3, [0, 1, 2]), "lidar.points", "not a multiple");
+        check(pc(vec![0; 36], 3, [0, 1, 2]), "lidar.points", "3 points is more than the limit of 2");
+        check(pc(pack(&[[1.0, 1.0, 1.0], [0.0, f32::NAN, 1.0]]), 3, [0, 1, 2]), "lidar.points", "point 1");
+        check(pc(pack(&[[f32::INFINITY, 1.0, 1.0]]), 3, [0, 1, 2]), "lidar.points", "non-finite");
         // An empty sweep is valid: an empty raster.
         let mut v = Violations::new();
         let r = lidar_feature(&pc(vec![], 3, [0, 1, 2]), &cfg, &mut v).unwrap();

@@ -331,7 +331,7 @@ mod tests {
             "cameras[1].data",
             "cameras[2].data",
             "cameras[3].camera",
-            "lidar.data",
+            "lidar.points",
             "ego.velocity",
             "ego.acceleration",
         ] {

@@ -20,7 +20,8 @@ impl FieldViolation {
 
     /// The same violation with `prefix.` put in front of its path (`scene` + `cameras[0]` → `scene.cameras[0]`).
     pub fn prefixed(mut self, prefix: &str) -> Self {
-        if !prefix.is_empty() {
+        // the count of violations not listed belongs to no field
+        if !prefix.is_empty() && omitted_count(&self).is_none() {
             self.field = if self.field.is_empty() { prefix.to_string() } else { format!("{prefix}.{}", self.field) };
         }
         self
@@ -52,9 +53,28 @@ pub mod ranges {
     pub const MAX_SIZE_M: f64 = 1e3;
 }
 
-/// A collector of violations, so validators can keep going after the first one.
+/// Most violations reported for one request; past it one last entry (field `""`) says how many more were
+/// found, so a hostile request cannot grow the error body or the gRPC trailer without bound.
+pub const MAX_REPORTED_VIOLATIONS: usize = 100;
+
+/// A collector of violations, so validators can keep going after the first one (up to
+/// [`MAX_REPORTED_VIOLATIONS`] are kept, then a count).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct Violations(pub Vec<FieldViolation>);
+
+/// The description of the entry that counts the violations not listed.
+fn omitted(n: usize) -> String {
+    format!("{n} more violation(s) not listed (only the first {MAX_REPORTED_VIOLATIONS} are reported)")
+}
+
+/// How many violations a count entry stands for (`None` for an ordinary violation).
+fn omitted_count(f: &FieldViolation) -> Option<usize> {
+    if !f.field.is_empty() {
+        return None;
+    }
+    let (n, rest) = f.description.split_once(' ')?;
+    rest.starts_with("more violation(s) not listed").then(|| n.parse().ok()).flatten()
+}
 
 impl Violations {
     /// An empty collector.
@@ -62,14 +82,46 @@ impl Violations {
         Self::default()
     }
 
-    /// Records a violation of `field`.
+    /// Records a violation of `field` (past the cap, only counts it).
     pub fn push(&mut self, field: impl Into<String>, description: impl Into<String>) {
-        self.0.push(FieldViolation::new(field, description));
+        self.add(FieldViolation::new(field, description));
+    }
+
+    fn add(&mut self, f: FieldViolation) {
+        // a count entry from another collector stands for that many violations
+        let weight = omitted_count(&f);
+        let len = self.0.len();
+        if len < MAX_REPORTED_VIOLATIONS && weight.is_none() {
+            self.0.push(f);
+            return;
+        }
+        let extra = weight.unwrap_or(1);
+        match self.0.last_mut() {
+            Some(last)
+                if len > MAX_REPORTED_VIOLATIONS
+                    || (len == MAX_REPORTED_VIOLATIONS && omitted_count(last).is_some()) =>
+            {
+                let n = omitted_count(last).unwrap_or(0);
+                last.description = omitted(n + extra);
+            }
+            _ => self.0.push(FieldViolation::new("", omitted(extra))),
+        }
     }
 
     /// Records `violations`, each with `prefix.` put in front of its path.
     pub fn extend_prefixed(&mut self, prefix: &str, violations: impl IntoIterator<Item = FieldViolation>) {
-        self.0.extend(violations.into_iter().map(|v| v.prefixed(prefix)));
+        for v in violations {
+            self.add(v.prefixed(prefix));
+        }
+    }
+
+    /// Caps an already collected list the same way (for lists built without a collector).
+    pub fn capped(list: Vec<FieldViolation>) -> Vec<FieldViolation> {
+        let mut c = Self::new();
+        for f in list {
+            c.add(f);
+        }
+        c.0
     }
 
     /// Records a violation of `field` unless `value` is finite; returns whether it was.
@@ -102,5 +154,33 @@ impl Violations {
     /// `Ok(value)` when nothing was recorded, else every violation.
     pub fn into_result<T>(self, value: T) -> Result<T, Vec<FieldViolation>> {
         if self.0.is_empty() { Ok(value) } else { Err(self.0) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn violations_are_capped_with_a_count() {
+        let mut v = Violations::new();
+        for i in 0..1_000_000 {
+            v.push(format!("points[{i}]"), "bad");
+        }
+        assert_eq!(v.0.len(), MAX_REPORTED_VIOLATIONS + 1);
+        assert_eq!(v.0[99].field, "points[99]");
+        let last = v.0.last().unwrap();
+        assert_eq!(last.field, "");
+        assert!(last.description.starts_with("999900 more"), "{}", last.description);
+        // merging a capped list keeps the count
+        let mut outer = Violations::new();
+        outer.push("first", "bad");
+        outer.extend_prefixed("inner", v.0.clone());
+        assert_eq!(outer.0.len(), MAX_REPORTED_VIOLATIONS + 1);
+        assert!(outer.0[100].description.starts_with("999901 more"), "{}", outer.0[100].description);
+        let list: Vec<FieldViolation> = (0..150).map(|i| FieldViolation::new(format!("f{i}"), "x")).collect();
+        let capped = Violations::capped(list);
+        assert_eq!(capped.len(), 101);
+        assert!(capped[100].description.starts_with("50 more"));
     }
 }

@@ -17,6 +17,9 @@ pub enum ServiceError {
     /// Bad input: every violation found.
     #[error("invalid request: {}", summary(.0))]
     InvalidArgument(Vec<FieldViolation>),
+    /// A REST body declared as something other than JSON.
+    #[error("unsupported media type {0:?}: send the body as application/json")]
+    UnsupportedMediaType(String),
     /// The request is larger than `max_request_bytes`.
     #[error("the request exceeds the limit of {limit} bytes (--max-request-bytes)")]
     TooLarge {
@@ -57,6 +60,12 @@ fn summary(v: &[FieldViolation]) -> String {
 }
 
 impl ServiceError {
+    /// An invalid-argument error over `violations`, capped at [`crate::scene::validation::MAX_REPORTED_VIOLATIONS`]
+    /// plus a count of the rest.
+    pub fn invalid_all(violations: Vec<FieldViolation>) -> Self {
+        Self::InvalidArgument(crate::scene::Violations::capped(violations))
+    }
+
     /// A single-field invalid-argument error.
     pub fn invalid(field: impl Into<String>, description: impl Into<String>) -> Self {
         Self::InvalidArgument(vec![FieldViolation::new(field, description)])
@@ -65,7 +74,7 @@ impl ServiceError {
     /// The gRPC code.
     pub fn code(&self) -> tonic::Code {
         match self {
-            Self::InvalidArgument(_) => tonic::Code::InvalidArgument,
+            Self::InvalidArgument(_) | Self::UnsupportedMediaType(_) => tonic::Code::InvalidArgument,
             // tonic itself answers an oversized gRPC message with OUT_OF_RANGE; REST uses the same code name.
             Self::TooLarge { .. } => tonic::Code::OutOfRange,
             Self::Overloaded { .. } => tonic::Code::ResourceExhausted,
@@ -80,6 +89,7 @@ impl ServiceError {
     pub fn http_status(&self) -> StatusCode {
         match self {
             Self::InvalidArgument(_) => StatusCode::BAD_REQUEST,
+            Self::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             Self::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             Self::Overloaded { .. } => StatusCode::TOO_MANY_REQUESTS,
             Self::Unavailable { .. } => StatusCode::SERVICE_UNAVAILABLE,
@@ -106,7 +116,7 @@ impl ServiceError {
     /// The error as the `drama.v1.Error` message.
     pub fn to_pb(&self) -> pb::Error {
         let details = match self {
-            Self::InvalidArgument(v) => v
+            Self::InvalidArgument(v) => crate::scene::Violations::capped(v.clone())
                 .iter()
                 .map(|f| pb::FieldViolation { field: f.field.clone(), description: f.description.clone() })
                 .collect(),
@@ -124,8 +134,8 @@ impl ServiceError {
     pub fn to_status(&self) -> tonic::Status {
         let mut details = ErrorDetails::new();
         if let Self::InvalidArgument(v) = self {
-            for f in v {
-                details.add_bad_request_violation(f.field.clone(), f.description.clone());
+            for f in crate::scene::Violations::capped(v.clone()) {
+                details.add_bad_request_violation(f.field, f.description);
             }
         }
         if let Some(d) = self.retry_after() {

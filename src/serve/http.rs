@@ -74,6 +74,21 @@ fn body_bytes(svc: &Service, body: Result<Bytes, BytesRejection>) -> Result<Byte
     })
 }
 
+/// A body without a content type is read as JSON; one declared as anything but JSON (`application/json`,
+/// `application/*+json`) is refused with 415.
+fn check_content_type(svc: &Service, headers: &HeaderMap) -> Result<(), ServiceError> {
+    let Some(v) = headers.get(header::CONTENT_TYPE) else { return Ok(()) };
+    let text = v.to_str().unwrap_or("");
+    let essence = text.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
+    let json = essence == "application/json" || (essence.starts_with("application/") && essence.ends_with("+json"));
+    if json {
+        Ok(())
+    } else {
+        svc.metrics().reject("invalid");
+        Err(ServiceError::UnsupportedMediaType(text.chars().take(100).collect()))
+    }
+}
+
 async fn handle<Req, Resp, Fut>(
     svc: Service,
     method: &'static str,
@@ -89,6 +104,7 @@ where
     let start = Instant::now();
     let result = async {
         let ctx = ctx(&headers)?;
+        check_content_type(&svc, &headers)?;
         let bytes = body_bytes(&svc, body)?;
         let req: Req = json::parse(&bytes).map_err(|v| {
             svc.metrics().reject("invalid");
