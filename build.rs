@@ -16,7 +16,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let encoded = fds.encode_to_vec();
     fs::write(out.join("drama_descriptor.bin"), &encoded)?;
 
-    tonic_prost_build::configure().bytes(".drama.v1").compile_fds(fds)?;
+    // Decode failures are the client's mistake: the service's codec answers them INVALID_ARGUMENT.
+    tonic_prost_build::configure()
+        .bytes(".drama.v1")
+        .codec_path("crate::serve::codec::RequestCodec")
+        .compile_fds(fds)?;
 
     pbjson_build::Builder::new().register_descriptors(&encoded)?.emit_fields().build(&[".drama.v1"])?;
     Ok(())

@@ -51,6 +51,75 @@ impl GrpcPlanner {
         CallContext { protocol: "grpc", deadline }
     }
 
+    /// Answers a PlanStream: one response per frame, in order. A frame that does not decode gets its
+    /// `INVALID_ARGUMENT` in place and the stream reads on; a broken stream (corrupt compression, a cut-off
+    /// frame) ends with `INVALID_ARGUMENT`, since what follows cannot be trusted to line up.
+    pub fn answer_stream(
+        self,
+        ctx: CallContext,
+        frames: impl Stream<Item = Result<Result<pb::PlanRequest, Status>, Status>> + Send + 'static,
+    ) -> PlanStream {
+        let out = frames
+            .map(move |frame| {
+                let this = self.clone();
+                async move {
+                    let start = Instant::now();
+                    match frame {
+                        Ok(Ok(r)) => {
+                            let id = r.request_id.clone();
+                            let result = this.svc.plan(r, ctx).await;
+                            this.record("plan_stream", start, &result);
+                            Ok(match result {
+                                Ok(plan) => pb::PlanStreamResponse {
+                                    request_id: plan.request_id.clone(),
+                                    result: Some(pb::plan_stream_response::Result::Plan(plan)),
+                                },
+                                Err(e) => pb::PlanStreamResponse {
+                                    request_id: id,
+                                    result: Some(pb::plan_stream_response::Result::Error(e.to_pb())),
+                                },
+                            })
+                        }
+                        Ok(Err(status)) => {
+                            this.svc.metrics().reject("invalid");
+                            let e = ServiceError::invalid("", status.message().to_string());
+                            this.record::<()>("plan_stream", start, &Err(e.clone()));
+                            Ok(pb::PlanStreamResponse {
+                                request_id: String::new(),
+                                result: Some(pb::plan_stream_response::Result::Error(e.to_pb())),
+                            })
+                        }
+                        Err(status) => {
+                            let status = super::grpc_edge::as_client_error(status);
+                            if status.code() == tonic::Code::InvalidArgument {
+                                this.svc.metrics().reject("invalid");
+                            }
+                            let code = super::errors::code_name(status.code());
+                            this.svc.metrics().observe_request(
+                                "grpc",
+                                "plan_stream",
+                                code,
+                                start.elapsed().as_secs_f64(),
+                            );
+                            Err(status)
+                        }
+                    }
+                }
+            })
+            .buffered(STREAM_PIPELINE);
+        Box::pin(out)
+    }
+
+    /// The service behind the surface.
+    pub fn service(&self) -> &Service {
+        &self.svc
+    }
+
+    /// The call context of a request (protocol and transport deadline).
+    pub fn context<T>(req: &Request<T>) -> CallContext {
+        Self::ctx(req)
+    }
+
     fn record<T>(&self, method: &str, start: Instant, result: &Result<T, ServiceError>) {
         let code = match result {
             Ok(_) => "OK",
@@ -78,7 +147,8 @@ pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
     })
 }
 
-type PlanStream = Pin<Box<dyn Stream<Item = Result<pb::PlanStreamResponse, Status>> + Send>>;
+/// The answers of a PlanStream.
+pub type PlanStream = Pin<Box<dyn Stream<Item = Result<pb::PlanStreamResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl PlannerService for GrpcPlanner {
@@ -96,37 +166,10 @@ impl PlannerService for GrpcPlanner {
         &self,
         req: Request<Streaming<pb::PlanRequest>>,
     ) -> Result<Response<Self::PlanStreamStream>, Status> {
+        // Served by the edge's frame codec (`GrpcEdge`); this path only runs if the generated server is
+        // mounted on its own.
         let ctx = Self::ctx(&req);
-        let this = self.clone();
-        let out = req
-            .into_inner()
-            .map(move |msg| {
-                let this = this.clone();
-                async move {
-                    let start = Instant::now();
-                    match msg {
-                        Ok(r) => {
-                            let id = r.request_id.clone();
-                            let result = this.svc.plan(r, ctx).await;
-                            this.record("plan_stream", start, &result);
-                            Ok(match result {
-                                Ok(plan) => pb::PlanStreamResponse {
-                                    request_id: plan.request_id.clone(),
-                                    result: Some(pb::plan_stream_response::Result::Plan(plan)),
-                                },
-                                Err(e) => pb::PlanStreamResponse {
-                                    request_id: id,
-                                    result: Some(pb::plan_stream_response::Result::Error(e.to_pb())),
-                                },
-                            })
-                        }
-                        // A broken frame ends the stream: what follows cannot be trusted to line up.
-                        Err(status) => Err(status),
-                    }
-                }
-            })
-            .buffered(STREAM_PIPELINE);
-        Ok(Response::new(Box::pin(out)))
+        Ok(Response::new(self.clone().answer_stream(ctx, req.into_inner().map(|m| m.map(Ok)))))
     }
 
     async fn score(&self, req: Request<pb::ScoreRequest>) -> Result<Response<pb::ScoreResponse>, Status> {

@@ -2,8 +2,10 @@
 //! and shutdown.
 
 pub mod batcher;
+pub mod codec;
 pub mod errors;
 pub mod grpc;
+pub mod grpc_edge;
 pub mod http;
 pub mod metrics;
 pub mod scoring;

@@ -11,7 +11,7 @@ use tokio::{net::TcpListener, sync::watch, task::JoinHandle};
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic_health::ServingStatus;
 
-use super::{Service, grpc::GrpcPlanner, http};
+use super::{Service, grpc::GrpcPlanner, grpc_edge::GrpcEdge, http};
 use crate::{api::FILE_DESCRIPTOR_SET, config::ServeConfig, planner::Planners};
 
 /// The gRPC service name health checks ask about.
@@ -80,7 +80,7 @@ pub async fn start(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Runni
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
-        .add_service(GrpcPlanner::new(service.clone()).into_server())
+        .add_service(GrpcEdge::new(GrpcPlanner::new(service.clone())))
         .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), stopped(servers_stop_rx.clone()));
     let http =
         axum::serve(http_listener, http::router(service.clone())).with_graceful_shutdown(stopped(servers_stop_rx));
