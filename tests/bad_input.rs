@@ -515,3 +515,20 @@ async fn bad_score_requests_name_their_fields() {
     running.shutdown();
     running.wait().await.unwrap();
 }
+
+#[tokio::test]
+async fn the_api_and_the_scorer_apply_the_same_rules() {
+    let running = start(test_config()).await;
+    let mut client = grpc(&running).await;
+    // a height of 0 (unknown) passes both validators; a negative one fails at the API with the scorer's words
+    let mut req = base();
+    with_scoring(&mut req).agents[0].height = 0.0;
+    req.options.get_or_insert_with(Default::default).planner = "pdm-closed".into();
+    client.plan(req.clone()).await.expect("height 0 is accepted");
+    with_scoring(&mut req).agents[0].height = -1.0;
+    let status = client.plan(req).await.unwrap_err();
+    assert_eq!(grpc_fields(&status), vec!["scene.scoring.agents[0].height".to_string()]);
+    assert!(status.message().contains(">= 0"), "{}", status.message());
+    running.shutdown();
+    running.wait().await.unwrap();
+}

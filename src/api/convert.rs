@@ -606,6 +606,16 @@ fn agent_type(raw: i32, path: &str, v: &mut Violations) -> Option<AgentType> {
     })
 }
 
+/// Heights: 0 means unknown (NAVSIM's scorer does not read them), as the scorer's validator has it.
+fn non_negative(value: f64, path: String, v: &mut Violations) -> bool {
+    if value.is_finite() && value >= 0.0 {
+        true
+    } else {
+        v.push(path, format!("must be a finite number >= 0, got {value}"));
+        false
+    }
+}
+
 fn positive(value: f64, path: String, v: &mut Violations) -> bool {
     if value.is_finite() && value > 0.0 {
         true
@@ -639,7 +649,7 @@ fn agent(a: &pb::Agent, path: &str, v: &mut Violations) -> Option<Agent> {
     let ty = agent_type(a.r#type, &format!("{path}.type"), v);
     let sizes = positive(a.length, format!("{path}.length"), v)
         & positive(a.width, format!("{path}.width"), v)
-        & positive(a.height, format!("{path}.height"), v);
+        & non_negative(a.height, format!("{path}.height"), v);
     if a.keyframes.len() != AGENT_KEYFRAMES {
         v.push(
             format!("{path}.keyframes"),
@@ -689,9 +699,9 @@ fn lane_graph(g: &pb::LaneGraph, path: &str, v: &mut Violations) -> LaneGraph {
             }
             let baseline_path = poses(&l.baseline_path, &format!("{p}.baseline_path"), v);
             if let Some(s) = l.speed_limit_mps
-                && !(s.is_finite() && s >= 0.0)
+                && !(s.is_finite() && s > 0.0)
             {
-                v.push(format!("{p}.speed_limit_mps"), format!("must be a finite number >= 0, got {s}"));
+                v.push(format!("{p}.speed_limit_mps"), format!("must be a finite number > 0, got {s}"));
             }
             Some(GraphLane {
                 id: l.id.clone(),
