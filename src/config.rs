@@ -71,6 +71,18 @@ pub struct ServeConfig {
     #[arg(long, env = "DRAMA_MAX_POLYGONS", default_value_t = 20_000)]
     pub max_polygons: usize,
 
+    /// Most vertices of one polygon in a scoring context (map polygons, lane-graph polygons).
+    #[arg(long, env = "DRAMA_MAX_POLYGON_VERTICES", default_value_t = 10_000)]
+    pub max_polygon_vertices: usize,
+
+    /// Most lanes, roadblocks and areas of a lane graph, together.
+    #[arg(long, env = "DRAMA_MAX_LANE_GRAPH_ITEMS", default_value_t = 20_000)]
+    pub max_lane_graph_items: usize,
+
+    /// Most poses of a route centerline or of one lane's baseline path.
+    #[arg(long, env = "DRAMA_MAX_PATH_POINTS", default_value_t = 100_000)]
+    pub max_path_points: usize,
+
     /// Most items in one ScoreBatch request.
     #[arg(long, env = "DRAMA_MAX_BATCH_ITEMS", default_value_t = 256)]
     pub max_batch_items: usize,

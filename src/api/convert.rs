@@ -39,6 +39,12 @@ pub struct Limits {
     pub max_polygons: usize,
     /// Most items in one ScoreBatch.
     pub max_batch_items: usize,
+    /// Most vertices of one polygon (map polygons and the lane graph's).
+    pub max_polygon_vertices: usize,
+    /// Most lanes, roadblocks and areas of a lane graph, together.
+    pub max_lane_graph_items: usize,
+    /// Most poses of the route centerline and of each lane's baseline path.
+    pub max_path_points: usize,
 }
 
 impl Default for Limits {
@@ -50,6 +56,9 @@ impl Default for Limits {
             max_agents: 2_000,
             max_polygons: 20_000,
             max_batch_items: 256,
+            max_polygon_vertices: 10_000,
+            max_lane_graph_items: 20_000,
+            max_path_points: 100_000,
         }
     }
 }
@@ -538,13 +547,26 @@ fn pose(p: &pb::Pose2, path: &str, v: &mut Violations) -> Option<Pose> {
     ok.then_some([p.x, p.y, p.heading])
 }
 
+/// Poses at `path`, at most `max` of them.
+fn bounded_poses(ps: &[pb::Pose2], path: &str, max: usize, v: &mut Violations) -> Vec<Pose> {
+    if ps.len() > max {
+        v.push(path, format!("at most {max} poses, got {}", ps.len()));
+        return Vec::new();
+    }
+    poses(ps, path, v)
+}
+
 fn poses(ps: &[pb::Pose2], path: &str, v: &mut Violations) -> Vec<Pose> {
     ps.iter().enumerate().filter_map(|(i, p)| pose(p, &format!("{path}[{i}]"), v)).collect()
 }
 
-fn ring(points: &[pb::Point2], path: &str, v: &mut Violations) -> Vec<[f64; 2]> {
+fn ring(points: &[pb::Point2], path: &str, max: usize, v: &mut Violations) -> Vec<[f64; 2]> {
     if points.len() < 3 {
         v.push(path, format!("a polygon needs at least 3 points, got {}", points.len()));
+    }
+    if points.len() > max {
+        v.push(path, format!("at most {max} vertices, got {}", points.len()));
+        return Vec::new();
     }
     let mut out = Vec::with_capacity(points.len());
     for (i, p) in points.iter().enumerate() {
@@ -685,7 +707,16 @@ fn agent(a: &pb::Agent, path: &str, v: &mut Violations) -> Option<Agent> {
     })
 }
 
-fn lane_graph(g: &pb::LaneGraph, path: &str, v: &mut Violations) -> LaneGraph {
+fn lane_graph(g: &pb::LaneGraph, path: &str, limits: &Limits, v: &mut Violations) -> LaneGraph {
+    let items = g.lanes.len() + g.roadblocks.len() + g.intersections.len() + g.carpark_areas.len();
+    if items > limits.max_lane_graph_items {
+        v.push(
+            path,
+            format!("at most {} lanes, roadblocks and areas together, got {items}", limits.max_lane_graph_items),
+        );
+        return LaneGraph::default();
+    }
+    let mv = limits.max_polygon_vertices;
     let lanes = g
         .lanes
         .iter()
@@ -693,11 +724,12 @@ fn lane_graph(g: &pb::LaneGraph, path: &str, v: &mut Violations) -> LaneGraph {
         .filter_map(|(i, l)| {
             let p = format!("{path}.lanes[{i}]");
             let layer = layer(l.layer, &format!("{p}.layer"), &[MapLayer::Lane, MapLayer::LaneConnector], v);
-            let polygon = ring(&l.polygon, &format!("{p}.polygon"), v);
+            let polygon = ring(&l.polygon, &format!("{p}.polygon"), mv, v);
             if l.baseline_path.len() < 2 {
                 v.push(format!("{p}.baseline_path"), "needs at least 2 poses");
             }
-            let baseline_path = poses(&l.baseline_path, &format!("{p}.baseline_path"), v);
+            let baseline_path =
+                bounded_poses(&l.baseline_path, &format!("{p}.baseline_path"), limits.max_path_points, v);
             if let Some(s) = l.speed_limit_mps
                 && !(s.is_finite() && s > 0.0)
             {
@@ -725,7 +757,7 @@ fn lane_graph(g: &pb::LaneGraph, path: &str, v: &mut Violations) -> LaneGraph {
             Some(GraphRoadblock {
                 id: r.id.clone(),
                 layer: layer?,
-                polygon: ring(&r.polygon, &format!("{p}.polygon"), v),
+                polygon: ring(&r.polygon, &format!("{p}.polygon"), mv, v),
                 lane_ids: r.lane_ids.clone(),
                 incoming: r.incoming.clone(),
                 outgoing: r.outgoing.clone(),
@@ -737,7 +769,7 @@ fn lane_graph(g: &pb::LaneGraph, path: &str, v: &mut Violations) -> LaneGraph {
             .enumerate()
             .map(|(i, a)| GraphArea {
                 id: a.id.clone(),
-                polygon: ring(&a.polygon, &format!("{path}.{name}[{i}].polygon"), v),
+                polygon: ring(&a.polygon, &format!("{path}.{name}[{i}].polygon"), mv, v),
             })
             .collect()
     };
@@ -778,11 +810,11 @@ pub fn scoring_context(
         .filter_map(|(i, p)| {
             let pp = format!("{path}.polygons[{i}]");
             let layer = layer(p.layer, &format!("{pp}.layer"), &[], v);
-            let exterior = ring(&p.exterior, &format!("{pp}.exterior"), v);
+            let exterior = ring(&p.exterior, &format!("{pp}.exterior"), limits.max_polygon_vertices, v);
             Some(MapPolygon { token: p.token.clone(), layer: layer?, exterior })
         })
         .collect();
-    let graph = s.lane_graph.as_ref().map(|g| lane_graph(g, &format!("{path}.lane_graph"), v));
+    let graph = s.lane_graph.as_ref().map(|g| lane_graph(g, &format!("{path}.lane_graph"), limits, v));
     let route = match s.route.as_ref() {
         Some(r) => {
             let rp = format!("{path}.route");
@@ -801,8 +833,17 @@ pub fn scoring_context(
             {
                 v.push(format!("{rp}.speed_limit_mps"), format!("must be a finite number > 0, got {limit}"));
             }
+            // ids are matched against every polygon: bound them like the graph they name
+            for (name, ids) in [("route_lane_ids", &r.route_lane_ids), ("roadblock_ids", &r.roadblock_ids)] {
+                if ids.len() > limits.max_lane_graph_items {
+                    v.push(
+                        format!("{rp}.{name}"),
+                        format!("at most {} ids, got {}", limits.max_lane_graph_items, ids.len()),
+                    );
+                }
+            }
             Route {
-                centerline: poses(&r.centerline, &format!("{rp}.centerline"), v),
+                centerline: bounded_poses(&r.centerline, &format!("{rp}.centerline"), limits.max_path_points, v),
                 route_lane_ids: r.route_lane_ids.clone(),
                 speed_limit_mps: r.speed_limit_mps,
                 roadblock_ids: r.roadblock_ids.clone(),

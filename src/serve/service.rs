@@ -137,6 +137,9 @@ impl Service {
             max_agents: cfg.max_agents,
             max_polygons: cfg.max_polygons,
             max_batch_items: cfg.max_batch_items,
+            max_polygon_vertices: cfg.max_polygon_vertices,
+            max_lane_graph_items: cfg.max_lane_graph_items,
+            max_path_points: cfg.max_path_points,
         };
         let features = FeatureConfig {
             max_lidar_points: cfg.max_lidar_points,
@@ -612,6 +615,9 @@ impl Service {
                 default_timeout_ms: cfg.default_timeout_ms as u32,
                 max_image_pixels: cfg.max_image_pixels as u32,
                 max_batch_items: cfg.max_batch_items as u32,
+                max_polygon_vertices: cfg.max_polygon_vertices as u32,
+                max_lane_graph_items: cfg.max_lane_graph_items as u32,
+                max_path_points: cfg.max_path_points as u32,
             }),
             workers: cfg.workers as u32,
             threads_per_worker: cfg.resolved_threads_per_worker() as u32,
