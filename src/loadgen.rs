@@ -71,6 +71,8 @@ pub struct LoadReport {
     pub mean_batch_size: f64,
     /// Failed requests by gRPC code name (HTTP status mapped from the error body's code).
     pub errors: BTreeMap<String, usize>,
+    /// How fast each kind of failure was answered, ms (a refusal should come in milliseconds).
+    pub error_latency_ms: BTreeMap<String, Percentiles>,
 }
 
 /// Latency percentiles, ms.
@@ -109,7 +111,7 @@ impl Percentiles {
 struct Tally {
     latencies: Vec<f64>,
     batch_sizes: BTreeMap<u32, usize>,
-    errors: BTreeMap<String, usize>,
+    errors: BTreeMap<String, Vec<f64>>,
     sent: usize,
 }
 
@@ -204,7 +206,7 @@ pub async fn run(cfg: &LoadConfig, request: pb::PlanRequest) -> anyhow::Result<L
                 t.latencies.push(started.elapsed().as_secs_f64() * 1e3);
                 *t.batch_sizes.entry(b).or_default() += 1;
             }
-            Err(code) => *t.errors.entry(code).or_default() += 1,
+            Err(code) => t.errors.entry(code).or_default().push(started.elapsed().as_secs_f64() * 1e3),
         }
     };
     let concurrency = cfg.concurrency.max(1);
@@ -267,6 +269,7 @@ pub async fn run(cfg: &LoadConfig, request: pb::PlanRequest) -> anyhow::Result<L
         latency_ms: Percentiles::of(t.latencies),
         mean_batch_size: if ok == 0 { 0.0 } else { weighted as f64 / ok as f64 },
         batch_sizes: t.batch_sizes,
-        errors: t.errors,
+        errors: t.errors.iter().map(|(k, v)| (k.clone(), v.len())).collect(),
+        error_latency_ms: t.errors.into_iter().map(|(k, v)| (k, Percentiles::of(v))).collect(),
     })
 }

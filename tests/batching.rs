@@ -213,51 +213,102 @@ async fn a_full_queue_is_refused_with_429_and_nothing_else_fails() {
 }
 
 #[tokio::test]
-async fn deadlines_are_honoured_without_running_expired_work() {
+async fn deadlines_are_honoured_without_running_late_work() {
     let running = start_single_worker().await;
     let client = grpc(&running).await;
     let one = one_request_time(&client, &requests(1)[0]).await;
-    // Keep the worker busy for at least four deadlines, then queue requests whose deadline passes while they wait.
+    // Keep the worker busy for at least four deadlines, then send requests the queue ahead makes late.
     let n = busy_count(one, Duration::from_millis(800));
-    let reqs = requests(n + 2);
+    let reqs = requests(n + 3);
     let busy = occupy(&client, &reqs[..n]).await;
-    // Three requests, each with a 150 ms deadline set a different way, queued behind >= 800 ms of work.
+    // Wait until the busy requests are queued (their features are built first), as the metrics say.
+    for _ in 0..200 {
+        let text = metrics_text(&running).await;
+        if metric(&text, r#"drama_queue_depth{planner="drama"}"#) >= (n as f64 - 2.0).max(1.0) {
+            break;
+        }
+        tokio::time::sleep(one / 4).await;
+    }
+    // Three requests, each with a 150 ms deadline set a different way, behind >= 800 ms of work: refused at
+    // once with a retry hint, not queued to expire.
     let mut short = tonic::Request::new(reqs[n].clone());
     short.set_timeout(Duration::from_millis(150));
-    let mut c = client.clone();
-    let by_grpc = tokio::spawn(async move { c.plan(short).await });
-    let http_url = url(&running, "/v1/plan");
-    let body = to_json(&reqs[n + 1]);
-    let by_header = tokio::spawn(async move {
-        http()
-            .post(http_url)
-            .header("content-type", "application/json")
-            .header("x-request-timeout-ms", "150")
-            .body(body)
-            .send()
-            .await
-    });
+    let err = client.clone().plan(short).await.unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
+    assert!(err.metadata().contains_key("grpc-retry-pushback-ms"));
+    let resp = http()
+        .post(url(&running, "/v1/plan"))
+        .header("content-type", "application/json")
+        .header("x-request-timeout-ms", "150")
+        .body(to_json(&reqs[n + 1]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 429);
+    assert!(resp.headers().contains_key("retry-after"));
     let mut field = reqs[n + 1].clone();
     field.options.as_mut().unwrap().timeout_ms = 150;
-    let mut c = client.clone();
-    let by_field = tokio::spawn(async move { c.plan(field).await });
-
-    let err = by_grpc.await.unwrap().unwrap_err();
-    assert_eq!(err.code(), Code::DeadlineExceeded, "{err:?}");
-    let resp = by_header.await.unwrap().unwrap();
-    assert_eq!(resp.status(), 504);
-    let body: serde_json::Value = resp.json().await.unwrap();
-    assert_eq!(body["error"]["code"], "DEADLINE_EXCEEDED");
-    let err = by_field.await.unwrap().unwrap_err();
+    let err = client.clone().plan(field).await.unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted);
+    // A deadline shorter than one batch alone can never be met: DEADLINE_EXCEEDED at once.
+    let mut hopeless = reqs[n + 2].clone();
+    hopeless.options.as_mut().unwrap().timeout_ms = 1;
+    let err = client.clone().plan(hopeless).await.unwrap_err();
     assert_eq!(err.code(), Code::DeadlineExceeded);
     for b in busy {
         b.await.unwrap().expect("the busy requests succeed");
     }
-    // Only the busy requests (and the warm-up and the 3 measured ones) ran: the expired ones never reached the
+    // Only the busy requests (and the warm-up and the 3 measured ones) ran: the refused ones never reached the
     // network.
     tokio::time::sleep(one).await;
     let text = metrics_text(&running).await;
     assert_eq!(metric(&text, r#"drama_batch_size_sum{planner="drama"}"#), (n + 4) as f64);
+    assert!(metric(&text, r#"drama_rejections_total{reason="deadline_unmeetable"}"#) >= 3.0);
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+/// Four times what a single worker can answer in time, at once: the excess is refused within milliseconds
+/// (relative to the measured request time), what is admitted is answered in time, nothing is lost.
+#[tokio::test]
+async fn a_burst_beyond_capacity_is_refused_at_once_and_the_rest_answered_in_time() {
+    let running = start_single_worker().await;
+    let client = grpc(&running).await;
+    let one = one_request_time(&client, &requests(1)[0]).await;
+    // a deadline that fits about 8 requests in a row; 32 sent at once
+    let budget = one * 8;
+    let reqs = requests(32);
+    let tasks: Vec<_> = reqs
+        .into_iter()
+        .map(|mut r| {
+            r.options.as_mut().unwrap().timeout_ms = budget.as_millis() as u32;
+            let mut c = client.clone();
+            tokio::spawn(async move {
+                let t0 = std::time::Instant::now();
+                let r = c.plan(r).await;
+                (r.map(|_| ()).map_err(|s| s.code()), t0.elapsed())
+            })
+        })
+        .collect();
+    let (mut ok, mut refused, mut late, mut refusal_times) = (0, 0, 0, Vec::new());
+    for t in tasks {
+        match t.await.unwrap() {
+            (Ok(()), _) => ok += 1,
+            (Err(Code::ResourceExhausted), took) => {
+                refused += 1;
+                refusal_times.push(took);
+            }
+            (Err(Code::DeadlineExceeded), _) => late += 1,
+            (Err(code), _) => panic!("unexpected {code:?}"),
+        }
+    }
+    assert_eq!(ok + refused + late, 32, "every request answered");
+    assert!(ok >= 2, "goodput: {ok} planned");
+    assert!(refused >= 8, "the excess is refused: {refused}");
+    assert!(late <= ok, "few admitted requests expire: {late} late, {ok} planned");
+    refusal_times.sort();
+    let median = refusal_times[refusal_times.len() / 2];
+    assert!(median < budget / 2, "refusals come early ({median:?} of a {budget:?} budget)");
     running.shutdown();
     running.wait().await.unwrap();
 }

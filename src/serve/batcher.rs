@@ -16,7 +16,11 @@ use std::{
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc, oneshot, watch};
 
-use super::{errors::ServiceError, metrics::Metrics};
+use super::{
+    clock::{BatchClock, Forecast},
+    errors::ServiceError,
+    metrics::Metrics,
+};
 use crate::{
     planner::{PlanError, PlanInput, Planner},
     scene::scoring::Trajectory,
@@ -74,6 +78,20 @@ pub struct PlannerPool {
     closing: watch::Sender<bool>,
     aborted: Arc<AtomicBool>,
     metrics: Metrics,
+    clock: Arc<BatchClock>,
+    /// Requests admitted by [`PlannerPool::reserve`] and not yet queued (their features are being built).
+    pending: Arc<std::sync::atomic::AtomicUsize>,
+}
+
+/// A place in line held while a request's features are built (see [`PlannerPool::reserve`]).
+pub struct Reservation {
+    pending: Arc<std::sync::atomic::AtomicUsize>,
+}
+
+impl Drop for Reservation {
+    fn drop(&mut self) {
+        self.pending.fetch_sub(1, Ordering::SeqCst);
+    }
 }
 
 impl PlannerPool {
@@ -86,18 +104,22 @@ impl PlannerPool {
         let idle = Arc::new(Semaphore::new(workers));
         let aborted = Arc::new(AtomicBool::new(false));
         let (work_tx, work_rx) = crossbeam_channel::unbounded::<WorkItem>();
+        let clock = Arc::new(BatchClock::new(workers, cfg.max_batch_size.max(1)));
         for w in 0..workers {
             let compute = rayon::ThreadPoolBuilder::new()
                 .num_threads(cfg.threads_per_worker.max(1))
                 .thread_name(move |i| format!("{w}-compute-{i}"))
                 .build()?;
             let ctx = WorkerCtx {
+                index: w,
+                clock: clock.clone(),
                 name: name.clone(),
                 planner: planner.clone(),
                 rx: work_rx.clone(),
                 metrics: metrics.clone(),
                 aborted: aborted.clone(),
                 compute,
+                batches_run: std::sync::atomic::AtomicUsize::new(0),
             };
             std::thread::Builder::new().name(format!("{name}-worker-{w}")).spawn(move || ctx.run())?;
         }
@@ -111,13 +133,53 @@ impl PlannerPool {
             max_batch_size: cfg.max_batch_size.max(1),
             max_batch_delay: cfg.max_batch_delay,
             aborted: aborted.clone(),
+            clock: clock.clone(),
         };
         tokio::spawn(batcher.run());
-        Ok(Self { name, tx, closing, aborted, metrics })
+        Ok(Self { name, tx, closing, aborted, metrics, clock, pending: Default::default() })
     }
 
-    /// Queues a request, or refuses it at once when the queue is full or closed.
+    /// Requests waiting in the queue, and those admitted that will join it once their features are built.
+    fn queued(&self) -> usize {
+        self.tx.max_capacity() - self.tx.capacity() + self.pending.load(Ordering::SeqCst)
+    }
+
+    /// Admits a request before its features are built: refused as [`PlannerPool::check_deadline`] refuses, or
+    /// counted as queued until the returned reservation is dropped (drop it just before [`PlannerPool::submit`]).
+    /// A burst is then refused at once instead of paying for every member's features first.
+    pub fn reserve(&self, deadline: Instant, enqueued: Instant) -> Result<Reservation, ServiceError> {
+        self.check_deadline(deadline, enqueued)?;
+        self.pending.fetch_add(1, Ordering::SeqCst);
+        Ok(Reservation { pending: self.pending.clone() })
+    }
+
+    /// Refuses at once a request that cannot be answered before `deadline`: `DEADLINE_EXCEEDED` when even an
+    /// idle worker is too slow for it, `RESOURCE_EXHAUSTED` (with the time after which a request with the
+    /// same budget fits again) when the queue ahead makes it late. Nothing is refused before the pool has
+    /// measured a batch.
+    pub fn check_deadline(&self, deadline: Instant, enqueued: Instant) -> Result<(), ServiceError> {
+        match self.clock.forecast(self.queued(), deadline) {
+            Forecast::InTime => Ok(()),
+            Forecast::Impossible => {
+                self.metrics.reject("deadline");
+                Err(ServiceError::DeadlineExceeded(enqueued.elapsed()))
+            }
+            Forecast::Late(after) => {
+                self.metrics.reject("deadline_unmeetable");
+                Err(ServiceError::Overloaded {
+                    reason: "the queue ahead would not finish before this request's deadline",
+                    retry_after: after.max(Duration::from_millis(1)),
+                })
+            }
+        }
+    }
+
+    /// Queues a request, or refuses it at once when the queue is full or closed, or when it could not be
+    /// answered before its deadline ([`PlannerPool::check_deadline`]).
     pub fn submit(&self, job: Job) -> Result<(), ServiceError> {
+        if !self.aborted.load(Ordering::SeqCst) {
+            self.check_deadline(job.deadline, job.enqueued)?;
+        }
         match self.tx.try_send(job) {
             Ok(()) => {
                 self.metrics.queue_depth.with_label_values(&[&self.name]).inc();
@@ -125,7 +187,11 @@ impl PlannerPool {
             }
             Err(mpsc::error::TrySendError::Full(_)) => {
                 self.metrics.reject("queue_full");
-                Err(ServiceError::Overloaded { reason: "queue full", retry_after: Duration::from_millis(100) })
+                let retry_after = self.clock.drain_time(self.queued()).unwrap_or(Duration::from_millis(100));
+                Err(ServiceError::Overloaded {
+                    reason: "queue full",
+                    retry_after: retry_after.max(Duration::from_millis(1)),
+                })
             }
             Err(mpsc::error::TrySendError::Closed(_)) => {
                 self.metrics.reject("unavailable");
@@ -156,6 +222,7 @@ struct Batcher {
     max_batch_size: usize,
     max_batch_delay: Duration,
     aborted: Arc<AtomicBool>,
+    clock: Arc<BatchClock>,
 }
 
 impl Batcher {
@@ -226,6 +293,21 @@ impl Batcher {
                     Ok(None) | Err(_) => break,
                 }
             }
+            // Never start a batch that cannot finish before a member's deadline: that member is answered now,
+            // and the rest run (a smaller batch, so the check is repeated).
+            loop {
+                let Some(took) = self.clock.estimate(batch.len()) else { break };
+                let end = Instant::now() + took;
+                let (late, fine): (Vec<Job>, Vec<Job>) = batch.into_iter().partition(|j| j.deadline < end);
+                batch = fine;
+                if late.is_empty() {
+                    break;
+                }
+                for job in late {
+                    self.metrics.reject("deadline");
+                    let _ = job.reply.send(Err(ServiceError::DeadlineExceeded(job.enqueued.elapsed())));
+                }
+            }
             if batch.is_empty() {
                 continue;
             }
@@ -237,12 +319,15 @@ impl Batcher {
 }
 
 struct WorkerCtx {
+    index: usize,
+    clock: Arc<BatchClock>,
     name: String,
     planner: Arc<dyn Planner>,
     rx: crossbeam_channel::Receiver<WorkItem>,
     metrics: Metrics,
     aborted: Arc<AtomicBool>,
     compute: rayon::ThreadPool,
+    batches_run: std::sync::atomic::AtomicUsize,
 }
 
 impl WorkerCtx {
@@ -273,9 +358,18 @@ impl WorkerCtx {
         let started = Instant::now();
         let inputs: Vec<PlanInput> = jobs.iter().map(|j| j.input.clone()).collect();
         let planner = &self.planner;
+        self.clock.started(self.index, n);
         let result =
             std::panic::catch_unwind(AssertUnwindSafe(|| self.compute.install(|| planner.plan_batch(&inputs))));
         let inference = started.elapsed();
+        self.clock.finished(self.index);
+        // The first batch of a worker carries its one-time costs (weight packing, page faults): an upper
+        // bound until a real batch of that size is measured.
+        if self.batches_run.fetch_add(1, Ordering::Relaxed) > 0 {
+            self.clock.record(n, inference);
+        } else {
+            self.clock.record_first(n, inference);
+        }
         self.metrics.batch_size.with_label_values(&[&self.name]).observe(n as f64);
         self.metrics.observe_stage("inference", inference.as_secs_f64());
         let outcome = match result {

@@ -28,8 +28,17 @@ pub const CODES: &[&str] = &[
 /// The request stages timed by `drama_stage_duration_seconds`.
 pub const STAGES: &[&str] = &["decode", "features", "queue", "inference", "scoring"];
 /// Why requests are refused or dropped (`drama_rejections_total`).
-pub const REJECTIONS: &[&str] =
-    &["queue_full", "inflight_limit", "deadline", "cancelled", "invalid", "too_large", "unavailable", "non_finite"];
+pub const REJECTIONS: &[&str] = &[
+    "queue_full",
+    "inflight_limit",
+    "deadline",
+    "cancelled",
+    "invalid",
+    "too_large",
+    "unavailable",
+    "non_finite",
+    "deadline_unmeetable",
+];
 
 /// All metrics of the service.
 #[derive(Clone)]

@@ -2,6 +2,7 @@
 //! and shutdown.
 
 pub mod batcher;
+pub mod clock;
 pub mod codec;
 pub mod errors;
 pub mod grpc;

@@ -326,6 +326,9 @@ impl Service {
         let deadline = self.deadline(&ctx, valid.timeout, start);
         let info = &planners.resolve(&valid.planner).map_err(ServiceError::Internal)?.info;
 
+        // Refuse now, before the features are paid for, a request the queue ahead makes late; while they are
+        // built it counts as queued, so a burst is judged as a whole.
+        let reservation = self.pool(&valid.planner)?.reserve(deadline, start)?;
         let status = valid.sensors.status;
         // Decode, stitch and rasterise before queueing, so the queue holds fixed-size tensors.
         let mut features_ms = 0.0;
@@ -358,6 +361,7 @@ impl Service {
         let scoring = valid.scoring.map(Arc::new);
         let input = PlanInput { status, features, scoring: scoring.clone() };
         let (tx, rx) = oneshot::channel();
+        drop(reservation);
         self.pool(&valid.planner)?.submit(Job { input, deadline, enqueued: Instant::now(), reply: tx })?;
         let out = match tokio::time::timeout_at(deadline.into(), rx).await {
             Ok(Ok(answer)) => answer?,
