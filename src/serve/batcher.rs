@@ -295,8 +295,7 @@ impl Batcher {
             }
             // Never start a batch that cannot finish before a member's deadline: that member is answered now,
             // and the rest run (a smaller batch, so the check is repeated).
-            loop {
-                let Some(took) = self.clock.estimate(batch.len()) else { break };
+            while let Some(took) = self.clock.estimate(batch.len()) {
                 let end = Instant::now() + took;
                 let (late, fine): (Vec<Job>, Vec<Job>) = batch.into_iter().partition(|j| j.deadline < end);
                 batch = fine;
