@@ -230,12 +230,16 @@ async fn deadlines_are_honoured_without_running_late_work() {
         tokio::time::sleep(one / 4).await;
     }
     // Three requests, each with a 150 ms deadline set a different way, behind >= 800 ms of work: refused at
-    // once with a retry hint, not queued to expire.
+    // once, not queued to expire: RESOURCE_EXHAUSTED with a retry hint when the queue ahead is the reason, or
+    // DEADLINE_EXCEEDED when the measured batch time alone (with its spread) already exceeds 150 ms.
+    let refused_at_once = |code: Code| matches!(code, Code::ResourceExhausted | Code::DeadlineExceeded);
     let mut short = tonic::Request::new(reqs[n].clone());
     short.set_timeout(Duration::from_millis(150));
     let err = client.clone().plan(short).await.unwrap_err();
-    assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
-    assert!(err.metadata().contains_key("grpc-retry-pushback-ms"));
+    assert!(refused_at_once(err.code()), "{err:?}");
+    if err.code() == Code::ResourceExhausted {
+        assert!(err.metadata().contains_key("grpc-retry-pushback-ms"));
+    }
     let resp = http()
         .post(url(&running, "/v1/plan"))
         .header("content-type", "application/json")
@@ -244,12 +248,14 @@ async fn deadlines_are_honoured_without_running_late_work() {
         .send()
         .await
         .unwrap();
-    assert_eq!(resp.status(), 429);
-    assert!(resp.headers().contains_key("retry-after"));
+    assert!([429, 504].contains(&resp.status().as_u16()), "{}", resp.status());
+    if resp.status() == 429 {
+        assert!(resp.headers().contains_key("retry-after"));
+    }
     let mut field = reqs[n + 1].clone();
     field.options.as_mut().unwrap().timeout_ms = 150;
     let err = client.clone().plan(field).await.unwrap_err();
-    assert_eq!(err.code(), Code::ResourceExhausted);
+    assert!(refused_at_once(err.code()), "{err:?}");
     // A deadline shorter than one batch alone can never be met: DEADLINE_EXCEEDED at once.
     let mut hopeless = reqs[n + 2].clone();
     hopeless.options.as_mut().unwrap().timeout_ms = 1;
@@ -263,7 +269,9 @@ async fn deadlines_are_honoured_without_running_late_work() {
     tokio::time::sleep(one).await;
     let text = metrics_text(&running).await;
     assert_eq!(metric(&text, r#"drama_batch_size_sum{planner="drama"}"#), (n + 4) as f64);
-    assert!(metric(&text, r#"drama_rejections_total{reason="deadline_unmeetable"}"#) >= 3.0);
+    let refused = metric(&text, r#"drama_rejections_total{reason="deadline_unmeetable"}"#)
+        + metric(&text, r#"drama_rejections_total{reason="deadline"}"#);
+    assert!(refused >= 4.0, "{refused}");
     running.shutdown();
     running.wait().await.unwrap();
 }

@@ -12,11 +12,15 @@ use std::{
 const EWMA_ALPHA: f64 = 0.3;
 /// Margin on every estimate: the forecast is refused a little early rather than answered a little late.
 const SAFETY: f64 = 1.1;
+/// Mean absolute deviations added to the mean (batch times spread under CPU contention).
+const SPREAD: f64 = 2.0;
 
 #[derive(Debug, Default)]
 struct State {
     /// Seconds per batch, by size - 1.
     by_size: Vec<Option<f64>>,
+    /// Mean absolute deviation of those, by size - 1.
+    spread: Vec<f64>,
     /// Whether that figure is only a first batch's (one-time costs included), to be replaced outright.
     provisional: Vec<bool>,
     /// When each worker's running batch is expected to end (`None`: idle).
@@ -45,8 +49,12 @@ impl BatchClock {
     /// A clock for `workers` workers running batches of up to `max_batch_size`.
     pub fn new(workers: usize, max_batch_size: usize) -> Self {
         let b = max_batch_size.max(1);
-        let state =
-            State { by_size: vec![None; b], provisional: vec![false; b], busy_until: vec![None; workers.max(1)] };
+        let state = State {
+            by_size: vec![None; b],
+            spread: vec![0.0; b],
+            provisional: vec![false; b],
+            busy_until: vec![None; workers.max(1)],
+        };
         Self { state: Mutex::new(state), max_batch_size: max_batch_size.max(1) }
     }
 
@@ -61,7 +69,10 @@ impl BatchClock {
         let i = n.clamp(1, self.max_batch_size) - 1;
         let x = took.as_secs_f64();
         s.by_size[i] = Some(match s.by_size[i] {
-            Some(old) if !s.provisional[i] => old + EWMA_ALPHA * (x - old),
+            Some(old) if !s.provisional[i] => {
+                s.spread[i] += EWMA_ALPHA * ((x - old).abs() - s.spread[i]);
+                old + EWMA_ALPHA * (x - old)
+            }
             _ => x,
         });
         s.provisional[i] = false;
@@ -87,8 +98,9 @@ impl BatchClock {
 
     fn estimate_in(s: &State, n: usize, max: usize) -> Option<Duration> {
         let n = n.clamp(1, max);
-        let secs = s.by_size[n - 1].or_else(|| s.by_size[n..].iter().flatten().next().copied()).or_else(|| {
-            let (m, t) = s.by_size[..n - 1].iter().enumerate().rev().find_map(|(i, t)| t.map(|t| (i + 1, t)))?;
+        let with_spread = |i: usize| s.by_size[i].map(|t| t + SPREAD * s.spread[i]);
+        let secs = with_spread(n - 1).or_else(|| (n..max).find_map(with_spread)).or_else(|| {
+            let (m, t) = (0..n - 1).rev().find_map(|i| with_spread(i).map(|t| (i + 1, t)))?;
             Some(t * n as f64 / m as f64)
         })?;
         Some(Duration::from_secs_f64(secs * SAFETY))
@@ -154,7 +166,8 @@ mod tests {
         assert!((ms(c.estimate(1)) - 110.0).abs() < 1e-6, "a larger measured size bounds a smaller one");
         assert!((ms(c.estimate(4)) - 220.0).abs() < 1e-6, "a smaller one scales linearly");
         c.record(2, Duration::from_millis(200));
-        assert!((ms(c.estimate(2)) - 130.0 * 1.1).abs() < 1e-6, "moving average");
+        // mean 130 ms, spread 0.3 * 100 = 30 ms: (130 + 2 * 30) * 1.1
+        assert!((ms(c.estimate(2)) - 190.0 * 1.1).abs() < 1e-6, "moving average plus spread: {}", ms(c.estimate(2)));
     }
 
     #[test]
