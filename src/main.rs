@@ -451,14 +451,32 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 }
 
 fn serve(cfg: ServeConfig) -> anyhow::Result<()> {
-    runtime()?.block_on(async move {
-        let signals = serve::shutdown::Signals::install()?;
-        let planners = planners(&cfg)?;
-        let running = serve::start(cfg, planners).await?;
+    let rt = runtime()?;
+    let served = rt.block_on(async move {
+        let mut signals = serve::shutdown::Signals::install()?;
+        tracing::info!("starting: loading the planners");
+        // Loading the model and the warm-up batch race the first signal: a signal during start-up stops it
+        // there (nothing was accepted yet), instead of waiting for both.
+        let startup = async {
+            let load_cfg = cfg.clone();
+            let planners = tokio::task::spawn_blocking(move || planners(&load_cfg)).await??;
+            serve::start(cfg, planners).await
+        };
+        tokio::pin!(startup);
+        let running = tokio::select! {
+            r = &mut startup => r?,
+            _ = signals.next() => {
+                tracing::info!("shutdown signal during start-up: stopping before serving");
+                return Ok(false);
+            }
+        };
         signals.first().await;
         running.shutdown();
-        running.wait().await
-    })
+        running.wait().await.map(|()| true)
+    });
+    // The model load may still be running on a blocking thread: do not wait for it.
+    rt.shutdown_background();
+    served.map(|_| ())
 }
 
 fn plan(request: PathBuf, planner: Option<String>, cfg: ServeConfig) -> anyhow::Result<ExitCode> {

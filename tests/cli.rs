@@ -111,6 +111,48 @@ fn a_second_signal_exits_at_once() {
     assert_eq!(status.code(), Some(130), "{status:?}");
 }
 
+/// A signal while the model loads stops the start-up there (exit 0, never ready), instead of waiting for the
+/// load and the warm-up first.
+#[test]
+fn a_signal_during_start_up_stops_it() {
+    let mut child = Server(
+        Command::new(BIN)
+            // the full-size default model: its load and warm-up take a while on any machine
+            .args(["serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--log-json"])
+            .env_remove("RUST_LOG")
+            .stderr(Stdio::piped())
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("drama serve starts"),
+    );
+    let stderr = child.0.stderr.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let message = |line: &str| {
+        serde_json::from_str::<serde_json::Value>(line)
+            .ok()
+            .and_then(|v| v["fields"]["message"].as_str().map(str::to_string))
+            .unwrap_or_default()
+    };
+    // the handlers are installed before this line is logged
+    loop {
+        let line = rx.recv_timeout(Duration::from_secs(60)).expect("the server logs that it starts");
+        if message(&line).starts_with("starting") {
+            break;
+        }
+    }
+    sigterm(&child);
+    let status = wait_with_timeout(&mut child, 60);
+    assert_eq!(status.code(), Some(0), "{status:?}");
+    let rest: Vec<String> = rx.try_iter().map(|l| message(&l)).collect();
+    assert!(rest.iter().any(|m| m.contains("during start-up")), "{rest:?}");
+    assert!(!rest.iter().any(|m| m.starts_with("ready")), "it stopped before serving: {rest:?}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_under_load_loses_no_accepted_request() {
     use std::time::Instant;

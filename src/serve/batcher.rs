@@ -266,10 +266,43 @@ impl Batcher {
         }
     }
 
+    /// Resolves once the pool is aborted.
+    async fn aborted(&mut self) {
+        while !self.aborted.load(Ordering::SeqCst) {
+            if self.closing.changed().await.is_err() {
+                // the pool handle is gone and can no longer abort
+                std::future::pending::<()>().await;
+            }
+        }
+    }
+
+    /// Answers everything queued `UNAVAILABLE` and stops accepting (abort while every worker is busy).
+    fn drain_unavailable(&mut self) {
+        self.rx.close();
+        while let Ok(job) = self.rx.try_recv() {
+            self.metrics.queue_depth.with_label_values(&[&self.name]).dec();
+            if !job.reply.is_closed() {
+                self.metrics.reject("unavailable");
+                let _ = job.reply.send(Err(ServiceError::Unavailable { reason: "shutting down".into() }));
+            }
+        }
+    }
+
     async fn run(mut self) {
         loop {
-            // A batch is formed only once a worker is free, so requests accumulate in the queue meanwhile.
-            let Ok(permit) = self.idle.clone().acquire_owned().await else { return };
+            // A batch is formed only once a worker is free, so requests accumulate in the queue meanwhile;
+            // an abort meanwhile answers them at once instead of when a worker frees up.
+            let idle = self.idle.clone();
+            let permit = tokio::select! {
+                p = idle.acquire_owned() => match p {
+                    Ok(p) => p,
+                    Err(_) => return,
+                },
+                () = self.aborted() => {
+                    self.drain_unavailable();
+                    return;
+                }
+            };
             let mut batch = Vec::with_capacity(self.max_batch_size);
             let Some(first) = self.recv().await else { return };
             let window_end = first.enqueued + self.max_batch_delay;
@@ -544,6 +577,52 @@ mod tests {
         if let Some(rx) = rx {
             assert!(matches!(rx.await.unwrap(), Err(ServiceError::Unavailable { .. })));
         }
+    }
+
+    /// A planner that blocks until told to go on: a worker the test keeps busy.
+    struct Gate(std::sync::Mutex<std::sync::mpsc::Receiver<()>>);
+
+    impl Planner for Gate {
+        fn info(&self) -> PlannerInfo {
+            PlannerInfo { name: "gate".into(), ..PanicsAt13.info() }
+        }
+
+        fn plan(&self, input: &PlanInput) -> Result<Trajectory, PlanError> {
+            let _ = self.0.lock().unwrap().recv_timeout(Duration::from_secs(30));
+            ConstantVelocity.plan(input)
+        }
+    }
+
+    #[tokio::test]
+    async fn abort_with_every_worker_busy_answers_the_queue_unavailable_at_once() {
+        let (go, gate) = std::sync::mpsc::channel();
+        let metrics = Metrics::new(&["gate".to_string()]);
+        let cfg = PoolConfig {
+            workers: 1,
+            threads_per_worker: 1,
+            max_batch_size: 1,
+            max_batch_delay: Duration::ZERO,
+            max_queue_size: 16,
+        };
+        let pool = PlannerPool::start(Arc::new(Gate(std::sync::Mutex::new(gate))), cfg, metrics.clone()).unwrap();
+        let running = submit(&pool, 1.0);
+        // wait until the worker holds the first request (the queue is empty again)
+        while metrics.queue_depth.with_label_values(&["gate"]).get() > 0 {
+            tokio::task::yield_now().await;
+        }
+        let queued: Vec<_> = (0..3).map(|i| submit(&pool, 2.0 + f32::from(i as u8))).collect();
+        pool.abort();
+        for rx in queued {
+            // answered while the worker is still blocked
+            let answer = tokio::time::timeout(Duration::from_secs(10), rx).await.expect("answered at once");
+            assert!(matches!(answer.unwrap(), Err(ServiceError::Unavailable { .. })));
+        }
+        go.send(()).unwrap();
+        let first = running.await.unwrap();
+        assert!(
+            matches!(first, Ok(_) | Err(ServiceError::Unavailable { .. })),
+            "the running request finishes or is answered UNAVAILABLE: {first:?}"
+        );
     }
 
     /// After `abort` a submit is either refused at once or answered UNAVAILABLE; never lost.

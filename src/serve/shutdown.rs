@@ -20,6 +20,11 @@ impl Signals {
         tokio::select! { _ = self.interrupt.recv() => {}, _ = self.terminate.recv() => {} }
     }
 
+    /// Waits for the next signal (used while starting up, before [`Signals::first`] takes over).
+    pub async fn next(&mut self) {
+        self.recv().await;
+    }
+
     /// Waits for the first signal, then leaves a task that exits at once (status 130) on the next one.
     pub async fn first(mut self) {
         self.recv().await;
