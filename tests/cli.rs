@@ -27,15 +27,12 @@ impl Drop for Server {
     }
 }
 
-/// Starts `drama serve` on ephemeral loopback ports; returns the process and its HTTP and gRPC addresses once
-/// it logs that it is ready.
-fn spawn_server(extra: &[&str]) -> (Server, SocketAddr, SocketAddr) {
-    let model = if extra.contains(&"--model-variant") { &[][..] } else { &["--model-variant", "none"][..] };
+/// Starts `drama serve` on ephemeral loopback ports with JSON logs; returns the process and its log lines.
+fn spawn_logging(args: &[&str]) -> (Server, mpsc::Receiver<String>) {
     let mut child = Server(
         Command::new(BIN)
             .args(["serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--log-json"])
-            .args(model)
-            .args(extra)
+            .args(args)
             .env_remove("RUST_LOG")
             .stderr(Stdio::piped())
             .stdout(Stdio::null())
@@ -49,6 +46,23 @@ fn spawn_server(extra: &[&str]) -> (Server, SocketAddr, SocketAddr) {
             let _ = tx.send(line);
         }
     });
+    (child, rx)
+}
+
+/// The `message` of a JSON log line (empty for anything else).
+fn log_message(line: &str) -> String {
+    serde_json::from_str::<serde_json::Value>(line)
+        .ok()
+        .and_then(|v| v["fields"]["message"].as_str().map(str::to_string))
+        .unwrap_or_default()
+}
+
+/// Starts `drama serve` on ephemeral loopback ports; returns the process and its HTTP and gRPC addresses once
+/// it logs that it is ready.
+fn spawn_server(extra: &[&str]) -> (Server, SocketAddr, SocketAddr) {
+    let model = if extra.contains(&"--model-variant") { &[][..] } else { &["--model-variant", "none"][..] };
+    let args: Vec<&str> = model.iter().chain(extra).copied().collect();
+    let (child, rx) = spawn_logging(&args);
     loop {
         let line = rx.recv_timeout(Duration::from_secs(60)).expect("server logs readiness within 60 s");
         let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) else { continue };
@@ -115,40 +129,20 @@ fn a_second_signal_exits_at_once() {
 /// load and the warm-up first.
 #[test]
 fn a_signal_during_start_up_stops_it() {
-    let mut child = Server(
-        Command::new(BIN)
-            // the full-size default model: its load and warm-up take a while on any machine
-            .args(["serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--log-json"])
-            .env_remove("RUST_LOG")
-            .stderr(Stdio::piped())
-            .stdout(Stdio::null())
-            .spawn()
-            .expect("drama serve starts"),
-    );
-    let stderr = child.0.stderr.take().unwrap();
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
-        }
-    });
-    let message = |line: &str| {
-        serde_json::from_str::<serde_json::Value>(line)
-            .ok()
-            .and_then(|v| v["fields"]["message"].as_str().map(str::to_string))
-            .unwrap_or_default()
-    };
+    // the full-size default model: its load and warm-up take a while on any machine
+    let (mut child, rx) = spawn_logging(&[]);
     // the handlers are installed before this line is logged
     loop {
         let line = rx.recv_timeout(Duration::from_secs(60)).expect("the server logs that it starts");
-        if message(&line).starts_with("starting") {
+        if log_message(&line).starts_with("starting") {
             break;
         }
     }
     sigterm(&child);
     let status = wait_with_timeout(&mut child, 60);
     assert_eq!(status.code(), Some(0), "{status:?}");
-    let rest: Vec<String> = rx.try_iter().map(|l| message(&l)).collect();
+    // the reader thread ends at the closed pipe: every remaining line is in
+    let rest: Vec<String> = rx.iter().map(|l| log_message(&l)).collect();
     assert!(rest.iter().any(|m| m.contains("during start-up")), "{rest:?}");
     assert!(!rest.iter().any(|m| m.starts_with("ready")), "it stopped before serving: {rest:?}");
 }

@@ -257,9 +257,12 @@ fn validate_epdms(v: &mut Violations, scene: &ScoringScene) {
         }
     }
     if let Some(f) = &x.frame
-        && !(f.start_time_s.is_finite() && f.start_time_s.abs() < 1e9)
+        && !(f.start_time_s.is_finite() && f.start_time_s.abs() < crate::pdm::epdms::MAX_START_TIME_S)
     {
-        v.push("epdms.start_time_s", format!("must be a finite time below 1e9 s, got {}", f.start_time_s));
+        v.push(
+            "epdms.start_time_s",
+            format!("must be a finite time within ±{} s, got {}", crate::pdm::epdms::MAX_START_TIME_S, f.start_time_s),
+        );
     }
     if x.traffic_lights.len() > TRAFFIC_LIGHT_KEYFRAMES {
         v.push(

@@ -500,13 +500,7 @@ mod tests {
     #[tokio::test]
     async fn a_non_finite_plan_fails_its_request_counted() {
         let metrics = Metrics::new(&["nan-at-7".to_string()]);
-        let cfg = PoolConfig {
-            workers: 1,
-            threads_per_worker: 1,
-            max_batch_size: 4,
-            max_batch_delay: Duration::from_millis(100),
-            max_queue_size: 16,
-        };
+        let cfg = one_worker(4, Duration::from_millis(100));
         let pool = PlannerPool::start(Arc::new(NanAt7), cfg, metrics.clone()).unwrap();
         let (bad, good) = (submit(&pool, 7.0), submit(&pool, 5.0));
         match bad.await.unwrap() {
@@ -516,6 +510,11 @@ mod tests {
         let out = good.await.unwrap().expect("the batch mate is answered");
         assert!(out.trajectory.poses.iter().flatten().all(|x| x.is_finite()));
         assert_eq!(metrics.rejections.with_label_values(&["non_finite"]).get(), 1);
+    }
+
+    /// One worker with one compute thread and a queue of 16.
+    fn one_worker(max_batch_size: usize, max_batch_delay: Duration) -> PoolConfig {
+        PoolConfig { workers: 1, threads_per_worker: 1, max_batch_size, max_batch_delay, max_queue_size: 16 }
     }
 
     fn input(v: f32) -> PlanInput {
@@ -537,13 +536,7 @@ mod tests {
     #[tokio::test]
     async fn a_panic_fails_only_its_batch_and_the_worker_carries_on() {
         let metrics = Metrics::new(&["panics-at-13".to_string()]);
-        let cfg = PoolConfig {
-            workers: 1,
-            threads_per_worker: 1,
-            max_batch_size: 4,
-            max_batch_delay: Duration::from_millis(100),
-            max_queue_size: 16,
-        };
+        let cfg = one_worker(4, Duration::from_millis(100));
         let pool = PlannerPool::start(Arc::new(PanicsAt13), cfg, metrics.clone()).unwrap();
         // One batch holding the poisoned scene and a good one: both fail with INTERNAL.
         let (a, b) = (submit(&pool, 13.0), submit(&pool, 5.0));
@@ -564,13 +557,7 @@ mod tests {
     #[tokio::test]
     async fn abort_answers_queued_work_unavailable() {
         let metrics = Metrics::new(&["panics-at-13".to_string()]);
-        let cfg = PoolConfig {
-            workers: 1,
-            threads_per_worker: 1,
-            max_batch_size: 1,
-            max_batch_delay: Duration::ZERO,
-            max_queue_size: 16,
-        };
+        let cfg = one_worker(1, Duration::ZERO);
         let pool = PlannerPool::start(Arc::new(PanicsAt13), cfg, metrics).unwrap();
         pool.abort();
         let rx = submit_or_refused(&pool);
@@ -597,13 +584,7 @@ mod tests {
     async fn abort_with_every_worker_busy_answers_the_queue_unavailable_at_once() {
         let (go, gate) = std::sync::mpsc::channel();
         let metrics = Metrics::new(&["gate".to_string()]);
-        let cfg = PoolConfig {
-            workers: 1,
-            threads_per_worker: 1,
-            max_batch_size: 1,
-            max_batch_delay: Duration::ZERO,
-            max_queue_size: 16,
-        };
+        let cfg = one_worker(1, Duration::ZERO);
         let pool = PlannerPool::start(Arc::new(Gate(std::sync::Mutex::new(gate))), cfg, metrics.clone()).unwrap();
         let running = submit(&pool, 1.0);
         // wait until the worker holds the first request (the queue is empty again)

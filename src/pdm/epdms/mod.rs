@@ -32,6 +32,9 @@ use crate::scene::scoring::{FrameId, PreviousFrame, SceneType, ScoringScene, Tra
 pub const ADJACENT_FRAME_GAP_S: f64 = 0.55;
 /// The simulation's step (s).
 const STEP_S: f64 = 0.1;
+/// Largest frame start time accepted (s): Unix times in seconds fit, and so does their microsecond count in
+/// an f64 without rounding.
+pub const MAX_START_TIME_S: f64 = 9e9;
 
 /// Which NAVSIM v2 release's aggregation to reproduce.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -259,7 +262,7 @@ fn frame_start_us(scene: &ScoringScene) -> i64 {
 }
 
 fn start_us_of(start_time_s: f64) -> i64 {
-    if start_time_s.is_finite() && start_time_s.abs() < 1e9 {
+    if start_time_s.is_finite() && start_time_s.abs() < MAX_START_TIME_S {
         (start_time_s * 1e6).round() as i64
     } else {
         START_TIME_US
