@@ -277,3 +277,68 @@ async fn shutdown_is_clean_and_closes_the_ports() {
     assert!(tokio::net::TcpStream::connect(http_addr).await.is_err());
     assert!(tokio::net::TcpStream::connect(grpc_addr).await.is_err());
 }
+
+/// Writes a REST request's head and the first bytes of a body it never finishes; returns the connection.
+async fn unfinished_post(running: &drama::serve::Running) -> tokio::net::TcpStream {
+    use tokio::io::AsyncWriteExt;
+    let mut s = tokio::net::TcpStream::connect(running.http_addr).await.unwrap();
+    let head =
+        "POST /v1/plan HTTP/1.1\r\nhost: 127.0.0.1\r\ncontent-type: application/json\r\ncontent-length: 1000\r\n\r\n{";
+    s.write_all(head.as_bytes()).await.unwrap();
+    s
+}
+
+/// Reads an HTTP/1.1 response's status code.
+async fn status_of(s: &mut tokio::net::TcpStream) -> u16 {
+    use tokio::io::AsyncReadExt;
+    let mut buf = vec![0u8; 4096];
+    let n = tokio::time::timeout(Duration::from_secs(30), s.read(&mut buf)).await.expect("an answer").unwrap();
+    let text = String::from_utf8_lossy(&buf[..n]);
+    text.split(' ').nth(1).and_then(|c| c.parse().ok()).unwrap_or(0)
+}
+
+#[tokio::test]
+async fn rest_admits_before_reading_the_body() {
+    let mut cfg = test_config();
+    cfg.max_inflight = 1;
+    let running = start(cfg).await;
+    // a request whose body never ends holds the only in-flight slot while its body is read
+    let mut held = unfinished_post(&running).await;
+    let inflight = |text: &str| {
+        text.lines()
+            .find(|l| l.starts_with("drama_inflight_requests "))
+            .and_then(|l| l.rsplit(' ').next()?.parse().ok())
+    };
+    let mut admitted = false;
+    for _ in 0..1000 {
+        let text = http().get(url(&running, "/metrics")).send().await.unwrap().text().await.unwrap();
+        if inflight(&text) == Some(1.0) {
+            admitted = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert!(admitted, "the unfinished request was admitted before its body arrived");
+    // a second one is refused at once, its body unread; gRPC too
+    let mut refused = unfinished_post(&running).await;
+    assert_eq!(status_of(&mut refused).await, 429);
+    let status = grpc(&running).await.plan(plan_request(5.0, 0.0)).await.unwrap_err();
+    assert_eq!(status.code(), Code::ResourceExhausted);
+    // the held one ends (its body cut short) and frees the slot
+    {
+        use tokio::io::AsyncWriteExt;
+        held.shutdown().await.unwrap();
+    }
+    drop(held);
+    let mut planned = false;
+    for _ in 0..1000 {
+        if grpc(&running).await.plan(plan_request(5.0, 0.0)).await.is_ok() {
+            planned = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert!(planned, "the slot is free again");
+    running.shutdown();
+    running.wait().await.unwrap();
+}

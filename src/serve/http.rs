@@ -6,16 +6,18 @@ use std::time::{Duration, Instant};
 
 use axum::{
     Router,
-    body::Bytes,
-    extract::{DefaultBodyLimit, State, rejection::BytesRejection},
+    body::{Body, Bytes},
+    extract::{DefaultBodyLimit, State},
     http::{HeaderMap, HeaderValue, StatusCode, header},
     response::{IntoResponse, Response},
     routing::{get, post},
 };
 use serde::Serialize;
 
-use super::{CallContext, Service, ServiceError};
-use crate::api::{json, pb};
+use futures::StreamExt;
+
+use super::{CallContext, Service, ServiceError, service::Admission};
+use crate::api::pb;
 
 /// The HTTP header a REST client may set to give a request a deadline, in ms.
 pub const TIMEOUT_HEADER: &str = "x-request-timeout-ms";
@@ -63,15 +65,27 @@ fn ctx(headers: &HeaderMap) -> Result<CallContext, ServiceError> {
     Ok(CallContext { protocol: "http", deadline })
 }
 
-fn body_bytes(svc: &Service, body: Result<Bytes, BytesRejection>) -> Result<Bytes, ServiceError> {
-    body.map_err(|rejection| {
-        if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            svc.metrics().reject("too_large");
-            ServiceError::TooLarge { limit: svc.config().max_request_bytes }
-        } else {
-            ServiceError::invalid("", format!("could not read the request body: {rejection}"))
+/// Reads the body up to `--max-request-bytes` (a declared larger length is refused before reading).
+async fn read_body(svc: &Service, headers: &HeaderMap, body: Body) -> Result<Bytes, ServiceError> {
+    let limit = svc.config().max_request_bytes;
+    let too_large = || {
+        svc.metrics().reject("too_large");
+        ServiceError::TooLarge { limit }
+    };
+    let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()?.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit as u64) {
+        return Err(too_large());
+    }
+    let mut out = bytes::BytesMut::with_capacity(declared.map_or(0, |n| n as usize));
+    let mut stream = body.into_data_stream();
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk.map_err(|e| ServiceError::invalid("", format!("could not read the request body: {e}")))?;
+        if out.len() + chunk.len() > limit {
+            return Err(too_large());
         }
-    })
+        out.extend_from_slice(&chunk);
+    }
+    Ok(out.freeze())
 }
 
 /// A body without a content type is read as JSON; one declared as anything but JSON (`application/json`,
@@ -89,15 +103,17 @@ fn check_content_type(svc: &Service, headers: &HeaderMap) -> Result<(), ServiceE
     }
 }
 
+/// One REST call: admitted (an in-flight slot) before the body is read, the body read to the size limit and
+/// parsed on the CPU pool, then the service call.
 async fn handle<Req, Resp, Fut>(
     svc: Service,
     method: &'static str,
     headers: HeaderMap,
-    body: Result<Bytes, BytesRejection>,
-    call: impl FnOnce(Service, Req, CallContext) -> Fut,
+    body: Body,
+    call: impl FnOnce(Service, Req, CallContext, Admission) -> Fut,
 ) -> Response
 where
-    Req: serde::de::DeserializeOwned,
+    Req: serde::de::DeserializeOwned + Send + 'static,
     Resp: Serialize,
     Fut: std::future::Future<Output = Result<Resp, ServiceError>>,
 {
@@ -105,12 +121,10 @@ where
     let result = async {
         let ctx = ctx(&headers)?;
         check_content_type(&svc, &headers)?;
-        let bytes = body_bytes(&svc, body)?;
-        let req: Req = json::parse(&bytes).map_err(|v| {
-            svc.metrics().reject("invalid");
-            ServiceError::InvalidArgument(vec![v])
-        })?;
-        call(svc.clone(), req, ctx).await
+        let admission = svc.admit_request()?;
+        let bytes = read_body(&svc, &headers, body).await?;
+        let req: Req = svc.decode_json(bytes).await?;
+        call(svc.clone(), req, ctx, admission).await
     }
     .await;
     let code = match &result {
@@ -124,18 +138,23 @@ where
     }
 }
 
-async fn plan(State(svc): State<Service>, headers: HeaderMap, body: Result<Bytes, BytesRejection>) -> Response {
-    handle(svc, "plan", headers, body, |svc, req: pb::PlanRequest, ctx| async move { svc.plan(req, ctx).await }).await
+async fn plan(State(svc): State<Service>, headers: HeaderMap, body: Body) -> Response {
+    handle(svc, "plan", headers, body, |svc, req: pb::PlanRequest, ctx, a| async move {
+        svc.plan_admitted(req, ctx, a).await
+    })
+    .await
 }
 
-async fn score(State(svc): State<Service>, headers: HeaderMap, body: Result<Bytes, BytesRejection>) -> Response {
-    handle(svc, "score", headers, body, |svc, req: pb::ScoreRequest, ctx| async move { svc.score(req, ctx).await })
-        .await
+async fn score(State(svc): State<Service>, headers: HeaderMap, body: Body) -> Response {
+    handle(svc, "score", headers, body, |svc, req: pb::ScoreRequest, ctx, a| async move {
+        svc.score_admitted(req, ctx, a).await
+    })
+    .await
 }
 
-async fn score_batch(State(svc): State<Service>, headers: HeaderMap, body: Result<Bytes, BytesRejection>) -> Response {
-    handle(svc, "score_batch", headers, body, |svc, req: pb::ScoreBatchRequest, ctx| async move {
-        svc.score_batch(req, ctx).await
+async fn score_batch(State(svc): State<Service>, headers: HeaderMap, body: Body) -> Response {
+    handle(svc, "score_batch", headers, body, |svc, req: pb::ScoreBatchRequest, ctx, a| async move {
+        svc.score_batch_admitted(req, ctx, a).await
     })
     .await
 }

@@ -74,7 +74,7 @@ impl Drop for CancelGuard {
 }
 
 /// A request's hold on an in-flight slot; released when the answer is sent.
-struct Admission {
+pub struct Admission {
     _permit: OwnedSemaphorePermit,
     metrics: Metrics,
 }
@@ -294,9 +294,36 @@ impl Service {
         }
     }
 
+    /// Takes an in-flight slot for a request whose body is still to be read (REST admits before reading, so
+    /// an overloaded server refuses a request before paying for its body); pass it to the `*_admitted` calls.
+    pub fn admit_request(&self) -> Result<Admission, ServiceError> {
+        self.admit()
+    }
+
+    /// Parses a proto3-JSON body on the CPU pool, off the reactor.
+    pub async fn decode_json<T: serde::de::DeserializeOwned + Send + 'static>(
+        &self,
+        body: bytes::Bytes,
+    ) -> Result<T, ServiceError> {
+        self.offload(move || api::json::parse::<T>(&body)).await?.map_err(|v| {
+            self.inner.metrics.reject("invalid");
+            ServiceError::InvalidArgument(vec![v])
+        })
+    }
+
     /// Plans one scene (and scores it when asked).
     pub async fn plan(&self, req: pb::PlanRequest, ctx: CallContext) -> Result<pb::PlanResponse, ServiceError> {
-        self.counting_cancellation(self.plan_inner(req, ctx)).await
+        self.counting_cancellation(self.plan_inner(req, ctx, None)).await
+    }
+
+    /// [`Service::plan`] for a request admitted already ([`Service::admit_request`]).
+    pub async fn plan_admitted(
+        &self,
+        req: pb::PlanRequest,
+        ctx: CallContext,
+        admission: Admission,
+    ) -> Result<pb::PlanResponse, ServiceError> {
+        self.counting_cancellation(self.plan_inner(req, ctx, Some(admission))).await
     }
 
     /// Runs a request's future, counting it as cancelled if it is dropped before it finishes.
@@ -307,9 +334,17 @@ impl Service {
         result
     }
 
-    async fn plan_inner(&self, req: pb::PlanRequest, ctx: CallContext) -> Result<pb::PlanResponse, ServiceError> {
+    async fn plan_inner(
+        &self,
+        req: pb::PlanRequest,
+        ctx: CallContext,
+        admitted: Option<Admission>,
+    ) -> Result<pb::PlanResponse, ServiceError> {
         let start = Instant::now();
-        let _admission = self.admit()?;
+        let _admission = match admitted {
+            Some(a) => a,
+            None => self.admit()?,
+        };
         let planners = &self.inner.planners;
         let valid = api::convert::plan_request(req, &self.inner.limits, |name| {
             planners.resolve(name).map(|r| (r.info.name.clone(), r.info.needs))
@@ -419,12 +454,30 @@ impl Service {
 
     /// Scores a given trajectory on a scene.
     pub async fn score(&self, req: pb::ScoreRequest, ctx: CallContext) -> Result<pb::ScoreResponse, ServiceError> {
-        self.counting_cancellation(self.score_inner(req, ctx)).await
+        self.counting_cancellation(self.score_inner(req, ctx, None)).await
     }
 
-    async fn score_inner(&self, req: pb::ScoreRequest, ctx: CallContext) -> Result<pb::ScoreResponse, ServiceError> {
+    /// [`Service::score`] for a request admitted already.
+    pub async fn score_admitted(
+        &self,
+        req: pb::ScoreRequest,
+        ctx: CallContext,
+        admission: Admission,
+    ) -> Result<pb::ScoreResponse, ServiceError> {
+        self.counting_cancellation(self.score_inner(req, ctx, Some(admission))).await
+    }
+
+    async fn score_inner(
+        &self,
+        req: pb::ScoreRequest,
+        ctx: CallContext,
+        admitted: Option<Admission>,
+    ) -> Result<pb::ScoreResponse, ServiceError> {
         let start = Instant::now();
-        let _admission = self.admit()?;
+        let _admission = match admitted {
+            Some(a) => a,
+            None => self.admit()?,
+        };
         let valid = api::convert::score_request(req, &self.inner.limits).map_err(|v| self.invalid(v))?;
         let v = super::scoring::validate(&valid.scoring, Some(&valid.trajectory));
         if !v.is_empty() {
@@ -460,16 +513,30 @@ impl Service {
         req: pb::ScoreBatchRequest,
         ctx: CallContext,
     ) -> Result<pb::ScoreBatchResponse, ServiceError> {
-        self.counting_cancellation(self.score_batch_inner(req, ctx)).await
+        self.counting_cancellation(self.score_batch_inner(req, ctx, None)).await
+    }
+
+    /// [`Service::score_batch`] for a request admitted already.
+    pub async fn score_batch_admitted(
+        &self,
+        req: pb::ScoreBatchRequest,
+        ctx: CallContext,
+        admission: Admission,
+    ) -> Result<pb::ScoreBatchResponse, ServiceError> {
+        self.counting_cancellation(self.score_batch_inner(req, ctx, Some(admission))).await
     }
 
     async fn score_batch_inner(
         &self,
         req: pb::ScoreBatchRequest,
         ctx: CallContext,
+        admitted: Option<Admission>,
     ) -> Result<pb::ScoreBatchResponse, ServiceError> {
         let start = Instant::now();
-        let _admission = self.admit()?;
+        let _admission = match admitted {
+            Some(a) => a,
+            None => self.admit()?,
+        };
         let valid = api::convert::score_batch_request(req, &self.inner.limits).map_err(|v| self.invalid(v))?;
         let decode = start.elapsed();
         self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
