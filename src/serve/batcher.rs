@@ -566,8 +566,11 @@ mod tests {
         }
     }
 
-    /// A planner that blocks until told to go on: a worker the test keeps busy.
-    struct Gate(std::sync::Mutex<std::sync::mpsc::Receiver<()>>);
+    /// A planner that says when it starts and then blocks until told to go on: a worker the test keeps busy.
+    struct Gate {
+        started: std::sync::Mutex<std::sync::mpsc::Sender<()>>,
+        go: std::sync::Mutex<std::sync::mpsc::Receiver<()>>,
+    }
 
     impl Planner for Gate {
         fn info(&self) -> PlannerInfo {
@@ -575,7 +578,8 @@ mod tests {
         }
 
         fn plan(&self, input: &PlanInput) -> Result<Trajectory, PlanError> {
-            let _ = self.0.lock().unwrap().recv_timeout(Duration::from_secs(30));
+            let _ = self.started.lock().unwrap_or_else(|p| p.into_inner()).send(());
+            let _ = self.go.lock().unwrap_or_else(|p| p.into_inner()).recv_timeout(Duration::from_secs(30));
             ConstantVelocity.plan(input)
         }
     }
@@ -583,14 +587,17 @@ mod tests {
     #[tokio::test]
     async fn abort_with_every_worker_busy_answers_the_queue_unavailable_at_once() {
         let (go, gate) = std::sync::mpsc::channel();
+        let (started_tx, started) = std::sync::mpsc::channel();
         let metrics = Metrics::new(&["gate".to_string()]);
         let cfg = one_worker(1, Duration::ZERO);
-        let pool = PlannerPool::start(Arc::new(Gate(std::sync::Mutex::new(gate))), cfg, metrics.clone()).unwrap();
+        let planner = Gate { started: std::sync::Mutex::new(started_tx), go: std::sync::Mutex::new(gate) };
+        let pool = PlannerPool::start(Arc::new(planner), cfg, metrics.clone()).unwrap();
         let running = submit(&pool, 1.0);
-        // wait until the worker holds the first request (the queue is empty again)
-        while metrics.queue_depth.with_label_values(&["gate"]).get() > 0 {
-            tokio::task::yield_now().await;
-        }
+        // wait until the worker runs the first request
+        tokio::task::spawn_blocking(move || started.recv_timeout(Duration::from_secs(30)))
+            .await
+            .unwrap()
+            .expect("the worker starts the first request");
         let queued: Vec<_> = (0..3).map(|i| submit(&pool, 2.0 + f32::from(i as u8))).collect();
         pool.abort();
         for rx in queued {
@@ -598,7 +605,7 @@ mod tests {
             let answer = tokio::time::timeout(Duration::from_secs(10), rx).await.expect("answered at once");
             assert!(matches!(answer.unwrap(), Err(ServiceError::Unavailable { .. })));
         }
-        go.send(()).unwrap();
+        let _ = go.send(());
         let first = running.await.unwrap();
         assert!(
             matches!(first, Ok(_) | Err(ServiceError::Unavailable { .. })),

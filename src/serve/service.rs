@@ -345,17 +345,22 @@ impl Service {
             Some(a) => a,
             None => self.admit()?,
         };
+        // Validation walks every field (a scene can hold 10^5 polygon vertices): on the CPU pool.
+        let this = self.clone();
+        let checked = self
+            .offload(move || {
+                let planners = &this.inner.planners;
+                let valid = api::convert::plan_request(req, &this.inner.limits, |name| {
+                    planners.resolve(name).map(|r| (r.info.name.clone(), r.info.needs))
+                })?;
+                match valid.scoring.as_ref().map(|scene| super::scoring::validate(scene, None)) {
+                    Some(v) if !v.is_empty() => Err(v),
+                    _ => Ok(valid),
+                }
+            })
+            .await?;
+        let valid = checked.map_err(|v| self.invalid(v))?;
         let planners = &self.inner.planners;
-        let valid = api::convert::plan_request(req, &self.inner.limits, |name| {
-            planners.resolve(name).map(|r| (r.info.name.clone(), r.info.needs))
-        })
-        .map_err(|v| self.invalid(v))?;
-        if let Some(scene) = valid.scoring.as_ref() {
-            let v = super::scoring::validate(scene, None);
-            if !v.is_empty() {
-                return Err(self.invalid(v));
-            }
-        }
         let decode = start.elapsed();
         self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
         let deadline = self.deadline(&ctx, valid.timeout, start);
@@ -478,11 +483,15 @@ impl Service {
             Some(a) => a,
             None => self.admit()?,
         };
-        let valid = api::convert::score_request(req, &self.inner.limits).map_err(|v| self.invalid(v))?;
-        let v = super::scoring::validate(&valid.scoring, Some(&valid.trajectory));
-        if !v.is_empty() {
-            return Err(self.invalid(v));
-        }
+        let limits = self.inner.limits.clone();
+        let checked = self
+            .offload(move || {
+                let valid = api::convert::score_request(req, &limits)?;
+                let v = super::scoring::validate(&valid.scoring, Some(&valid.trajectory));
+                if v.is_empty() { Ok(valid) } else { Err(v) }
+            })
+            .await?;
+        let valid = checked.map_err(|v| self.invalid(v))?;
         let decode = start.elapsed();
         self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
         let deadline = self.deadline(&ctx, valid.timeout, start);
@@ -537,7 +546,11 @@ impl Service {
             Some(a) => a,
             None => self.admit()?,
         };
-        let valid = api::convert::score_batch_request(req, &self.inner.limits).map_err(|v| self.invalid(v))?;
+        let limits = self.inner.limits.clone();
+        let valid = self
+            .offload(move || api::convert::score_batch_request(req, &limits))
+            .await?
+            .map_err(|v| self.invalid(v))?;
         let decode = start.elapsed();
         self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
         let deadline = self.deadline(&ctx, valid.timeout, start);
