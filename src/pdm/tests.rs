@@ -502,3 +502,15 @@ fn grid_index_matches_brute_force() {
         assert!(!m.contains(0, *v), "a vertex is on the boundary");
     }
 }
+
+#[test]
+fn the_route_search_stops_at_the_callers_deadline() {
+    let mut s = bare_closed_scene("lead_vehicle_slower_idm.json");
+    s.route.roadblock_ids = vec!["rb_r1".into(), "rb_r2".into()];
+    assert!(closed::plan(&s).is_ok(), "plans without a limit");
+    let late = closed::budget::within(std::time::Instant::now(), || closed::plan(&s));
+    match late {
+        Err(PdmError::NoRoute(why)) => assert!(why.contains("deadline"), "{why}"),
+        other => panic!("expected the search to stop, got {:?}", other.map(|p| p.trajectory.len())),
+    }
+}

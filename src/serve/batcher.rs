@@ -389,10 +389,13 @@ impl WorkerCtx {
         let n = jobs.len();
         let started = Instant::now();
         let inputs: Vec<PlanInput> = jobs.iter().map(|j| j.input.clone()).collect();
+        let last_deadline = jobs.iter().map(|j| j.deadline).max().unwrap_or_else(Instant::now);
         let planner = &self.planner;
         self.clock.started(self.index, n);
-        let result =
-            std::panic::catch_unwind(AssertUnwindSafe(|| self.compute.install(|| planner.plan_batch(&inputs))));
+        let result = std::panic::catch_unwind(AssertUnwindSafe(|| {
+            // searches that could outlast the batch stop at its members' last deadline
+            self.compute.install(|| crate::pdm::closed::budget::within(last_deadline, || planner.plan_batch(&inputs)))
+        }));
         let inference = started.elapsed();
         self.clock.finished(self.index);
         // The first batch of a worker carries its one-time costs (weight packing, page faults): an upper

@@ -118,15 +118,16 @@ where
     Fut: std::future::Future<Output = Result<Resp, ServiceError>>,
 {
     let start = Instant::now();
-    let result = async {
+    let work = async {
         let ctx = ctx(&headers)?;
         check_content_type(&svc, &headers)?;
         let admission = svc.admit_request()?;
         let bytes = read_body(&svc, &headers, body).await?;
         let req: Req = svc.decode_json(bytes).await?;
         call(svc.clone(), req, ctx, admission).await
-    }
-    .await;
+    };
+    // a client that hangs up at any point (even while its body is read or parsed) is counted as cancelled
+    let result = svc.counting_cancellation(work).await;
     let code = match &result {
         Ok(_) => "OK",
         Err(e) => e.code_name(),

@@ -316,18 +316,19 @@ impl Service {
         self.counting_cancellation(self.plan_inner(req, ctx, None)).await
     }
 
-    /// [`Service::plan`] for a request admitted already ([`Service::admit_request`]).
+    /// [`Service::plan`] for a request admitted already ([`Service::admit_request`]); the caller counts a
+    /// cancellation over the whole call ([`Service::counting_cancellation`]), body reading included.
     pub async fn plan_admitted(
         &self,
         req: pb::PlanRequest,
         ctx: CallContext,
         admission: Admission,
     ) -> Result<pb::PlanResponse, ServiceError> {
-        self.counting_cancellation(self.plan_inner(req, ctx, Some(admission))).await
+        self.plan_inner(req, ctx, Some(admission)).await
     }
 
     /// Runs a request's future, counting it as cancelled if it is dropped before it finishes.
-    async fn counting_cancellation<T>(&self, fut: impl std::future::Future<Output = T>) -> T {
+    pub async fn counting_cancellation<T>(&self, fut: impl std::future::Future<Output = T>) -> T {
         let mut guard = CancelGuard { metrics: self.inner.metrics.clone(), done: false };
         let result = fut.await;
         guard.done = true;
@@ -469,7 +470,7 @@ impl Service {
         ctx: CallContext,
         admission: Admission,
     ) -> Result<pb::ScoreResponse, ServiceError> {
-        self.counting_cancellation(self.score_inner(req, ctx, Some(admission))).await
+        self.score_inner(req, ctx, Some(admission)).await
     }
 
     async fn score_inner(
@@ -532,7 +533,7 @@ impl Service {
         ctx: CallContext,
         admission: Admission,
     ) -> Result<pb::ScoreBatchResponse, ServiceError> {
-        self.counting_cancellation(self.score_batch_inner(req, ctx, Some(admission))).await
+        self.score_batch_inner(req, ctx, Some(admission)).await
     }
 
     async fn score_batch_inner(
@@ -561,7 +562,7 @@ impl Service {
             let ok: Vec<(usize, &(ScoringScene, Trajectory))> =
                 items.iter().enumerate().filter_map(|(i, r)| r.as_ref().ok().map(|x| (i, x))).collect();
             let pairs: Vec<(&ScoringScene, &Trajectory)> = ok.iter().map(|(_, (s, t))| (s, t)).collect();
-            let scored = super::scoring::score_batch(&pairs, metric);
+            let scored = crate::pdm::closed::budget::within(deadline, || super::scoring::score_batch(&pairs, metric));
             let mut out: Vec<Result<Scored, ServiceError>> = items
                 .iter()
                 .map(|r| match r {
@@ -636,7 +637,12 @@ impl Service {
         deadline: Instant,
     ) -> Result<Scored, ServiceError> {
         let started = Instant::now();
-        let work = self.offload(move || super::scoring::score_with(&scene, &trajectory, metric, previous.as_ref()));
+        let work = self.offload(move || {
+            // PDM-Closed's route search (a reference from the lane graph) stops at the deadline too
+            crate::pdm::closed::budget::within(deadline, || {
+                super::scoring::score_with(&scene, &trajectory, metric, previous.as_ref())
+            })
+        });
         let result = match tokio::time::timeout_at(deadline.into(), work).await {
             Ok(r) => r??,
             Err(_) => {

@@ -9,6 +9,7 @@
 //! half the ego length; lead values leak between the proposals of one path; state 0 of the trajectory is the
 //! path point at the ego's projected progress, not the ego pose; only the starting lane's speed limit is used.
 
+pub mod budget;
 pub mod generator;
 pub mod route;
 
@@ -125,6 +126,9 @@ fn setup_from_graph(scene: &ScoringScene) -> Result<MapSetup, PdmError> {
     let window_end = (start_idx + 30).min(blocks.len());
     let target = blocks.get(window_end.saturating_sub(1)).cloned().unwrap_or_default();
     let chain = route::dijkstra(&api, start, &lanes, &target);
+    if budget::expired() {
+        return Err(PdmError::NoRoute("the route search stopped at the request's deadline".into()));
+    }
     let centerline: Vec<Pose> = chain.iter().flat_map(|l| l.baseline_path.iter().copied()).collect();
     if centerline.len() < 2 {
         return Err(PdmError::NoRoute("derived centerline has fewer than 2 points".into()));

@@ -140,7 +140,7 @@ fn bfs(api: &MapApi, start: &str, targets: &[String], max_depth: usize, forward:
     let mut guard = 0usize;
     while let Some(cur) = queue.pop_front() {
         guard += 1;
-        if guard > 1_000_000 || depth > max_depth {
+        if guard > 1_000_000 || depth > max_depth || (guard.is_multiple_of(256) && super::budget::expired()) {
             break;
         }
         let Some(cur) = cur else {
@@ -210,6 +210,9 @@ pub fn route_roadblock_correction(pose: Pose, api: &MapApi, route_ids: &[String]
     // Fix 2: fill missing links
     let mut to_insert: Vec<(usize, Vec<String>)> = Vec::new();
     for i in 0..ids.len().saturating_sub(1) {
+        if super::budget::expired() {
+            break;
+        }
         let linked = api.block(&ids[i + 1]).is_some_and(|b| b.incoming.iter().any(|x| *x == ids[i]));
         if linked {
             continue;
@@ -371,6 +374,9 @@ pub fn dijkstra<'a>(
     let mut end: &GraphLane = start;
     let mut found = false;
     while !queue.is_empty() {
+        if super::budget::expired() {
+            break;
+        }
         let mut idx = 0;
         for i in 1..dist.len() {
             if dist[i] < dist[idx] {
