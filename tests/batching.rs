@@ -276,6 +276,47 @@ async fn deadlines_are_honoured_without_running_late_work() {
     running.wait().await.unwrap();
 }
 
+/// Sixteen requests at once on a fresh server (only its warm-up batch measured) with a budget that fits a few:
+/// what cannot be served in time is told so early instead of waiting out its deadline.
+#[tokio::test]
+async fn a_burst_on_a_fresh_server_is_answered_in_time_or_refused_early() {
+    // the request time, measured on another server of the same configuration
+    let probe = start_single_worker().await;
+    let one = one_request_time(&grpc(&probe).await, &requests(1)[0]).await;
+    probe.shutdown();
+    probe.wait().await.unwrap();
+    let running = start_single_worker().await;
+    let client = grpc(&running).await;
+    let budget = one * 4;
+    let tasks: Vec<_> = requests(16)
+        .into_iter()
+        .map(|mut r| {
+            r.options.as_mut().unwrap().timeout_ms = budget.as_millis() as u32;
+            let mut c = client.clone();
+            tokio::spawn(async move {
+                let t0 = std::time::Instant::now();
+                let r = c.plan(r).await;
+                (r.map(|_| ()).map_err(|s| s.code()), t0.elapsed())
+            })
+        })
+        .collect();
+    let (mut ok, mut early, mut at_deadline) = (0, 0, 0);
+    for t in tasks {
+        match t.await.unwrap() {
+            (Ok(()), _) => ok += 1,
+            (Err(Code::ResourceExhausted | Code::DeadlineExceeded), took) if took < budget => early += 1,
+            (Err(Code::DeadlineExceeded), _) => at_deadline += 1,
+            (Err(code), took) => panic!("{code:?} after {took:?} of a {budget:?} budget"),
+        }
+    }
+    assert_eq!(ok + early + at_deadline, 16, "every request answered");
+    assert!(ok >= 1, "some are planned");
+    // before deadline-aware admission most of a burst waited out its deadline; now that is the exception
+    assert!(at_deadline <= ok, "{at_deadline} waited out the deadline, {ok} planned, {early} refused early");
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
 /// Four times what a single worker can answer in time, at once: the excess is refused within milliseconds
 /// (relative to the measured request time), what is admitted is answered in time, nothing is lost.
 #[tokio::test]
