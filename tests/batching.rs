@@ -276,6 +276,31 @@ async fn deadlines_are_honoured_without_running_late_work() {
     running.wait().await.unwrap();
 }
 
+/// Sends `n` requests at once, each with `budget` as its deadline; returns each one's code and wall time.
+async fn burst(
+    client: &pb::planner_service_client::PlannerServiceClient<tonic::transport::Channel>,
+    n: usize,
+    budget: Duration,
+) -> Vec<(Result<(), Code>, Duration)> {
+    let tasks: Vec<_> = requests(n)
+        .into_iter()
+        .map(|mut r| {
+            r.options.as_mut().unwrap().timeout_ms = budget.as_millis() as u32;
+            let mut c = client.clone();
+            tokio::spawn(async move {
+                let t0 = std::time::Instant::now();
+                let r = c.plan(r).await;
+                (r.map(|_| ()).map_err(|s| s.code()), t0.elapsed())
+            })
+        })
+        .collect();
+    let mut out = Vec::with_capacity(n);
+    for t in tasks {
+        out.push(t.await.unwrap());
+    }
+    out
+}
+
 /// Sixteen requests at once on a fresh server (only its warm-up batch measured) with a budget that fits a few:
 /// what cannot be served in time is told so early instead of waiting out its deadline.
 #[tokio::test]
@@ -288,21 +313,9 @@ async fn a_burst_on_a_fresh_server_is_answered_in_time_or_refused_early() {
     let running = start_single_worker().await;
     let client = grpc(&running).await;
     let budget = one * 4;
-    let tasks: Vec<_> = requests(16)
-        .into_iter()
-        .map(|mut r| {
-            r.options.as_mut().unwrap().timeout_ms = budget.as_millis() as u32;
-            let mut c = client.clone();
-            tokio::spawn(async move {
-                let t0 = std::time::Instant::now();
-                let r = c.plan(r).await;
-                (r.map(|_| ()).map_err(|s| s.code()), t0.elapsed())
-            })
-        })
-        .collect();
     let (mut ok, mut early, mut at_deadline) = (0, 0, 0);
-    for t in tasks {
-        match t.await.unwrap() {
+    for answer in burst(&client, 16, budget).await {
+        match answer {
             (Ok(()), _) => ok += 1,
             (Err(Code::ResourceExhausted | Code::DeadlineExceeded), took) if took < budget => early += 1,
             (Err(Code::DeadlineExceeded), _) => at_deadline += 1,
@@ -326,22 +339,9 @@ async fn a_burst_beyond_capacity_is_refused_at_once_and_the_rest_answered_in_tim
     let one = one_request_time(&client, &requests(1)[0]).await;
     // a deadline that fits about 8 requests in a row; 32 sent at once
     let budget = one * 8;
-    let reqs = requests(32);
-    let tasks: Vec<_> = reqs
-        .into_iter()
-        .map(|mut r| {
-            r.options.as_mut().unwrap().timeout_ms = budget.as_millis() as u32;
-            let mut c = client.clone();
-            tokio::spawn(async move {
-                let t0 = std::time::Instant::now();
-                let r = c.plan(r).await;
-                (r.map(|_| ()).map_err(|s| s.code()), t0.elapsed())
-            })
-        })
-        .collect();
     let (mut ok, mut refused, mut late, mut refusal_times) = (0, 0, 0, Vec::new());
-    for t in tasks {
-        match t.await.unwrap() {
+    for answer in burst(&client, 32, budget).await {
+        match answer {
             (Ok(()), _) => ok += 1,
             (Err(Code::ResourceExhausted), took) => {
                 refused += 1;
