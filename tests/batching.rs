@@ -322,10 +322,13 @@ async fn a_burst_on_a_fresh_server_is_answered_in_time_or_refused_early() {
             (Err(code), took) => panic!("{code:?} after {took:?} of a {budget:?} budget"),
         }
     }
+    eprintln!("fresh burst: {ok} planned, {early} refused early, {at_deadline} at the deadline");
     assert_eq!(ok + early + at_deadline, 16, "every request answered");
-    assert!(ok >= 1, "some are planned");
-    // before deadline-aware admission most of a burst waited out its deadline; now that is the exception
-    assert!(at_deadline <= ok, "{at_deadline} waited out the deadline, {ok} planned, {early} refused early");
+    assert!(ok >= 2, "the budget fits about four: {ok} planned");
+    // Before deadline-aware admission most of a burst waited out its deadline. Now a request is refused as
+    // soon as the forecast says it will be late, and no batch (here of one) is started that cannot finish in
+    // time, so only the one running when the machine stalls past the forecast can still run out its deadline.
+    assert!(at_deadline <= 1, "{at_deadline} waited out the deadline, {ok} planned, {early} refused early");
     running.shutdown();
     running.wait().await.unwrap();
 }

@@ -1,7 +1,8 @@
 //! Malformed gRPC on the wire, against the real server on loopback: messages that do not decode, corrupt
 //! compression, a compressed flag without `grpc-encoding`, empty and cut-off request streams. Each is the
 //! client's mistake (`INVALID_ARGUMENT`, counted like every other rejection), and a bad frame inside PlanStream
-//! gets its error in place while the frames after it are still answered.
+//! gets its error in place while the frames after it are still answered. A call is admitted before its message
+//! is read.
 
 mod common;
 
@@ -229,6 +230,53 @@ async fn a_bad_frame_in_plan_stream_gets_its_error_in_place_and_the_stream_goes_
     let m = metrics_text(&running).await;
     let stream_invalid = r#"drama_requests_total{code="INVALID_ARGUMENT",method="plan_stream",protocol="grpc"}"#;
     assert_eq!(counter(&m, stream_invalid), 2.0, "{m}");
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn grpc_admits_before_reading_the_body() {
+    let mut cfg = test_config();
+    cfg.max_inflight = 1;
+    let running = start(cfg).await;
+    // a Plan whose message never arrives holds the only in-flight slot while tonic waits for it
+    let (tx, rx) = tokio::sync::mpsc::channel::<Vec<u8>>(1);
+    let mut client = raw_client(&running).await;
+    client.ready().await.unwrap();
+    let held = tokio::spawn(async move {
+        let path = http::uri::PathAndQuery::from_static("/drama.v1.PlannerService/Plan");
+        let body = tokio_stream::wrappers::ReceiverStream::new(rx);
+        client.client_streaming(Request::new(body), path, RawCodec::<pb::PlanResponse>::default()).await
+    });
+    let inflight = r#"drama_inflight_requests "#;
+    let mut admitted = false;
+    for _ in 0..1000 {
+        if counter(&metrics_text(&running).await, inflight) == 1.0 {
+            admitted = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert!(admitted, "the gRPC call was admitted before its message arrived");
+    // a second one is refused at once on both surfaces
+    let status = grpc(&running).await.plan(plan_request(5.0, 0.0)).await.unwrap_err();
+    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    let (code, _) = post_raw(&running, "/v1/plan", to_json(&plan_request(5.0, 0.0))).await;
+    assert_eq!(code.as_u16(), 429);
+    // the held one gets its message and is planned; the slot is free again afterwards
+    tx.send(plan_request(5.0, 0.0).encode_to_vec()).await.unwrap();
+    drop(tx);
+    let planned = tokio::time::timeout(Duration::from_secs(60), held).await.expect("an answer").unwrap();
+    assert_eq!(planned.expect("planned").into_inner().trajectory.unwrap().poses.len(), 8);
+    let mut again = false;
+    for _ in 0..1000 {
+        if grpc(&running).await.plan(plan_request(5.0, 0.0)).await.is_ok() {
+            again = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert!(again, "the slot is free again");
     running.shutdown();
     running.wait().await.unwrap();
 }

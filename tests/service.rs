@@ -242,10 +242,21 @@ async fn oversized_requests_are_refused_on_both_surfaces() {
     });
     let err = grpc(&running).await.plan(req.clone()).await.unwrap_err();
     assert_eq!(err.code(), Code::OutOfRange, "{err:?}");
+    // gzip makes it a few hundred bytes on the wire; the limit holds for what it inflates to
+    let mut gz = grpc(&running).await.send_compressed(tonic::codec::CompressionEncoding::Gzip);
+    let err = gz.plan(req.clone()).await.unwrap_err();
+    assert_eq!(err.code(), Code::OutOfRange, "{err:?}");
     let (status, body) = post_json(&running, "/v1/plan", &req).await;
     assert_eq!(status, 413);
     assert_eq!(body["error"]["code"], "OUT_OF_RANGE");
     assert!(body["error"]["message"].as_str().unwrap().contains("65536"), "{body}");
+    // all three are counted as too large, the gRPC ones as OUT_OF_RANGE answers
+    let text = http().get(url(&running, "/metrics")).send().await.unwrap().text().await.unwrap();
+    let value = |name: &str| -> f64 {
+        text.lines().find(|l| l.starts_with(name)).and_then(|l| l.rsplit(' ').next()?.parse().ok()).unwrap_or(0.0)
+    };
+    assert_eq!(value(r#"drama_rejections_total{reason="too_large"}"#), 3.0, "{text}");
+    assert_eq!(value(r#"drama_requests_total{code="OUT_OF_RANGE",method="plan",protocol="grpc"}"#), 2.0, "{text}");
     // The server is fine afterwards.
     grpc(&running).await.plan(plan_request(1.0, 0.0)).await.unwrap();
     running.shutdown();

@@ -1,11 +1,11 @@
 //! The gRPC codecs: prost's encoding, but a message that does not decode is the client's mistake
 //! (`INVALID_ARGUMENT`), not the server's (`INTERNAL`, tonic's default). [`RequestCodec`] is what the generated
-//! service uses; [`FrameCodec`] decodes each frame of a stream into a `Result`, so that PlanStream can answer a
-//! bad frame in its place and read on (a failing decoder would leave tonic's frame reader mid-message).
+//! service uses for its small messages; [`RawCodec`] passes the heavy requests (Plan, PlanStream, Score,
+//! ScoreBatch) on as bytes, to be decoded on the CPU pool after admission.
 
 use std::marker::PhantomData;
 
-use bytes::Buf;
+use bytes::{Buf, Bytes};
 use prost::Message;
 use tonic::{
     Status,
@@ -72,24 +72,26 @@ where
     }
 }
 
-/// A codec whose decoder yields every frame as `Ok(message)` or `Err(status)` and never fails itself.
-pub struct FrameCodec<T, U>(PhantomData<(T, U)>);
+/// A codec that hands each request frame on undecoded, as the bytes it arrived in (decompressed), so the
+/// service can admit the request first and decode it on the CPU pool ([`crate::serve::Service::decode_proto`]).
+/// Reading a frame never fails in it, so a PlanStream frame that does not decode is answered in its place.
+pub struct RawCodec<T>(PhantomData<T>);
 
-impl<T, U> Default for FrameCodec<T, U> {
+impl<T> Default for RawCodec<T> {
     fn default() -> Self {
         Self(PhantomData)
     }
 }
 
-/// The decoder of [`FrameCodec`].
-pub struct FrameDecoder<U>(PhantomData<U>);
+/// The decoder of [`RawCodec`].
+pub struct RawDecoder;
 
-impl<U: Message + Default> Decoder for FrameDecoder<U> {
-    type Item = Result<U, Status>;
+impl Decoder for RawDecoder {
+    type Item = Bytes;
     type Error = Status;
 
-    fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<Self::Item>, Status> {
-        Ok(Some(decode_frame(buf)))
+    fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<Bytes>, Status> {
+        Ok(Some(buf.copy_to_bytes(buf.remaining())))
     }
 
     fn buffer_settings(&self) -> BufferSettings {
@@ -97,21 +99,20 @@ impl<U: Message + Default> Decoder for FrameDecoder<U> {
     }
 }
 
-impl<T, U> Codec for FrameCodec<T, U>
+impl<T> Codec for RawCodec<T>
 where
     T: Message + Send + 'static,
-    U: Message + Default + Send + 'static,
 {
     type Encode = T;
-    type Decode = Result<U, Status>;
+    type Decode = Bytes;
     type Encoder = ProstEncoder<T>;
-    type Decoder = FrameDecoder<U>;
+    type Decoder = RawDecoder;
 
     fn encoder(&mut self) -> Self::Encoder {
         ProstEncoder::default()
     }
 
     fn decoder(&mut self) -> Self::Decoder {
-        FrameDecoder(PhantomData)
+        RawDecoder
     }
 }

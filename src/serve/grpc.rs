@@ -5,6 +5,7 @@ use std::{
     time::{Duration, Instant},
 };
 
+use bytes::Bytes;
 use futures::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
@@ -51,59 +52,48 @@ impl GrpcPlanner {
         CallContext { protocol: "grpc", deadline }
     }
 
-    /// Answers a PlanStream: one response per frame, in order. A frame that does not decode gets its
-    /// `INVALID_ARGUMENT` in place and the stream reads on; a broken stream (corrupt compression, a cut-off
-    /// frame) ends with `INVALID_ARGUMENT`, since what follows cannot be trusted to line up.
+    /// Answers a PlanStream: one response per frame, in order. Each frame is decoded on the CPU pool; one that
+    /// does not decode gets its `INVALID_ARGUMENT` in place and the stream reads on; a broken stream (corrupt
+    /// compression, a cut-off frame) ends with `INVALID_ARGUMENT`, since what follows cannot be trusted to line
+    /// up.
     pub fn answer_stream(
         self,
         ctx: CallContext,
-        frames: impl Stream<Item = Result<Result<pb::PlanRequest, Status>, Status>> + Send + 'static,
+        frames: impl Stream<Item = Result<Bytes, Status>> + Send + 'static,
     ) -> PlanStream {
         let out = frames
             .map(move |frame| {
                 let this = self.clone();
                 async move {
                     let start = Instant::now();
-                    match frame {
-                        Ok(Ok(r)) => {
-                            let id = r.request_id.clone();
-                            let result = this.svc.plan(r, ctx).await;
-                            this.record("plan_stream", start, &result);
-                            Ok(match result {
-                                Ok(plan) => pb::PlanStreamResponse {
-                                    request_id: plan.request_id.clone(),
-                                    result: Some(pb::plan_stream_response::Result::Plan(plan)),
-                                },
-                                Err(e) => pb::PlanStreamResponse {
-                                    request_id: id,
-                                    result: Some(pb::plan_stream_response::Result::Error(e.to_pb())),
-                                },
-                            })
-                        }
-                        Ok(Err(status)) => {
-                            this.svc.metrics().reject("invalid");
-                            let e = ServiceError::invalid("", status.message().to_string());
-                            this.record::<()>("plan_stream", start, &Err(e.clone()));
-                            Ok(pb::PlanStreamResponse {
-                                request_id: String::new(),
-                                result: Some(pb::plan_stream_response::Result::Error(e.to_pb())),
-                            })
-                        }
+                    let bytes = match frame {
+                        Ok(bytes) => bytes,
                         Err(status) => {
-                            let status = super::grpc_edge::as_client_error(status);
-                            if status.code() == tonic::Code::InvalidArgument {
-                                this.svc.metrics().reject("invalid");
+                            let (status, reason) = super::grpc_edge::as_client_error(status);
+                            if let Some(reason) = reason {
+                                this.svc.metrics().reject(reason);
                             }
                             let code = super::errors::code_name(status.code());
-                            this.svc.metrics().observe_request(
-                                "grpc",
-                                "plan_stream",
-                                code,
-                                start.elapsed().as_secs_f64(),
-                            );
-                            Err(status)
+                            let elapsed = start.elapsed().as_secs_f64();
+                            this.svc.metrics().observe_request("grpc", "plan_stream", code, elapsed);
+                            return Err(status);
                         }
-                    }
+                    };
+                    let (id, result) = match this.svc.decode_proto::<pb::PlanRequest>(bytes).await {
+                        Ok(r) => (r.request_id.clone(), this.svc.plan(r, ctx).await),
+                        Err(e) => (String::new(), Err(e)),
+                    };
+                    this.record("plan_stream", start, &result);
+                    Ok(match result {
+                        Ok(plan) => pb::PlanStreamResponse {
+                            request_id: plan.request_id.clone(),
+                            result: Some(pb::plan_stream_response::Result::Plan(plan)),
+                        },
+                        Err(e) => pb::PlanStreamResponse {
+                            request_id: id,
+                            result: Some(pb::plan_stream_response::Result::Error(e.to_pb())),
+                        },
+                    })
                 }
             })
             .buffered(STREAM_PIPELINE);
@@ -120,7 +110,8 @@ impl GrpcPlanner {
         Self::ctx(req)
     }
 
-    fn record<T>(&self, method: &str, start: Instant, result: &Result<T, ServiceError>) {
+    /// Counts one answered call in `drama_requests_total` and its latency.
+    pub fn record<T>(&self, method: &str, start: Instant, result: &Result<T, ServiceError>) {
         let code = match result {
             Ok(_) => "OK",
             Err(e) => e.code_name(),
@@ -166,10 +157,11 @@ impl PlannerService for GrpcPlanner {
         &self,
         req: Request<Streaming<pb::PlanRequest>>,
     ) -> Result<Response<Self::PlanStreamStream>, Status> {
-        // Served by the edge's frame codec (`GrpcEdge`); this path only runs if the generated server is
-        // mounted on its own.
+        // Served by the edge on the raw codec (`GrpcEdge`); this path only runs if the generated server is
+        // mounted on its own, so it re-encodes what tonic decoded.
         let ctx = Self::ctx(&req);
-        Ok(Response::new(self.clone().answer_stream(ctx, req.into_inner().map(|m| m.map(Ok)))))
+        let frames = req.into_inner().map(|m| m.map(|m| Bytes::from(prost::Message::encode_to_vec(&m))));
+        Ok(Response::new(self.clone().answer_stream(ctx, frames)))
     }
 
     async fn score(&self, req: Request<pb::ScoreRequest>) -> Result<Response<pb::ScoreResponse>, Status> {

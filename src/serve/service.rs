@@ -311,6 +311,18 @@ impl Service {
         })
     }
 
+    /// Decodes a protobuf request message on the CPU pool, off the reactor (a message can be as large as
+    /// `max_request_bytes`); one that does not decode is the client's mistake.
+    pub async fn decode_proto<T: prost::Message + Default + Send + 'static>(
+        &self,
+        body: bytes::Bytes,
+    ) -> Result<T, ServiceError> {
+        self.offload(move || T::decode(body)).await?.map_err(|e| {
+            self.inner.metrics.reject("invalid");
+            ServiceError::invalid("", format!("{}: {e}", super::codec::DECODE_ERROR_PREFIX))
+        })
+    }
+
     /// Plans one scene (and scores it when asked).
     pub async fn plan(&self, req: pb::PlanRequest, ctx: CallContext) -> Result<pb::PlanResponse, ServiceError> {
         self.counting_cancellation(self.plan_inner(req, ctx, None)).await
