@@ -6,13 +6,12 @@
 //! and both servers, and [`config`] is the one typed configuration passed down from the command line.
 
 pub mod api;
+pub mod cli;
 pub mod config;
 pub mod features;
 pub mod kernels;
-pub mod loadgen;
 pub mod model;
 pub mod pdm;
 pub mod planner;
 pub mod scene;
 pub mod serve;
-pub mod synth;

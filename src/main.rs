@@ -45,7 +45,7 @@ enum Command {
         #[arg(long)]
         planner: Option<String>,
         #[command(flatten)]
-        load: drama::loadgen::LoadConfig,
+        load: drama::cli::loadgen::LoadConfig,
     },
     /// Score a NAVSIM case file's `trajectory` with the PDM Score and print the sub-scores as JSON (PDM-Closed
     /// supplies the reference when the file has none). Given several files, print each one's scores and their
@@ -338,7 +338,7 @@ enum BenchCommand {
 }
 
 fn model(what: ModelCommand) -> anyhow::Result<ExitCode> {
-    use drama::model::cli;
+    use drama::cli::model as cli;
     let out = match what {
         ModelCommand::Info { variant } => cli::info(&variant)?,
         ModelCommand::Init { variant, out, seed } => cli::init(&variant, seed, &out)?,
@@ -393,17 +393,17 @@ fn features(request: PathBuf, output: PathBuf, png: Option<PathBuf>, ground: boo
 
 fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
     let report = match what {
-        BenchCommand::Features { iterations } => drama::features::bench::run(iterations),
-        BenchCommand::Pdm { cases, iterations } => drama::pdm::bench::run(&cases, iterations),
-        BenchCommand::Kernels { iterations } => drama::model::bench::kernels(iterations)?,
+        BenchCommand::Features { iterations } => drama::cli::bench::features::run(iterations),
+        BenchCommand::Pdm { cases, iterations } => drama::cli::bench::pdm::run(&cases, iterations),
+        BenchCommand::Kernels { iterations } => drama::cli::bench::model::kernels(iterations)?,
         BenchCommand::Trunks { model, input, output, iterations, conv_backends, precisions } => {
-            let settings = drama::model::bench::settings(&conv_backends, &precisions);
+            let settings = drama::cli::bench::model::settings(&conv_backends, &precisions);
             let weights = model.weights.as_deref();
-            drama::model::bench::trunks(&model.variant, weights, &input, output.as_deref(), iterations, &settings)?
+            drama::cli::bench::model::trunks(&model.variant, weights, &input, output.as_deref(), iterations, &settings)?
         }
         BenchCommand::Model { variants, batch_sizes, iterations, conv_backends, precisions } => {
-            let settings = drama::model::bench::settings(&conv_backends, &precisions);
-            drama::model::bench::run(&variants, &batch_sizes, iterations, &settings)?
+            let settings = drama::cli::bench::model::settings(&conv_backends, &precisions);
+            drama::cli::bench::model::run(&variants, &batch_sizes, iterations, &settings)?
         }
     };
     println!("{}", serde_json::to_string_pretty(&report)?);
@@ -505,7 +505,7 @@ fn plan(request: PathBuf, planner: Option<String>, cfg: ServeConfig) -> anyhow::
 fn loadgen(
     request: Option<PathBuf>,
     planner: Option<String>,
-    load: drama::loadgen::LoadConfig,
+    load: drama::cli::loadgen::LoadConfig,
 ) -> anyhow::Result<ExitCode> {
     let mut req = match request {
         Some(path) => {
@@ -527,7 +527,7 @@ fn loadgen(
     if let Some(p) = planner {
         req.options.get_or_insert_with(Default::default).planner = p;
     }
-    let report = runtime()?.block_on(drama::loadgen::run(&load, req))?;
+    let report = runtime()?.block_on(drama::cli::loadgen::run(&load, req))?;
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(ExitCode::SUCCESS)
 }
@@ -562,9 +562,12 @@ fn main() -> ExitCode {
         Command::Bench { what } => bench(what),
         Command::Model { what } => model(what),
         Command::Synth { out, case, planner, full_size } => {
-            let opts =
-                if full_size { drama::synth::SynthOptions::benchmark() } else { drama::synth::SynthOptions::compact() };
-            drama::synth::plan_request(&opts, case.as_deref(), &planner).and_then(|req| {
+            let opts = if full_size {
+                drama::cli::synth::SynthOptions::benchmark()
+            } else {
+                drama::cli::synth::SynthOptions::compact()
+            };
+            drama::cli::synth::plan_request(&opts, case.as_deref(), &planner).and_then(|req| {
                 std::fs::write(&out, serde_json::to_string_pretty(&req)?)?;
                 eprintln!("wrote {} ({} bytes)", out.display(), std::fs::metadata(&out)?.len());
                 Ok(ExitCode::SUCCESS)

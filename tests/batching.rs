@@ -9,10 +9,10 @@ use std::{sync::Arc, time::Duration};
 use common::*;
 use drama::{
     api::pb,
+    cli::synth::{SynthOptions, plan_request as synth_request},
     config::ServeConfig,
     planner::{Planners, drama::ModelPlanner, drama::small_serving_config},
     serve::{self, Running},
-    synth::{SynthOptions, plan_request as synth_request},
 };
 use tonic::Code;
 

@@ -167,7 +167,7 @@ async fn sigterm_under_load_loses_no_accepted_request() {
         "--max-batch-size",
         "4",
     ]);
-    let request = drama::synth::plan_request(&drama::synth::SynthOptions::compact(), None, "drama").unwrap();
+    let request = drama::cli::synth::plan_request(&drama::cli::synth::SynthOptions::compact(), None, "drama").unwrap();
     let channel =
         tonic::transport::Channel::from_shared(format!("http://{grpc_addr}")).unwrap().connect().await.unwrap();
     let client = pb::planner_service_client::PlannerServiceClient::new(channel);

@@ -7,7 +7,10 @@
 
 use std::{collections::HashSet, time::Duration};
 
-use super::pb;
+use super::{
+    enums::{self, IfUnspecified},
+    pb,
+};
 use crate::pdm::{Metric, epdms::NavsimVersion};
 use crate::planner::PlannerNeeds;
 use crate::scene::{
@@ -121,14 +124,14 @@ pub struct ValidScoreBatchRequest {
 
 /// The metric a request chose (`metric` and `navsim_version` at `path`).
 fn metric(raw_metric: i32, raw_version: i32, path: &str, v: &mut Violations) -> Metric {
-    let version = match pb::NavsimVersion::try_from(raw_version) {
-        Ok(pb::NavsimVersion::Unspecified | pb::NavsimVersion::V22) => NavsimVersion::V2_2,
-        Ok(pb::NavsimVersion::V212) => NavsimVersion::V2_1_2,
-        Err(_) => {
-            v.push(format!("{path}navsim_version"), format!("unknown NAVSIM version {raw_version}"));
-            NavsimVersion::V2_2
-        }
-    };
+    let version = enums::read::<pb::NavsimVersion, _>(
+        raw_version,
+        &format!("{path}navsim_version"),
+        IfUnspecified::Default(NavsimVersion::V2_2),
+        v,
+    )
+    .unwrap_or_default();
+    // not one-to-one (EPDMS carries its NAVSIM version), so not an `enums` pair
     match pb::ScoreMetric::try_from(raw_metric) {
         Ok(pb::ScoreMetric::Unspecified | pb::ScoreMetric::Pdms) => Metric::Pdms,
         Ok(pb::ScoreMetric::Epdms) => Metric::Epdms(version),
@@ -370,35 +373,13 @@ fn ego_status(ego: Option<&pb::EgoStatus>, path: &str, v: &mut Violations) -> Op
     };
     let velocity = bounded2(ego.velocity.as_ref(), &format!("{path}.velocity"), ranges::MAX_SPEED_MPS, v);
     let acceleration = bounded2(ego.acceleration.as_ref(), &format!("{path}.acceleration"), ranges::MAX_ACCEL_MPS2, v);
-    let command = match pb::DrivingCommand::try_from(ego.driving_command) {
-        Ok(pb::DrivingCommand::Left) => Some(DrivingCommand::Left),
-        Ok(pb::DrivingCommand::Straight) => Some(DrivingCommand::Straight),
-        Ok(pb::DrivingCommand::Right) => Some(DrivingCommand::Right),
-        Ok(pb::DrivingCommand::Unknown) => Some(DrivingCommand::Unknown),
-        Ok(pb::DrivingCommand::Unspecified) => {
-            v.push(format!("{path}.driving_command"), "required: LEFT, STRAIGHT, RIGHT, or UNKNOWN when there is none");
-            None
-        }
-        Err(_) => {
-            v.push(format!("{path}.driving_command"), format!("unknown value {}", ego.driving_command));
-            None
-        }
-    };
+    let command = enums::read::<pb::DrivingCommand, DrivingCommand>(
+        ego.driving_command,
+        &format!("{path}.driving_command"),
+        IfUnspecified::Required("LEFT, STRAIGHT, RIGHT, or UNKNOWN when there is none"),
+        v,
+    );
     Some(EgoStatus { command: command?, velocity: velocity?, acceleration: acceleration? })
-}
-
-fn camera_id(id: pb::CameraId) -> Option<CameraId> {
-    Some(match id {
-        pb::CameraId::Unspecified => return None,
-        pb::CameraId::CamF0 => CameraId::F0,
-        pb::CameraId::CamL0 => CameraId::L0,
-        pb::CameraId::CamR0 => CameraId::R0,
-        pb::CameraId::CamL1 => CameraId::L1,
-        pb::CameraId::CamR1 => CameraId::R1,
-        pb::CameraId::CamL2 => CameraId::L2,
-        pb::CameraId::CamR2 => CameraId::R2,
-        pb::CameraId::CamB0 => CameraId::B0,
-    })
 }
 
 fn cameras(cams: &[pb::CameraImage], limits: &Limits, v: &mut Violations) -> Vec<CameraImage> {
@@ -410,38 +391,24 @@ fn cameras(cams: &[pb::CameraImage], limits: &Limits, v: &mut Violations) -> Vec
     let mut out = Vec::with_capacity(cams.len());
     for (i, c) in cams.iter().enumerate() {
         let path = format!("scene.cameras[{i}]");
-        let id = match pb::CameraId::try_from(c.camera).ok() {
-            Some(pb::CameraId::Unspecified) => {
-                v.push(format!("{path}.camera"), "required (e.g. CAMERA_ID_CAM_F0)");
-                None
-            }
-            Some(id) => {
-                let id = camera_id(id);
-                if let Some(id) = id
-                    && !seen.insert(id)
-                {
-                    v.push(format!("{path}.camera"), format!("{} appears more than once", id.name()));
-                }
-                id
-            }
-            None => {
-                v.push(format!("{path}.camera"), format!("unknown value {}", c.camera));
-                None
-            }
-        };
-        let encoding = match pb::ImageEncoding::try_from(c.encoding) {
-            Ok(pb::ImageEncoding::Jpeg) => Some(ImageEncoding::Jpeg),
-            Ok(pb::ImageEncoding::Png) => Some(ImageEncoding::Png),
-            Ok(pb::ImageEncoding::RawRgb8) => Some(ImageEncoding::RawRgb8),
-            Ok(pb::ImageEncoding::Unspecified) => {
-                v.push(format!("{path}.encoding"), "required: JPEG, PNG or RAW_RGB8");
-                None
-            }
-            Err(_) => {
-                v.push(format!("{path}.encoding"), format!("unknown value {}", c.encoding));
-                None
-            }
-        };
+        let camera_path = format!("{path}.camera");
+        let id = enums::read::<pb::CameraId, CameraId>(
+            c.camera,
+            &camera_path,
+            IfUnspecified::Required("e.g. CAMERA_ID_CAM_F0"),
+            v,
+        );
+        if let Some(id) = id
+            && !seen.insert(id)
+        {
+            v.push(camera_path, format!("{} appears more than once", id.name()));
+        }
+        let encoding = enums::read::<pb::ImageEncoding, ImageEncoding>(
+            c.encoding,
+            &format!("{path}.encoding"),
+            IfUnspecified::Required("JPEG, PNG or RAW_RGB8"),
+            v,
+        );
         let pixels = u64::from(c.width) * u64::from(c.height);
         if pixels > limits.max_image_pixels as u64 {
             v.push(
@@ -582,25 +549,7 @@ fn ring(points: &[pb::Point2], path: &str, max: usize, v: &mut Violations) -> Ve
 }
 
 fn layer(raw: i32, path: &str, allowed: &[MapLayer], v: &mut Violations) -> Option<MapLayer> {
-    let layer = match pb::MapLayer::try_from(raw) {
-        Ok(pb::MapLayer::Roadblock) => MapLayer::Roadblock,
-        Ok(pb::MapLayer::RoadblockConnector) => MapLayer::RoadblockConnector,
-        Ok(pb::MapLayer::Lane) => MapLayer::Lane,
-        Ok(pb::MapLayer::LaneConnector) => MapLayer::LaneConnector,
-        Ok(pb::MapLayer::Intersection) => MapLayer::Intersection,
-        Ok(pb::MapLayer::CarparkArea) => MapLayer::CarparkArea,
-        Ok(pb::MapLayer::Crosswalk) => MapLayer::Crosswalk,
-        Ok(pb::MapLayer::Walkway) => MapLayer::Walkway,
-        Ok(pb::MapLayer::StopLine) => MapLayer::StopLine,
-        Ok(pb::MapLayer::Unspecified) => {
-            v.push(path, "required (e.g. MAP_LAYER_LANE)");
-            return None;
-        }
-        Err(_) => {
-            v.push(path, format!("unknown layer {raw}"));
-            return None;
-        }
-    };
+    let layer = enums::read::<pb::MapLayer, MapLayer>(raw, path, IfUnspecified::Required("e.g. MAP_LAYER_LANE"), v)?;
     if !allowed.is_empty() && !allowed.contains(&layer) {
         v.push(path, format!("{} is not allowed here", layer.name()));
         return None;
@@ -609,23 +558,7 @@ fn layer(raw: i32, path: &str, allowed: &[MapLayer], v: &mut Violations) -> Opti
 }
 
 fn agent_type(raw: i32, path: &str, v: &mut Violations) -> Option<AgentType> {
-    Some(match pb::AgentType::try_from(raw) {
-        Ok(pb::AgentType::Vehicle) => AgentType::Vehicle,
-        Ok(pb::AgentType::Pedestrian) => AgentType::Pedestrian,
-        Ok(pb::AgentType::Bicycle) => AgentType::Bicycle,
-        Ok(pb::AgentType::TrafficCone) => AgentType::TrafficCone,
-        Ok(pb::AgentType::Barrier) => AgentType::Barrier,
-        Ok(pb::AgentType::CzoneSign) => AgentType::CzoneSign,
-        Ok(pb::AgentType::GenericObject) => AgentType::GenericObject,
-        Ok(pb::AgentType::Unspecified) => {
-            v.push(path, "required (e.g. AGENT_TYPE_VEHICLE)");
-            return None;
-        }
-        Err(_) => {
-            v.push(path, format!("unknown agent type {raw}"));
-            return None;
-        }
-    })
+    enums::read::<pb::AgentType, AgentType>(raw, path, IfUnspecified::Required("e.g. AGENT_TYPE_VEHICLE"), v)
 }
 
 /// Heights: 0 means unknown (NAVSIM's scorer does not read them), as the scorer's validator has it.
@@ -896,14 +829,13 @@ const MAX_HISTORY_S: f64 = 10.0;
 const MAX_LIGHTS_PER_KEYFRAME: usize = 1_000;
 
 fn epdms_context(e: &pb::EpdmsContext, path: &str, v: &mut Violations) -> EpdmsInputs {
-    let scene_type = match pb::SceneType::try_from(e.scene_type) {
-        Ok(pb::SceneType::Unspecified | pb::SceneType::Original) => SceneType::Original,
-        Ok(pb::SceneType::Synthetic) => SceneType::Synthetic,
-        Err(_) => {
-            v.push(format!("{path}.scene_type"), format!("unknown scene type {}", e.scene_type));
-            SceneType::Original
-        }
-    };
+    let scene_type = enums::read::<pb::SceneType, SceneType>(
+        e.scene_type,
+        &format!("{path}.scene_type"),
+        IfUnspecified::Default(SceneType::Original),
+        v,
+    )
+    .unwrap_or_default();
     if e.past_states.len() > MAX_PAST_STATES {
         v.push(format!("{path}.past_states"), format!("at most {MAX_PAST_STATES}, got {}", e.past_states.len()));
     }
@@ -998,41 +930,12 @@ fn pose_pb(p: &Pose) -> pb::Pose2 {
     pb::Pose2 { x: p[0], y: p[1], heading: p[2] }
 }
 
-fn layer_pb(l: MapLayer) -> pb::MapLayer {
-    match l {
-        MapLayer::Roadblock => pb::MapLayer::Roadblock,
-        MapLayer::RoadblockConnector => pb::MapLayer::RoadblockConnector,
-        MapLayer::Lane => pb::MapLayer::Lane,
-        MapLayer::LaneConnector => pb::MapLayer::LaneConnector,
-        MapLayer::Intersection => pb::MapLayer::Intersection,
-        MapLayer::CarparkArea => pb::MapLayer::CarparkArea,
-        MapLayer::Crosswalk => pb::MapLayer::Crosswalk,
-        MapLayer::Walkway => pb::MapLayer::Walkway,
-        MapLayer::StopLine => pb::MapLayer::StopLine,
-    }
-}
-
-fn agent_type_pb(t: AgentType) -> pb::AgentType {
-    match t {
-        AgentType::Vehicle => pb::AgentType::Vehicle,
-        AgentType::Pedestrian => pb::AgentType::Pedestrian,
-        AgentType::Bicycle => pb::AgentType::Bicycle,
-        AgentType::TrafficCone => pb::AgentType::TrafficCone,
-        AgentType::Barrier => pb::AgentType::Barrier,
-        AgentType::CzoneSign => pb::AgentType::CzoneSign,
-        AgentType::GenericObject => pb::AgentType::GenericObject,
-    }
-}
-
 fn epdms_to_pb(e: &EpdmsInputs) -> Option<pb::EpdmsContext> {
     if *e == EpdmsInputs::default() {
         return None;
     }
     Some(pb::EpdmsContext {
-        scene_type: match e.scene_type {
-            SceneType::Original => pb::SceneType::Original,
-            SceneType::Synthetic => pb::SceneType::Synthetic,
-        } as i32,
+        scene_type: enums::raw::<pb::SceneType, _>(e.scene_type),
         past_states: e
             .past_states
             .iter()
@@ -1088,7 +991,7 @@ pub fn scoring_to_pb(s: &ScoringScene) -> pb::ScoringContext {
             .iter()
             .map(|p| pb::MapPolygon {
                 token: p.token.clone(),
-                layer: layer_pb(p.layer) as i32,
+                layer: enums::raw::<pb::MapLayer, _>(p.layer),
                 exterior: p.exterior.iter().map(point_pb).collect(),
             })
             .collect(),
@@ -1103,7 +1006,7 @@ pub fn scoring_to_pb(s: &ScoringScene) -> pb::ScoringContext {
             .iter()
             .map(|a| pb::Agent {
                 token: a.token.clone(),
-                r#type: agent_type_pb(a.agent_type) as i32,
+                r#type: enums::raw::<pb::AgentType, _>(a.agent_type),
                 length: a.length,
                 width: a.width,
                 height: a.height,
@@ -1130,7 +1033,7 @@ pub fn scoring_to_pb(s: &ScoringScene) -> pb::ScoringContext {
                 .iter()
                 .map(|l| pb::GraphLane {
                     id: l.id.clone(),
-                    layer: layer_pb(l.layer) as i32,
+                    layer: enums::raw::<pb::MapLayer, _>(l.layer),
                     roadblock_id: l.roadblock_id.clone(),
                     speed_limit_mps: l.speed_limit_mps,
                     polygon: l.polygon.iter().map(point_pb).collect(),
@@ -1144,7 +1047,7 @@ pub fn scoring_to_pb(s: &ScoringScene) -> pb::ScoringContext {
                 .iter()
                 .map(|r| pb::GraphRoadblock {
                     id: r.id.clone(),
-                    layer: layer_pb(r.layer) as i32,
+                    layer: enums::raw::<pb::MapLayer, _>(r.layer),
                     polygon: r.polygon.iter().map(point_pb).collect(),
                     lane_ids: r.lane_ids.clone(),
                     incoming: r.incoming.clone(),
@@ -1165,45 +1068,22 @@ pub fn scoring_to_pb(s: &ScoringScene) -> pb::ScoringContext {
     }
 }
 
-fn camera_pb(c: CameraId) -> pb::CameraId {
-    match c {
-        CameraId::F0 => pb::CameraId::CamF0,
-        CameraId::L0 => pb::CameraId::CamL0,
-        CameraId::R0 => pb::CameraId::CamR0,
-        CameraId::L1 => pb::CameraId::CamL1,
-        CameraId::R1 => pb::CameraId::CamR1,
-        CameraId::L2 => pb::CameraId::CamL2,
-        CameraId::R2 => pb::CameraId::CamR2,
-        CameraId::B0 => pb::CameraId::CamB0,
-    }
-}
-
 /// The wire form of the sensor part of a scene (cameras, LiDAR, ego status).
 pub fn sensors_to_pb(s: &SensorScene) -> (pb::EgoStatus, Vec<pb::CameraImage>, Option<pb::LidarPointCloud>) {
-    let command = match s.status.command {
-        DrivingCommand::Left => pb::DrivingCommand::Left,
-        DrivingCommand::Straight => pb::DrivingCommand::Straight,
-        DrivingCommand::Right => pb::DrivingCommand::Right,
-        DrivingCommand::Unknown => pb::DrivingCommand::Unknown,
-    };
     let ego = pb::EgoStatus {
         velocity: Some(pb::Vector2 { x: f64::from(s.status.velocity[0]), y: f64::from(s.status.velocity[1]) }),
         acceleration: Some(pb::Vector2 {
             x: f64::from(s.status.acceleration[0]),
             y: f64::from(s.status.acceleration[1]),
         }),
-        driving_command: command as i32,
+        driving_command: enums::raw::<pb::DrivingCommand, _>(s.status.command),
     };
     let cameras = s
         .cameras
         .iter()
         .map(|c| pb::CameraImage {
-            camera: camera_pb(c.camera) as i32,
-            encoding: match c.encoding {
-                ImageEncoding::Jpeg => pb::ImageEncoding::Jpeg,
-                ImageEncoding::Png => pb::ImageEncoding::Png,
-                ImageEncoding::RawRgb8 => pb::ImageEncoding::RawRgb8,
-            } as i32,
+            camera: enums::raw::<pb::CameraId, _>(c.camera),
+            encoding: enums::raw::<pb::ImageEncoding, _>(c.encoding),
             data: c.data.clone(),
             width: c.width,
             height: c.height,

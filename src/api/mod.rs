@@ -2,6 +2,7 @@
 //! place that turns those untrusted messages into validated [`crate::scene`] types.
 
 pub mod convert;
+pub mod enums;
 pub mod json;
 
 pub use convert::{Limits, ValidPlanRequest, ValidScoreRequest};

@@ -37,7 +37,6 @@ use std::time::{Duration, Instant};
 use crate::scene::sensors::SensorScene;
 use crate::scene::{FieldViolation, Violations};
 
-pub mod bench;
 pub mod camera;
 pub mod export;
 pub mod lidar;

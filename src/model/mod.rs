@@ -16,10 +16,9 @@
 //!   normalisation, as NAVSIM feeds it), `lidar` `[B, 1, 256, 256]`, `status` `[B, 8]`
 //!   (driving command one-hot 4, velocity 2, acceleration 2).
 
-pub mod bench;
-pub mod cli;
 pub mod config;
 pub mod decoder;
+pub mod flops;
 pub mod fusion;
 pub mod heads;
 pub mod layers;

@@ -454,8 +454,8 @@ fn softplus_accurate() {
 #[test]
 fn flops_match_spec_table() {
     // Spec §4: TransFuser ≈ 54.8 GFLOP, DRAMA ≈ 50.6 GFLOP per sample.
-    let tf = crate::model::bench::flops_per_sample(&ModelConfig::variant("transfuser").unwrap()) / 1e9;
-    let dr = crate::model::bench::flops_per_sample(&ModelConfig::variant("drama").unwrap()) / 1e9;
+    let tf = crate::model::flops::flops_per_sample(&ModelConfig::variant("transfuser").unwrap()) / 1e9;
+    let dr = crate::model::flops::flops_per_sample(&ModelConfig::variant("drama").unwrap()) / 1e9;
     assert!((tf - 54.8).abs() < 1.0, "transfuser {tf}");
     assert!((dr - 50.6).abs() < 1.0, "drama {dr}");
 }
@@ -469,8 +469,7 @@ fn variants_and_errors() {
     let j = serde_json::to_string(&cfg).unwrap();
     let back: ModelConfig = serde_json::from_str(&j).unwrap();
     assert_eq!(back, cfg);
-    let info = crate::model::cli::info("drama").unwrap();
-    assert_eq!(info["parameters"], 50_427_477);
+    assert_eq!(weights::parameter_count(&cfg).unwrap(), 50_427_477);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -722,60 +721,4 @@ fn training_forward_is_differentiable() {
         without.sort();
         assert!(without.is_empty(), "{v}: parameters without gradient: {without:?}");
     }
-}
-
-#[test]
-fn cli_init_and_run_small() {
-    let cfg = ModelConfig::small("drama").unwrap();
-    let dir = std::env::temp_dir().join(format!("drama-model-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let w = dir.join("w.safetensors");
-    let j = crate::model::cli::init_with_config(&cfg, 7, &w).unwrap();
-    assert_eq!(j["parameters"], weights::parameter_count(&cfg).unwrap());
-    let (c, l, s) = inputs(&cfg, 2, 3);
-    let mut m = HashMap::new();
-    m.insert("camera_feature".to_string(), c.clone());
-    m.insert("lidar_feature".to_string(), l.clone());
-    m.insert("status_feature".to_string(), s.clone());
-    let inp = dir.join("in.safetensors");
-    weights::save(&m, &inp).unwrap();
-    let out = dir.join("out.safetensors");
-    let r = crate::model::cli::run_with_config(
-        &cfg,
-        Some(&w),
-        &inp,
-        &out,
-        crate::model::ConvBackend::Nhwc,
-        crate::model::Precision::Fp32,
-    )
-    .unwrap();
-    assert_eq!(r["batch"], 2);
-    let o = candle_core::safetensors::load(&out, &Device::Cpu).unwrap();
-    assert_eq!(o["trajectory"].dims(), &[2, 8, 3]);
-    assert_eq!(o["agent_states"].dims(), &[2, 30, 5]);
-    assert_eq!(o["agent_labels"].dims(), &[2, 30]);
-    assert_eq!(o["bev_semantic_map"].dims(), &[2, 7, 32, 64]);
-    // Same as running the model on the seed-7 init directly, with the same trunks.
-    let t = weights::init(&cfg, 7).unwrap();
-    let d = build(&cfg, &t, BatchNormMode::Folded)
-        .with_conv_backend(crate::model::ConvBackend::Nhwc, crate::model::Precision::Fp32)
-        .unwrap()
-        .forward(&c, &l, &s)
-        .unwrap();
-    assert_eq!(max_abs_diff(&d.trajectory, &o["trajectory"]).unwrap(), 0.0);
-    // Missing input tensor: clear error.
-    m.remove("status_feature");
-    weights::save(&m, &inp).unwrap();
-    let e = crate::model::cli::run_with_config(
-        &cfg,
-        None,
-        &inp,
-        &out,
-        crate::model::ConvBackend::Candle,
-        crate::model::Precision::Fp32,
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(e.contains("status_feature"), "{e}");
-    std::fs::remove_dir_all(&dir).ok();
 }

@@ -22,7 +22,6 @@
 //!   of its trajectory on the path (not at the ego pose) and kept as row 0 of the reference, only the
 //!   starting lane's speed limit (15 m/s when none), ties to the lowest proposal index.
 
-pub mod bench;
 pub mod case;
 pub mod closed;
 pub mod epdms;
@@ -31,6 +30,7 @@ pub mod observation;
 pub mod path;
 pub mod scoring;
 pub mod simulation;
+pub mod synthetic;
 mod util;
 pub mod validate;
 

@@ -403,13 +403,6 @@ fn averaging_skips_failures() {
 }
 
 #[test]
-fn bench_runs() {
-    let v = bench::run(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/pdms")), 1);
-    assert!(v["shared_cases"]["count"].as_u64().unwrap() >= 19);
-    assert!(v["dense_scene"]["score_ms"].as_f64().unwrap() > 0.0);
-}
-
-#[test]
 fn intersection_area_of_non_convex_polygons() {
     // an L-shape (area 3) and a unit square inside its corner
     let l = [[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [1.0, 1.0], [1.0, 2.0], [0.0, 2.0]];
@@ -463,7 +456,7 @@ fn route_correction_and_graph_search() {
 
 #[test]
 fn grid_index_matches_brute_force() {
-    let (scene, _) = bench::dense_scene();
+    let (scene, _) = synthetic::dense_scene();
     let map = observation::occupancy::DrivableMap::new(&scene.polygons);
     let mut cand = Vec::new();
     let mut seed = 12345u64;

@@ -33,7 +33,7 @@ impl Planner for PdmClosed {
     }
 
     fn warmup_input(&self) -> Option<PlanInput> {
-        let (scene, _) = pdm::bench::dense_scene();
+        let (scene, _) = pdm::synthetic::dense_scene();
         let mut input = super::constant_velocity::ConstantVelocity.warmup_input()?;
         input.scoring = Some(std::sync::Arc::new(scene));
         Some(input)

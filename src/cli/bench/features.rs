@@ -6,8 +6,8 @@ use std::time::{Duration, Instant};
 
 use serde_json::json;
 
-use super::{FeatureBuilder, FeatureConfig};
-use crate::synth::{SynthOptions, sensor_scene};
+use crate::cli::synth::{SynthOptions, sensor_scene};
+use crate::features::{FeatureBuilder, FeatureConfig, Features};
 
 fn stats(mut v: Vec<Duration>) -> serde_json::Value {
     v.sort();
@@ -23,7 +23,7 @@ pub fn run(iterations: usize) -> serde_json::Value {
     let iterations = iterations.max(1);
     let scene = sensor_scene(&SynthOptions::benchmark());
     let builder = FeatureBuilder::new(FeatureConfig::default());
-    let time = |f: &dyn Fn() -> super::Features| {
+    let time = |f: &dyn Fn() -> Features| {
         let _ = f();
         let mut t = [Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new()];
         for _ in 0..iterations {
@@ -58,13 +58,15 @@ pub fn run(iterations: usize) -> serde_json::Value {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
     #[test]
     fn the_benchmark_scene_is_valid_and_realistic() {
-        let s = super::sensor_scene(&super::SynthOptions::benchmark());
+        let s = sensor_scene(&SynthOptions::benchmark());
         for c in &s.cameras {
             assert!((500_000..2_000_000).contains(&c.data.len()), "{} bytes", c.data.len());
         }
-        let f = super::FeatureBuilder::default().build(&s).unwrap();
+        let f = FeatureBuilder::default().build(&s).unwrap();
         assert!(f.lidar.contains(&1.0));
     }
 }

@@ -23,7 +23,7 @@ pub fn info(variant: &str) -> Result<serde_json::Value> {
         "variant": variant,
         "parameters": params,
         "tensors": specs.len(),
-        "gflops_per_sample": crate::model::bench::flops_per_sample(&cfg) / 1e9,
+        "gflops_per_sample": crate::model::flops::flops_per_sample(&cfg) / 1e9,
         "msc_is_reconstruction": cfg.msc.is_some(),
         "config": serde_json::to_value(&cfg)?,
     }))
@@ -117,4 +117,58 @@ pub fn run_with_config(
             "bev_semantic_map": out.bev_semantic_map.dims(),
         }
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+
+    use candle_core::Device;
+
+    use super::*;
+
+    #[test]
+    fn cli_init_and_run_small() {
+        let cfg = ModelConfig::small("drama").unwrap();
+        let dir = std::env::temp_dir().join(format!("drama-model-cli-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let w = dir.join("w.safetensors");
+        let j = init_with_config(&cfg, 7, &w).unwrap();
+        assert_eq!(j["parameters"], weights::parameter_count(&cfg).unwrap());
+        let (c, l, s) = crate::cli::bench::model::random_inputs(&cfg, 2, 3, &Device::Cpu).unwrap();
+        let mut m = HashMap::new();
+        m.insert("camera_feature".to_string(), c.clone());
+        m.insert("lidar_feature".to_string(), l.clone());
+        m.insert("status_feature".to_string(), s.clone());
+        let inp = dir.join("in.safetensors");
+        weights::save(&m, &inp).unwrap();
+        let out = dir.join("out.safetensors");
+        let r =
+            run_with_config(&cfg, Some(&w), &inp, &out, crate::model::ConvBackend::Nhwc, crate::model::Precision::Fp32)
+                .unwrap();
+        assert_eq!(r["batch"], 2);
+        let o = candle_core::safetensors::load(&out, &Device::Cpu).unwrap();
+        assert_eq!(o["trajectory"].dims(), &[2, 8, 3]);
+        assert_eq!(o["agent_states"].dims(), &[2, 30, 5]);
+        assert_eq!(o["agent_labels"].dims(), &[2, 30]);
+        assert_eq!(o["bev_semantic_map"].dims(), &[2, 7, 32, 64]);
+        // Same as running the model on the seed-7 init directly, with the same trunks.
+        let t = weights::init(&cfg, 7).unwrap();
+        let d = weights::model_from_tensors(&cfg, &t, BatchNormMode::Folded, &Device::Cpu)
+            .unwrap()
+            .with_conv_backend(crate::model::ConvBackend::Nhwc, crate::model::Precision::Fp32)
+            .unwrap()
+            .forward(&c, &l, &s)
+            .unwrap();
+        assert_eq!(crate::model::layers::max_abs_diff(&d.trajectory, &o["trajectory"]).unwrap(), 0.0);
+        // Missing input tensor: clear error.
+        m.remove("status_feature");
+        weights::save(&m, &inp).unwrap();
+        let e =
+            run_with_config(&cfg, None, &inp, &out, crate::model::ConvBackend::Candle, crate::model::Precision::Fp32)
+                .unwrap_err()
+                .to_string();
+        assert!(e.contains("status_feature"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }

@@ -1,10 +1,7 @@
 //! Single-thread throughput of the scorer (one scene = two proposals; EPDMS adds the expert for the human
 //! filter) and of PDM-Closed, on the shared cases and on a synthetic dense scene (100 agents, 200 polygons).
 
-use crate::scene::scoring::{
-    AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, MapLayer, MapPolygon, Pose, ReferenceTrajectory, Route,
-    ScoringScene, Trajectory,
-};
+use crate::pdm::synthetic::dense_scene;
 use serde_json::{Value, json};
 use std::path::Path;
 use std::time::Instant;
@@ -38,73 +35,6 @@ fn collect_cases(dir: &Path, out: &mut Vec<std::path::PathBuf>, depth: usize) {
     }
 }
 
-/// A synthetic dense scene: a 400 m straight road cut into 50 roadblocks (each with 2 lanes and a matching
-/// opposite roadblock: 200 polygons), 100 agents (vehicles, pedestrians, cones) moving or parked around
-/// the ego, and a reference that follows the lane at the ego speed.
-pub fn dense_scene() -> (ScoringScene, Trajectory) {
-    let mut polygons = Vec::new();
-    for i in 0..50 {
-        let x0 = -100.0 + 8.0 * i as f64;
-        let x1 = x0 + 8.0;
-        let rect = |y0: f64, y1: f64| vec![[x0, y1], [x1, y1], [x1, y0], [x0, y0]];
-        polygons.push(MapPolygon { token: format!("rb_{i}"), layer: MapLayer::Roadblock, exterior: rect(-1.75, 5.25) });
-        polygons.push(MapPolygon { token: format!("lane_{i}_r"), layer: MapLayer::Lane, exterior: rect(-1.75, 1.75) });
-        polygons.push(MapPolygon { token: format!("lane_{i}_l"), layer: MapLayer::Lane, exterior: rect(1.75, 5.25) });
-        polygons.push(MapPolygon {
-            token: format!("rb_{i}_opp"),
-            layer: MapLayer::Roadblock,
-            exterior: rect(5.25, 8.75),
-        });
-    }
-    let route_lane_ids: Vec<String> = (0..50).flat_map(|i| [format!("lane_{i}_r"), format!("lane_{i}_l")]).collect();
-    let centerline: Vec<Pose> = (0..=800).map(|k| [-100.0 + 0.5 * k as f64, 0.0, 0.0]).collect();
-    let mut agents = Vec::new();
-    for i in 0..100 {
-        let (agent_type, len, wid) = match i % 5 {
-            0..=2 => (AgentType::Vehicle, 4.8, 2.0),
-            3 => (AgentType::Pedestrian, 0.6, 0.6),
-            _ => (AgentType::TrafficCone, 0.5, 0.5),
-        };
-        let lane_y = [0.0, 3.5, 7.0, -4.0, 10.0][i % 5];
-        let x = -60.0 + 3.7 * i as f64;
-        let v = match agent_type {
-            AgentType::Vehicle => 4.0 + (i % 7) as f64,
-            AgentType::Pedestrian => 1.2,
-            _ => 0.0,
-        };
-        let dir = if lane_y == 7.0 { -1.0 } else { 1.0 };
-        let keyframes: Vec<Option<AgentKeyframe>> = (0..AGENT_KEYFRAMES)
-            .map(|m| {
-                let t = m as f64 * 0.5;
-                Some(AgentKeyframe {
-                    x: x + dir * v * t,
-                    y: lane_y,
-                    heading: if dir < 0.0 { std::f64::consts::PI } else { 0.0 },
-                    vx: dir * v,
-                    vy: 0.0,
-                })
-            })
-            .collect();
-        agents.push(Agent { token: format!("agent_{i}"), agent_type, length: len, width: wid, height: 1.5, keyframes });
-    }
-    let ego = EgoState { vx: 10.0, ..Default::default() };
-    let reference = ReferenceTrajectory {
-        states: (0..=40).map(|k| [k as f64 * 0.1, k as f64, 0.0, 0.0]).collect(),
-        replace_first_with_ego: true,
-    };
-    let plan = Trajectory { poses: (1..=8).map(|i| [5.0 * i as f64, 0.0, 0.0]).collect() };
-    let scene = ScoringScene {
-        ego,
-        polygons,
-        lane_graph: None,
-        route: Route { centerline, route_lane_ids, speed_limit_mps: Some(13.4112), roadblock_ids: Vec::new() },
-        agents,
-        reference: Some(reference),
-        epdms: Default::default(),
-    };
-    (scene, plan)
-}
-
 /// Runs the benchmark: every `*.json` case under `cases_dir` (one level of subfolders) and the dense scene,
 /// best of 5 batches of `iterations` calls each after one warm-up, on the calling thread. Returns per-scene and aggregate
 /// figures (mean seconds per call, calls per second).
@@ -116,16 +46,16 @@ pub fn run(cases_dir: &Path, iterations: usize) -> Value {
     let mut epdms_total = 0.0;
     let mut loaded = Vec::new();
     for f in &files {
-        let Ok((scene, plan)) = super::case::load(f) else { continue };
+        let Ok((scene, plan)) = crate::pdm::case::load(f) else { continue };
         let s = time_it(iterations, || {
-            let _ = super::score(&scene, &plan);
+            let _ = crate::pdm::score(&scene, &plan);
         });
         let e = time_it(iterations, || {
-            let _ = super::epdms::score_frame(&scene, &plan, super::epdms::NavsimVersion::V2_2);
+            let _ = crate::pdm::epdms::score_frame(&scene, &plan, crate::pdm::epdms::NavsimVersion::V2_2);
         });
         epdms_total += e;
         let p = time_it(iterations, || {
-            let _ = super::closed::plan(&scene);
+            let _ = crate::pdm::closed::plan(&scene);
         });
         score_total += s;
         score_n += 1;
@@ -143,14 +73,14 @@ pub fn run(cases_dir: &Path, iterations: usize) -> Value {
     // the whole set as one navtest batch: every frame, then the pairing and extended comfort
     let items: Vec<_> = loaded.iter().map(|(s, t)| (s, t)).collect();
     let batch = time_it(iterations, || {
-        let _ = super::epdms::score_batch(&items, super::epdms::NavsimVersion::V2_2);
+        let _ = crate::pdm::epdms::score_batch(&items, crate::pdm::epdms::NavsimVersion::V2_2);
     });
     let (dense, dense_plan) = dense_scene();
     let ds = time_it(iterations, || {
-        let _ = super::score(&dense, &dense_plan);
+        let _ = crate::pdm::score(&dense, &dense_plan);
     });
     let dp = time_it(iterations, || {
-        let _ = super::closed::plan(&dense);
+        let _ = crate::pdm::closed::plan(&dense);
     });
     // EPDMS on the dense scene with a 1.5 s history and the plan as the expert (so the human filter runs)
     let mut dense_v2 = dense.clone();
@@ -167,12 +97,12 @@ pub fn run(cases_dir: &Path, iterations: usize) -> Value {
         })
         .collect();
     let de = time_it(iterations, || {
-        let _ = super::epdms::score_frame(&dense_v2, &dense_plan, super::epdms::NavsimVersion::V2_2);
+        let _ = crate::pdm::epdms::score_frame(&dense_v2, &dense_plan, crate::pdm::epdms::NavsimVersion::V2_2);
     });
     let mut no_ref = dense.clone();
     no_ref.reference = None;
     let dsr = time_it(iterations, || {
-        let _ = super::score(&no_ref, &dense_plan);
+        let _ = crate::pdm::score(&no_ref, &dense_plan);
     });
     let mean = |t: f64, n: usize| if n > 0 { t / n as f64 } else { f64::NAN };
     json!({
@@ -201,4 +131,16 @@ pub fn run(cases_dir: &Path, iterations: usize) -> Value {
             "score_with_pdm_closed_reference_ms": dsr * 1e3,
         },
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bench_runs() {
+        let v = run(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/pdms")), 1);
+        assert!(v["shared_cases"]["count"].as_u64().unwrap() >= 19);
+        assert!(v["dense_scene"]["score_ms"].as_f64().unwrap() > 0.0);
+    }
 }
