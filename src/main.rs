@@ -123,7 +123,8 @@ fn plan_case(case: &std::path::Path, planner: Option<&str>) -> anyhow::Result<Ex
         planner == Some("pdm-closed"),
         "--navsim-case runs the pdm-closed planner: pass --planner pdm-closed (other planners take --request)"
     );
-    let (scene, _) = drama::pdm::case::load(case).map_err(|e| anyhow::anyhow!("{}: {e}", case.display()))?;
+    // only planned, so the case needs no `trajectory`
+    let scene = drama::pdm::case::load_case(case).map_err(|e| anyhow::anyhow!("{}: {e}", case.display()))?.scene;
     match drama::pdm::closed::plan(&scene) {
         Ok(p) => {
             println!("{}", serde_json::to_string_pretty(&p)?);

@@ -289,6 +289,15 @@ fn features_command_writes_the_network_inputs_and_pngs() {
         .collect();
     // STRAIGHT, then the example's ego velocity and acceleration (from its NAVSIM case).
     assert_eq!(&status[..4], &[0.0, 1.0, 0.0, 0.0]);
+    let req: serde_json::Value = serde_json::from_slice(&std::fs::read(example).unwrap()).unwrap();
+    let ego = &req["scene"]["ego"];
+    let want: Vec<f32> =
+        [&ego["velocity"]["x"], &ego["velocity"]["y"], &ego["acceleration"]["x"], &ego["acceleration"]["y"]]
+            .iter()
+            .map(|v| v.as_f64().unwrap() as f32)
+            .collect();
+    assert_eq!(&status[4..], want.as_slice());
+    assert!(want[0] > 0.0, "the example drives");
     for name in ["camera.png", "lidar.png"] {
         assert!(png.join(name).exists(), "{name} not written");
     }

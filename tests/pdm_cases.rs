@@ -175,10 +175,24 @@ fn epdms_scores_a_v1_case_and_pdms_ignores_the_v2_fields() {
 
 #[test]
 fn pdm_closed_command_reproduces_every_case() {
-    for path in cases("pdm-closed-cases") {
+    let dir = tempfile::tempdir().unwrap();
+    let originals = cases("pdm-closed-cases");
+    // a case that is only planned needs no plan under test: each again without its `trajectory`
+    let mut runs = Vec::new();
+    for path in &originals {
+        let mut case = read(path);
+        runs.push((path.clone(), path.clone()));
+        if case.as_object_mut().unwrap().remove("trajectory").is_some() {
+            let stripped = dir.path().join(path.file_name().unwrap());
+            std::fs::write(&stripped, serde_json::to_vec(&case).unwrap()).unwrap();
+            runs.push((stripped, path.clone()));
+        }
+    }
+    assert!(runs.len() > originals.len(), "some cases carry a trajectory to strip");
+    for (input, path) in runs {
         let case = read(&path);
         let out =
-            Command::new(BIN).args(["plan", "--planner", "pdm-closed", "--navsim-case"]).arg(&path).output().unwrap();
+            Command::new(BIN).args(["plan", "--planner", "pdm-closed", "--navsim-case"]).arg(&input).output().unwrap();
         assert!(out.status.success(), "{}: {}", path.display(), String::from_utf8_lossy(&out.stderr));
         let got: Value = serde_json::from_slice(&out.stdout).unwrap();
         let chosen = &case["pdm_closed"]["chosen"];

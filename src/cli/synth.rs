@@ -121,7 +121,8 @@ pub fn plan_request(opts: &SynthOptions, case: Option<&Path>, planner: &str) -> 
     let mut sensors = sensor_scene(opts);
     let scoring = match case {
         Some(path) => {
-            let (scene, _) = crate::pdm::case::load(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            let case = crate::pdm::case::load_case(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            let scene = case.scene;
             sensors.status.velocity = [scene.ego.vx as f32, scene.ego.vy as f32];
             sensors.status.acceleration = [scene.ego.ax as f32, scene.ego.ay as f32];
             Some(convert::scoring_to_pb(&scene))

@@ -453,7 +453,7 @@ fn softplus_accurate() {
 
 #[test]
 fn flops_match_spec_table() {
-    // Spec §4: TransFuser ≈ 54.8 GFLOP, DRAMA ≈ 50.6 GFLOP per sample.
+    // Counted from the official layer shapes: TransFuser ≈ 54.8 GFLOP, DRAMA ≈ 50.6 GFLOP per sample.
     let tf = crate::model::flops::flops_per_sample(&ModelConfig::variant("transfuser").unwrap()) / 1e9;
     let dr = crate::model::flops::flops_per_sample(&ModelConfig::variant("drama").unwrap()) / 1e9;
     assert!((tf - 54.8).abs() < 1.0, "transfuser {tf}");

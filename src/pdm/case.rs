@@ -1,14 +1,23 @@
-//! Loader for NAVSIM case files (`shared/pdms/SCHEMA.md`, `shared/pdms/PDM_CLOSED.md`) into the domain
-//! types. `expected` and `debug` are ignored. In PDMS cases the reference's row 0 is replaced by the ego
-//! state; in PDM-Closed cases (with a `pdm_closed` key) it is kept, as the real metric cache keeps it.
+//! Loader for NAVSIM case files into the domain types; their format is written down in
+//! `tests/data/pdms/SCHEMA.md`, `PDM_CLOSED.md` and `EPDMS.md`. `expected` and `debug` are not read. In PDMS
+//! cases the reference's row 0 is replaced by the ego state; in PDM-Closed cases (with a `pdm_closed` key) it
+//! is kept, as the real metric cache keeps it.
+//!
+//! The JSON is read by serde into the `Raw*` mirror types below, so a field of the wrong type is an error that
+//! names its path (`route.speed_limit_mps: invalid type: string ...`), never silently skipped. Objects whose
+//! keys are all documented (the ego state, past states, map polygons, the lane graph) refuse unknown keys, so a
+//! misspelt optional key cannot fall back to its default; the rest tolerate the extra keys NAVSIM's exporter
+//! writes (timings, notes, `states_10hz`).
+
+use std::path::Path;
+
+use serde::{Deserialize, Deserializer, de::IgnoredAny};
 
 use crate::scene::scoring::{
-    AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, EpdmsInputs, FrameId, GraphArea, GraphLane,
-    GraphRoadblock, LaneGraph, MapLayer, MapPolygon, PastEgoState, Pose, ReferenceTrajectory, Route, SceneType,
-    ScoringScene, TrafficLightStatus, Trajectory,
+    Agent, AgentKeyframe, AgentType, EgoState, EpdmsInputs, FrameId, GraphArea, GraphLane, GraphRoadblock, LaneGraph,
+    MapLayer, MapPolygon, PastEgoState, ReferenceTrajectory, Route, SceneType, ScoringScene, TrafficLightStatus,
+    Trajectory,
 };
-use serde_json::Value;
-use std::path::Path;
 
 /// Why a case file could not be read.
 #[derive(Debug, Clone, PartialEq)]
@@ -22,265 +31,527 @@ impl std::fmt::Display for CaseError {
 
 impl std::error::Error for CaseError {}
 
-fn err<T>(msg: impl Into<String>) -> Result<T, CaseError> {
-    Err(CaseError(msg.into()))
+/// A case: the scene, and the plan under test if the file has one (a case that is only planned needs none).
+#[derive(Debug, Clone)]
+pub struct Case {
+    /// Everything the scorer and PDM-Closed read.
+    pub scene: ScoringScene,
+    /// `trajectory.poses`, the plan to score.
+    pub trajectory: Option<Trajectory>,
 }
 
-/// Reads and converts a case file.
+/// Reads and converts a case file that has a plan to score.
 pub fn load(path: impl AsRef<Path>) -> Result<(ScoringScene, Trajectory), CaseError> {
+    with_trajectory(load_case(path)?)
+}
+
+/// Reads and converts a case file, with or without a plan.
+pub fn load_case(path: impl AsRef<Path>) -> Result<Case, CaseError> {
     let text =
         std::fs::read_to_string(path.as_ref()).map_err(|e| CaseError(format!("{}: {e}", path.as_ref().display())))?;
-    from_str(&text)
+    parse(&text)
 }
 
-/// Converts a case from JSON text.
+/// Converts a case with a plan to score from JSON text.
 pub fn from_str(text: &str) -> Result<(ScoringScene, Trajectory), CaseError> {
-    let v: Value = serde_json::from_str(text).map_err(|e| CaseError(format!("JSON: {e}")))?;
-    from_value(&v)
+    with_trajectory(parse(text)?)
 }
 
-fn num(v: &Value, field: &str) -> Result<f64, CaseError> {
-    match v.get(field) {
-        Some(Value::Number(n)) => n.as_f64().ok_or_else(|| CaseError(format!("{field}: not a number"))),
-        Some(Value::Null) | None => err(format!("{field}: missing")),
-        Some(_) => err(format!("{field}: not a number")),
+fn with_trajectory(case: Case) -> Result<(ScoringScene, Trajectory), CaseError> {
+    match case.trajectory {
+        Some(t) => Ok((case.scene, t)),
+        None => Err(CaseError("trajectory: missing (a case to score needs the plan under test)".into())),
     }
 }
 
-fn num_or(v: &Value, field: &str, default: f64) -> Result<f64, CaseError> {
-    match v.get(field) {
-        None | Some(Value::Null) => Ok(default),
-        Some(_) => num(v, field),
-    }
+/// Converts a case from JSON text; errors name the field's path.
+pub fn parse(text: &str) -> Result<Case, CaseError> {
+    let mut de = serde_json::Deserializer::from_str(text);
+    let raw: RawCase = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        CaseError(if path == "." { format!("JSON: {inner}") } else { format!("{path}: {inner}") })
+    })?;
+    de.end().map_err(|e| CaseError(format!("JSON: {e}")))?;
+    Ok(raw.into_case())
 }
 
-fn string(v: &Value, field: &str) -> Result<String, CaseError> {
-    match v.get(field) {
-        Some(Value::String(s)) => Ok(s.clone()),
-        Some(Value::Number(n)) => Ok(n.to_string()),
-        _ => err(format!("{field}: missing or not a string")),
-    }
+// ---------------------------------------------------------------------------------------------------------------
+// The file's shape.
+
+#[derive(Deserialize)]
+struct RawCase {
+    ego_initial_state: RawEgo,
+    map: Option<RawMap>,
+    route: Option<RawRoute>,
+    #[serde(default)]
+    agents: Vec<RawAgent>,
+    reference_trajectory: Option<RawReference>,
+    trajectory: Option<RawPoses>,
+    /// Present (not null) in PDM-Closed cases; its content is the expected output.
+    pdm_closed: Option<IgnoredAny>,
+    // NAVSIM v2 (EPDMS); every one optional, so a v1 case stays valid
+    scene_type: Option<Named<SceneType>>,
+    #[serde(default)]
+    ego_past_states: Vec<RawPastState>,
+    human_trajectory: Option<RawPoses>,
+    traffic_lights: Option<RawTrafficLights>,
+    token: Option<Id>,
+    log_name: Option<String>,
+    start_time_s: Option<f64>,
 }
 
-fn arr<'a>(v: &'a Value, field: &str) -> Result<&'a Vec<Value>, CaseError> {
-    v.get(field).and_then(Value::as_array).ok_or_else(|| CaseError(format!("{field}: missing or not an array")))
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawEgo {
+    x: f64,
+    y: f64,
+    heading: f64,
+    vx: Option<f64>,
+    vy: Option<f64>,
+    ax: Option<f64>,
+    ay: Option<f64>,
+    steering_angle: Option<f64>,
+    steering_rate: Option<f64>,
+    angular_velocity: Option<f64>,
+    angular_acceleration: Option<f64>,
 }
 
-fn arr_or_empty<'a>(v: &'a Value, field: &str) -> &'a [Value] {
-    v.get(field).and_then(Value::as_array).map(|a| a.as_slice()).unwrap_or(&[])
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct RawMap {
+    #[serde(default)]
+    polygons: Vec<RawPolygon>,
+    lane_graph: Option<RawLaneGraph>,
 }
 
-fn row<const N: usize>(v: &Value, what: &str) -> Result<[f64; N], CaseError> {
-    let a = v.as_array().ok_or_else(|| CaseError(format!("{what}: not an array")))?;
-    if a.len() < N {
-        return err(format!("{what}: needs {N} numbers, has {}", a.len()));
-    }
-    let mut out = [0.0; N];
-    for (o, x) in out.iter_mut().zip(a) {
-        *o = x.as_f64().ok_or_else(|| CaseError(format!("{what}: not a number")))?;
-    }
-    Ok(out)
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawPolygon {
+    token: Id,
+    layer: Named<MapLayer>,
+    polygon: Vec<Row<2>>,
 }
 
-fn rows<const N: usize>(v: &[Value], what: &str) -> Result<Vec<[f64; N]>, CaseError> {
-    v.iter().enumerate().map(|(i, r)| row::<N>(r, &format!("{what}[{i}]"))).collect()
+#[derive(Deserialize, Default)]
+struct RawRoute {
+    #[serde(default)]
+    centerline: Vec<Row<3>>,
+    #[serde(default)]
+    route_lane_ids: Vec<Id>,
+    speed_limit_mps: Option<f64>,
+    #[serde(default)]
+    roadblock_ids: Vec<Id>,
 }
 
-fn strings(v: &Value, field: &str) -> Vec<String> {
-    arr_or_empty(v, field)
-        .iter()
-        .filter_map(|x| x.as_str().map(str::to_string).or_else(|| x.as_number().map(|n| n.to_string())))
-        .collect()
+#[derive(Deserialize)]
+struct RawAgent {
+    token: Id,
+    #[serde(rename = "type")]
+    agent_type: Named<AgentType>,
+    length: f64,
+    width: f64,
+    height: Option<f64>,
+    keyframes_2hz: Vec<Option<Row<5>>>,
 }
 
-fn layer(v: &Value, field: &str) -> Result<MapLayer, CaseError> {
-    let s = string(v, field)?;
-    MapLayer::from_name(&s).ok_or_else(|| CaseError(format!("{field}: unknown layer {s}")))
+#[derive(Deserialize)]
+struct RawReference {
+    states_10hz: Vec<Row<4>>,
 }
 
-/// Converts a parsed case.
-pub fn from_value(v: &Value) -> Result<(ScoringScene, Trajectory), CaseError> {
-    let e = v.get("ego_initial_state").ok_or_else(|| CaseError("ego_initial_state: missing".into()))?;
-    let ego = EgoState {
-        x: num(e, "x")?,
-        y: num(e, "y")?,
-        heading: num(e, "heading")?,
-        vx: num_or(e, "vx", 0.0)?,
-        vy: num_or(e, "vy", 0.0)?,
-        ax: num_or(e, "ax", 0.0)?,
-        ay: num_or(e, "ay", 0.0)?,
-        steering_angle: num_or(e, "steering_angle", 0.0)?,
-        steering_rate: num_or(e, "steering_rate", 0.0)?,
-        angular_velocity: num_or(e, "angular_velocity", 0.0)?,
-        angular_acceleration: num_or(e, "angular_acceleration", 0.0)?,
-    };
-    let map = v.get("map").cloned().unwrap_or(Value::Null);
-    let mut polygons = Vec::new();
-    for (i, p) in arr_or_empty(&map, "polygons").iter().enumerate() {
-        polygons.push(MapPolygon {
-            token: string(p, "token")?,
-            layer: layer(p, "layer").map_err(|e| CaseError(format!("map.polygons[{i}].{}", e.0)))?,
-            exterior: rows::<2>(arr(p, "polygon")?, &format!("map.polygons[{i}].polygon"))?,
-        });
-    }
-    let lane_graph = match map.get("lane_graph") {
-        Some(g) if g.is_object() => Some(lane_graph(g)?),
-        _ => None,
-    };
-    let r = v.get("route").cloned().unwrap_or(Value::Null);
-    let route = Route {
-        centerline: rows::<3>(arr_or_empty(&r, "centerline"), "route.centerline")?,
-        route_lane_ids: strings(&r, "route_lane_ids"),
-        speed_limit_mps: r.get("speed_limit_mps").and_then(Value::as_f64),
-        roadblock_ids: strings(&r, "roadblock_ids"),
-    };
-    let mut agents = Vec::new();
-    for (i, a) in arr_or_empty(v, "agents").iter().enumerate() {
-        let t = string(a, "type")?;
-        let agent_type = AgentType::from_name(&t).ok_or_else(|| CaseError(format!("agents[{i}].type: unknown {t}")))?;
-        let mut keyframes = Vec::new();
-        for (j, k) in arr(a, "keyframes_2hz")?.iter().enumerate() {
-            if k.is_null() {
-                keyframes.push(None);
-            } else {
-                let r = row::<5>(k, &format!("agents[{i}].keyframes_2hz[{j}]"))?;
-                keyframes.push(Some(AgentKeyframe { x: r[0], y: r[1], heading: r[2], vx: r[3], vy: r[4] }));
-            }
+#[derive(Deserialize)]
+struct RawPoses {
+    poses: Vec<Row<3>>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawPastState {
+    t: f64,
+    x: f64,
+    y: f64,
+    heading: f64,
+    vx: Option<f64>,
+    vy: Option<f64>,
+    ax: Option<f64>,
+    ay: Option<f64>,
+}
+
+/// `{"keyframes_2hz": [...]}` (EPDMS cases) or a bare list of keyframes (PDM-Closed cases write `[]`); each
+/// keyframe a list of `[lane_connector_id, is_red]`.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum RawTrafficLights {
+    Keyed { keyframes_2hz: Vec<Vec<(Id, Red)>> },
+    Bare(Vec<Vec<(Id, Red)>>),
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawLaneGraph {
+    #[serde(default)]
+    lanes: Vec<RawLane>,
+    #[serde(default)]
+    roadblocks: Vec<RawRoadblock>,
+    #[serde(default)]
+    intersections: Vec<RawArea>,
+    #[serde(default)]
+    carpark_areas: Vec<RawArea>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawLane {
+    id: Id,
+    layer: Named<MapLayer>,
+    roadblock_id: Id,
+    speed_limit_mps: Option<f64>,
+    #[serde(default)]
+    polygon: Vec<Row<2>>,
+    #[serde(default)]
+    baseline_path: Vec<Row<3>>,
+    #[serde(default)]
+    incoming: Vec<Id>,
+    #[serde(default)]
+    outgoing: Vec<Id>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawRoadblock {
+    id: Id,
+    layer: Named<MapLayer>,
+    #[serde(default)]
+    polygon: Vec<Row<2>>,
+    #[serde(default)]
+    lane_ids: Vec<Id>,
+    #[serde(default)]
+    incoming: Vec<Id>,
+    #[serde(default)]
+    outgoing: Vec<Id>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawArea {
+    id: Id,
+    #[serde(default)]
+    polygon: Vec<Row<2>>,
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// Leaf types.
+
+/// An id: NAVSIM writes map ids as strings, some exporters as numbers.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum Id {
+    Text(String),
+    Number(serde_json::Number),
+}
+
+impl From<Id> for String {
+    fn from(id: Id) -> Self {
+        match id {
+            Id::Text(s) => s,
+            Id::Number(n) => n.to_string(),
         }
-        let _ = AGENT_KEYFRAMES;
-        agents.push(Agent {
-            token: string(a, "token")?,
-            agent_type,
-            length: num(a, "length")?,
-            width: num(a, "width")?,
-            height: num_or(a, "height", 0.0)?,
-            keyframes,
-        });
     }
-    let is_closed_case = v.get("pdm_closed").is_some_and(|x| !x.is_null());
-    let reference = match v.get("reference_trajectory") {
-        Some(rt) if rt.is_object() => Some(ReferenceTrajectory {
-            states: rows::<4>(arr(rt, "states_10hz")?, "reference_trajectory.states_10hz")?,
-            replace_first_with_ego: !is_closed_case,
-        }),
-        _ => None,
-    };
-    let t = v.get("trajectory").ok_or_else(|| CaseError("trajectory: missing".into()))?;
-    let poses: Vec<Pose> = rows::<3>(arr(t, "poses")?, "trajectory.poses")?;
-    let epdms = epdms_inputs(v)?;
-    Ok((ScoringScene { ego, polygons, lane_graph, route, agents, reference, epdms }, Trajectory { poses }))
 }
 
-/// The NAVSIM v2 fields (`EPDMS.md`); every one is optional, so a v1 case stays valid.
-fn epdms_inputs(v: &Value) -> Result<EpdmsInputs, CaseError> {
-    let scene_type = match v.get("scene_type") {
-        None | Some(Value::Null) => SceneType::Original,
-        Some(_) => {
-            let s = string(v, "scene_type")?;
-            SceneType::from_name(&s).ok_or_else(|| CaseError(format!("scene_type: unknown {s}")))?
-        }
-    };
-    let mut past_states = Vec::new();
-    for (i, p) in arr_or_empty(v, "ego_past_states").iter().enumerate() {
-        let f = |name: &str| num(p, name).map_err(|e| CaseError(format!("ego_past_states[{i}].{}", e.0)));
-        let zero = |name: &str| num_or(p, name, 0.0).map_err(|e| CaseError(format!("ego_past_states[{i}].{}", e.0)));
-        past_states.push(PastEgoState {
-            t: f("t")?,
-            x: f("x")?,
-            y: f("y")?,
-            heading: f("heading")?,
-            vx: zero("vx")?,
-            vy: zero("vy")?,
-            ax: zero("ax")?,
-            ay: zero("ay")?,
-        });
-    }
-    let human_trajectory = match v.get("human_trajectory") {
-        Some(h) if h.is_object() => Some(Trajectory { poses: rows::<3>(arr(h, "poses")?, "human_trajectory.poses")? }),
-        _ => None,
-    };
-    let mut traffic_lights = Vec::new();
-    // `{"keyframes_2hz": [...]}` (EPDMS cases) or a bare list of keyframes (PDM-Closed cases: `[]`)
-    let keyframes: &[Value] = match v.get("traffic_lights") {
-        None | Some(Value::Null) => &[],
-        Some(Value::Array(a)) => a,
-        Some(tl) => arr(tl, "keyframes_2hz").map_err(|e| CaseError(format!("traffic_lights.{}", e.0)))?,
-    };
-    {
-        for (k, frame) in keyframes.iter().enumerate() {
-            let what = format!("traffic_lights.keyframes_2hz[{k}]");
-            let entries = frame.as_array().ok_or_else(|| CaseError(format!("{what}: not an array")))?;
-            let mut statuses = Vec::with_capacity(entries.len());
-            for (j, e) in entries.iter().enumerate() {
-                let pair = e.as_array().filter(|a| a.len() == 2);
-                let Some([id, red]) = pair.map(|a| [&a[0], &a[1]]) else {
-                    return err(format!("{what}[{j}]: needs [lane_connector_id, is_red]"));
-                };
-                let lane_connector_id = match id {
-                    Value::String(s) => s.clone(),
-                    Value::Number(n) => n.to_string(),
-                    _ => return err(format!("{what}[{j}][0]: not a lane connector id")),
-                };
-                let is_red = match red {
-                    Value::Bool(b) => *b,
-                    Value::Number(n) if n.as_f64() == Some(0.0) || n.as_f64() == Some(1.0) => n.as_f64() == Some(1.0),
-                    _ => return err(format!("{what}[{j}][1]: not a boolean")),
-                };
-                statuses.push(TrafficLightStatus { lane_connector_id, is_red });
-            }
-            traffic_lights.push(statuses);
-        }
-    }
-    let frame = match (v.get("log_name"), v.get("start_time_s")) {
-        (Some(Value::String(log)), Some(_)) => Some(FrameId {
-            token: v.get("token").and_then(Value::as_str).unwrap_or_default().to_string(),
-            log_name: log.clone(),
-            start_time_s: num(v, "start_time_s")?,
-        }),
-        _ => None,
-    };
-    Ok(EpdmsInputs { scene_type, past_states, human_trajectory, traffic_lights, frame })
+fn ids(v: Vec<Id>) -> Vec<String> {
+    v.into_iter().map(String::from).collect()
 }
 
-fn lane_graph(g: &Value) -> Result<LaneGraph, CaseError> {
-    let mut lanes = Vec::new();
-    for (i, l) in arr_or_empty(g, "lanes").iter().enumerate() {
-        lanes.push(GraphLane {
-            id: string(l, "id")?,
-            layer: layer(l, "layer")?,
-            roadblock_id: string(l, "roadblock_id")?,
-            speed_limit_mps: l.get("speed_limit_mps").and_then(Value::as_f64),
-            polygon: rows::<2>(arr_or_empty(l, "polygon"), &format!("lane_graph.lanes[{i}].polygon"))?,
-            baseline_path: rows::<3>(
-                arr_or_empty(l, "baseline_path"),
-                &format!("lane_graph.lanes[{i}].baseline_path"),
-            )?,
-            incoming: strings(l, "incoming"),
-            outgoing: strings(l, "outgoing"),
-        });
+/// A row of at least `N` numbers (extra columns are not read).
+struct Row<const N: usize>([f64; N]);
+
+impl<'de, const N: usize> Deserialize<'de> for Row<N> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let v = Vec::<f64>::deserialize(d)?;
+        let Some(head) = v.get(..N) else {
+            return Err(serde::de::Error::custom(format!("needs {N} numbers, has {}", v.len())));
+        };
+        let mut out = [0.0; N];
+        out.copy_from_slice(head);
+        Ok(Self(out))
     }
-    let mut roadblocks = Vec::new();
-    for (i, b) in arr_or_empty(g, "roadblocks").iter().enumerate() {
-        roadblocks.push(GraphRoadblock {
-            id: string(b, "id")?,
-            layer: layer(b, "layer")?,
-            polygon: rows::<2>(arr_or_empty(b, "polygon"), &format!("lane_graph.roadblocks[{i}].polygon"))?,
-            lane_ids: strings(b, "lane_ids"),
-            incoming: strings(b, "incoming"),
-            outgoing: strings(b, "outgoing"),
-        });
+}
+
+fn rows<const N: usize>(v: Vec<Row<N>>) -> Vec<[f64; N]> {
+    v.into_iter().map(|r| r.0).collect()
+}
+
+/// A domain enum written by its NAVSIM name (`LANE`, `VEHICLE`, `ORIGINAL`).
+struct Named<T>(T);
+
+/// The enums a case names.
+trait FromName: Sized {
+    const WHAT: &'static str;
+    fn from_name(name: &str) -> Option<Self>;
+}
+
+impl FromName for MapLayer {
+    const WHAT: &'static str = "map layer";
+    fn from_name(name: &str) -> Option<Self> {
+        MapLayer::from_name(name)
     }
-    let areas = |field: &str| -> Result<Vec<GraphArea>, CaseError> {
-        arr_or_empty(g, field)
-            .iter()
-            .enumerate()
-            .map(|(i, a)| {
-                Ok(GraphArea {
-                    id: string(a, "id")?,
-                    polygon: rows::<2>(arr_or_empty(a, "polygon"), &format!("lane_graph.{field}[{i}]"))?,
-                })
+}
+
+impl FromName for AgentType {
+    const WHAT: &'static str = "agent type";
+    fn from_name(name: &str) -> Option<Self> {
+        AgentType::from_name(name)
+    }
+}
+
+impl FromName for SceneType {
+    const WHAT: &'static str = "scene type";
+    fn from_name(name: &str) -> Option<Self> {
+        SceneType::from_name(name)
+    }
+}
+
+impl<'de, T: FromName> Deserialize<'de> for Named<T> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        T::from_name(&s).map(Named).ok_or_else(|| serde::de::Error::custom(format!("unknown {} {s:?}", T::WHAT)))
+    }
+}
+
+/// A traffic light's state: a boolean, or 0/1.
+struct Red(bool);
+
+impl<'de> Deserialize<'de> for Red {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Flag {
+            Bool(bool),
+            Number(f64),
+        }
+        match Flag::deserialize(d)? {
+            Flag::Bool(b) => Ok(Red(b)),
+            Flag::Number(n) if n == 0.0 || n == 1.0 => Ok(Red(n == 1.0)),
+            Flag::Number(n) => Err(serde::de::Error::custom(format!("is_red must be a boolean (or 0/1), got {n}"))),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------------
+// Into the domain.
+
+impl RawCase {
+    fn into_case(self) -> Case {
+        let e = self.ego_initial_state;
+        let zero = |v: Option<f64>| v.unwrap_or(0.0);
+        let ego = EgoState {
+            x: e.x,
+            y: e.y,
+            heading: e.heading,
+            vx: zero(e.vx),
+            vy: zero(e.vy),
+            ax: zero(e.ax),
+            ay: zero(e.ay),
+            steering_angle: zero(e.steering_angle),
+            steering_rate: zero(e.steering_rate),
+            angular_velocity: zero(e.angular_velocity),
+            angular_acceleration: zero(e.angular_acceleration),
+        };
+        let map = self.map.unwrap_or_default();
+        let polygons = map
+            .polygons
+            .into_iter()
+            .map(|p| MapPolygon { token: p.token.into(), layer: p.layer.0, exterior: rows(p.polygon) })
+            .collect();
+        let r = self.route.unwrap_or_default();
+        let route = Route {
+            centerline: rows(r.centerline),
+            route_lane_ids: ids(r.route_lane_ids),
+            speed_limit_mps: r.speed_limit_mps,
+            roadblock_ids: ids(r.roadblock_ids),
+        };
+        let agents = self
+            .agents
+            .into_iter()
+            .map(|a| Agent {
+                token: a.token.into(),
+                agent_type: a.agent_type.0,
+                length: a.length,
+                width: a.width,
+                height: zero(a.height),
+                keyframes: a
+                    .keyframes_2hz
+                    .into_iter()
+                    .map(|k| k.map(|Row([x, y, heading, vx, vy])| AgentKeyframe { x, y, heading, vx, vy }))
+                    .collect(),
             })
-            .collect()
-    };
-    Ok(LaneGraph { lanes, roadblocks, intersections: areas("intersections")?, carpark_areas: areas("carpark_areas")? })
+            .collect();
+        let reference = self.reference_trajectory.map(|rt| ReferenceTrajectory {
+            states: rows(rt.states_10hz),
+            replace_first_with_ego: self.pdm_closed.is_none(),
+        });
+        let past_states = self
+            .ego_past_states
+            .into_iter()
+            .map(|p| PastEgoState {
+                t: p.t,
+                x: p.x,
+                y: p.y,
+                heading: p.heading,
+                vx: zero(p.vx),
+                vy: zero(p.vy),
+                ax: zero(p.ax),
+                ay: zero(p.ay),
+            })
+            .collect();
+        let keyframes = match self.traffic_lights {
+            None => Vec::new(),
+            Some(RawTrafficLights::Keyed { keyframes_2hz: k } | RawTrafficLights::Bare(k)) => k,
+        };
+        let traffic_lights = keyframes
+            .into_iter()
+            .map(|frame| {
+                frame
+                    .into_iter()
+                    .map(|(id, red)| TrafficLightStatus { lane_connector_id: id.into(), is_red: red.0 })
+                    .collect()
+            })
+            .collect();
+        let frame = match (self.log_name, self.start_time_s) {
+            (Some(log_name), Some(start_time_s)) => {
+                Some(FrameId { token: self.token.map(String::from).unwrap_or_default(), log_name, start_time_s })
+            }
+            _ => None,
+        };
+        let epdms = EpdmsInputs {
+            scene_type: self.scene_type.map(|s| s.0).unwrap_or_default(),
+            past_states,
+            human_trajectory: self.human_trajectory.map(|h| Trajectory { poses: rows(h.poses) }),
+            traffic_lights,
+            frame,
+        };
+        let scene = ScoringScene {
+            ego,
+            polygons,
+            lane_graph: map.lane_graph.map(RawLaneGraph::into_graph),
+            route,
+            agents,
+            reference,
+            epdms,
+        };
+        Case { scene, trajectory: self.trajectory.map(|t| Trajectory { poses: rows(t.poses) }) }
+    }
+}
+
+impl RawLaneGraph {
+    fn into_graph(self) -> LaneGraph {
+        let areas = |v: Vec<RawArea>| -> Vec<GraphArea> {
+            v.into_iter().map(|a| GraphArea { id: a.id.into(), polygon: rows(a.polygon) }).collect()
+        };
+        LaneGraph {
+            lanes: self
+                .lanes
+                .into_iter()
+                .map(|l| GraphLane {
+                    id: l.id.into(),
+                    layer: l.layer.0,
+                    roadblock_id: l.roadblock_id.into(),
+                    speed_limit_mps: l.speed_limit_mps,
+                    polygon: rows(l.polygon),
+                    baseline_path: rows(l.baseline_path),
+                    incoming: ids(l.incoming),
+                    outgoing: ids(l.outgoing),
+                })
+                .collect(),
+            roadblocks: self
+                .roadblocks
+                .into_iter()
+                .map(|b| GraphRoadblock {
+                    id: b.id.into(),
+                    layer: b.layer.0,
+                    polygon: rows(b.polygon),
+                    lane_ids: ids(b.lane_ids),
+                    incoming: ids(b.incoming),
+                    outgoing: ids(b.outgoing),
+                })
+                .collect(),
+            intersections: areas(self.intersections),
+            carpark_areas: areas(self.carpark_areas),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = r#"{"ego_initial_state": {"x": 0, "y": 0, "heading": 0},
+        "trajectory": {"poses": [[1, 0, 0]]}}"#;
+
+    fn error(text: &str) -> String {
+        parse(text).unwrap_err().0
+    }
+
+    #[test]
+    fn a_minimal_case_loads_with_defaults() {
+        let (scene, plan) = from_str(MINIMAL).unwrap();
+        assert_eq!(plan.poses, vec![[1.0, 0.0, 0.0]]);
+        assert!(scene.polygons.is_empty() && scene.agents.is_empty() && scene.reference.is_none());
+        assert_eq!(scene.route.speed_limit_mps, None);
+    }
+
+    #[test]
+    fn a_planning_case_needs_no_trajectory() {
+        let case = parse(r#"{"ego_initial_state": {"x": 1, "y": 2, "heading": 0}}"#).unwrap();
+        assert!(case.trajectory.is_none());
+        assert_eq!(case.scene.ego.y, 2.0);
+        let e = from_str(r#"{"ego_initial_state": {"x": 1, "y": 2, "heading": 0}}"#).unwrap_err().0;
+        assert!(e.starts_with("trajectory: missing"), "{e}");
+    }
+
+    #[test]
+    fn every_bad_field_is_named() {
+        let with = |extra: &str| format!(r#"{{"ego_initial_state": {{"x": 0, "y": 0, "heading": 0}}, {extra}}}"#);
+        let cases = [
+            (with(r#""route": {"speed_limit_mps": "fast"}"#), "route.speed_limit_mps: invalid type: string"),
+            (with(r#""route": {"centerline": [[0, 0]]}"#), "route.centerline[0]: needs 3 numbers, has 2"),
+            (
+                with(r#""map": {"polygons": [{"token": "a", "layer": "LANES", "polygon": []}]}"#),
+                "map.polygons[0].layer: unknown map layer \"LANES\"",
+            ),
+            (
+                with(r#""agents": [{"token": "a", "type": "CAR", "length": 1, "width": 1, "keyframes_2hz": []}]}"#),
+                "agents[0].type: unknown agent type \"CAR\"",
+            ),
+            (with(r#""scene_type": "REAL""#), "scene_type: unknown scene type \"REAL\""),
+            (with(r#""ego_past_states": [{"t": 0, "x": 0, "y": 0}]"#), "ego_past_states[0]: missing field `heading`"),
+            (with(r#""trajectory": {"poses": [[0, 0, "north"]]}"#), "trajectory.poses[0][2]: invalid type: string"),
+        ];
+        for (text, want) in cases {
+            let e = error(&text);
+            assert!(e.starts_with(want), "{text}\n  got {e}\n  want {want}");
+        }
+        assert!(error(r#"{"ego_initial_state": {"x": 0, "y": 0}}"#).starts_with("ego_initial_state: missing field"));
+        assert!(error(r#"{"ego_initial_state": {"x": 0, "y": 0, "heading": 0, "vX": 1}}"#).contains("unknown field"));
+        assert!(error(&format!("{MINIMAL} trailing")).starts_with("JSON: trailing characters"));
+        assert!(error("[1, 2]").contains("invalid type"), "{}", error("[1, 2]"));
+    }
+
+    #[test]
+    fn ids_may_be_numbers_and_lights_booleans_or_bits() {
+        let text = r#"{"ego_initial_state": {"x": 0, "y": 0, "heading": 0},
+            "route": {"route_lane_ids": ["a", 7], "speed_limit_mps": null},
+            "traffic_lights": {"keyframes_2hz": [[["lc", true], [12, 0]]]}}"#;
+        let scene = parse(text).unwrap().scene;
+        assert_eq!(scene.route.route_lane_ids, ["a", "7"]);
+        let lights = &scene.epdms.traffic_lights[0];
+        assert_eq!((lights[0].lane_connector_id.as_str(), lights[0].is_red), ("lc", true));
+        assert_eq!((lights[1].lane_connector_id.as_str(), lights[1].is_red), ("12", false));
+        let bare = r#"{"ego_initial_state": {"x": 0, "y": 0, "heading": 0}, "traffic_lights": []}"#;
+        assert!(parse(bare).unwrap().scene.epdms.traffic_lights.is_empty());
+        let bad = r#"{"ego_initial_state": {"x": 0, "y": 0, "heading": 0}, "traffic_lights": [[["lc", 2]]]}"#;
+        assert!(error(bad).starts_with("traffic_lights"), "{}", error(bad));
+    }
 }

@@ -9,7 +9,7 @@
 //! 3. both scored on the simulated states ([`scoring`]) against the ground-truth observation (2 Hz → 10 Hz,
 //!    [`observation`]), the centerline ([`path`]) and the drivable map; the plan's sub-scores are returned.
 //!
-//! Spec: `shared/specs/pdms.md`; PDM-Closed: `shared/pdms/PDM_CLOSED.md`.
+//! The reference cases, scored by NAVSIM's own Python, and their format: `tests/data/pdms/`.
 //!
 //! NAVSIM behaviours reproduced on purpose (each verified against the shared cases):
 //! - the LQR's velocity fit uses NAVSIM's `_make_banded_difference_matrix`, whose second slice assignment
