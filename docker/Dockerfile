@@ -7,7 +7,7 @@ FROM rust:1.95-bookworm AS build
 # nasm: libjpeg-turbo's SIMD JPEG decoder (mozjpeg-sys), as .ci/run installs it.
 RUN apt-get update && apt-get install -y --no-install-recommends nasm && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
-# Dependencies first, so that code changes do not rebuild the ~250 crates.
+# Dependencies first, so that code changes do not rebuild the ~290 crates.
 COPY Cargo.toml Cargo.lock build.rs ./
 COPY proto proto
 RUN mkdir -p src benches && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \

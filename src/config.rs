@@ -52,11 +52,11 @@ pub struct ServeConfig {
     pub max_request_bytes: usize,
 
     /// Most LiDAR points accepted in one sweep.
-    #[arg(long, env = "DRAMA_MAX_LIDAR_POINTS", default_value_t = 1_000_000)]
+    #[arg(long, env = "DRAMA_MAX_LIDAR_POINTS", default_value_t = crate::features::DEFAULT_MAX_LIDAR_POINTS)]
     pub max_lidar_points: usize,
 
     /// Most pixels accepted in one decoded camera image (guards against decompression bombs).
-    #[arg(long, env = "DRAMA_MAX_IMAGE_PIXELS", default_value_t = 4096 * 4096)]
+    #[arg(long, env = "DRAMA_MAX_IMAGE_PIXELS", default_value_t = crate::features::DEFAULT_MAX_IMAGE_PIXELS)]
     pub max_image_pixels: usize,
 
     /// Most camera images in one scene.

@@ -53,9 +53,9 @@ pub struct Limits {
 impl Default for Limits {
     fn default() -> Self {
         Self {
-            max_lidar_points: 1_000_000,
+            max_lidar_points: crate::features::DEFAULT_MAX_LIDAR_POINTS,
             max_cameras: 8,
-            max_image_pixels: 4096 * 4096,
+            max_image_pixels: crate::features::DEFAULT_MAX_IMAGE_PIXELS,
             max_agents: 2_000,
             max_polygons: 20_000,
             max_batch_items: 256,

@@ -27,7 +27,7 @@ impl SynthOptions {
         Self { jpeg_quality: 90, noise: 32, lidar_points: 100_000 }
     }
 
-    /// A small but complete bundle (~100 KB JPEGs, 30k points) for example files and tests.
+    /// A small but complete bundle (~55 KB JPEGs, 30k points) for example files and tests.
     pub fn compact() -> Self {
         Self { jpeg_quality: 75, noise: 2, lidar_points: 30_000 }
     }

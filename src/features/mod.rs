@@ -55,6 +55,12 @@ pub const LIDAR_SIZE: usize = 256;
 /// Length of the status feature.
 pub const STATUS_LEN: usize = 8;
 
+/// The default of `--max-lidar-points` (a nuPlan merged sweep has ~100k-200k points).
+pub const DEFAULT_MAX_LIDAR_POINTS: usize = 1_000_000;
+
+/// The default of `--max-image-pixels` (a 4096 × 4096 image).
+pub const DEFAULT_MAX_IMAGE_PIXELS: usize = 4096 * 4096;
+
 /// What the feature builder accepts and how it builds; `Default` is NAVSIM's TransFuser configuration with the
 /// strict input policy.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -68,10 +74,10 @@ pub struct FeatureConfig {
     /// Use an empty raster when the scene has no LiDAR sweep instead of rejecting it; listed in
     /// [`Features::degraded`]. Default false.
     pub allow_missing_lidar: bool,
-    /// Most points a sweep may have. Default 1,000,000 (a nuPlan merged sweep has ~100k-200k).
+    /// Most points a sweep may have. Default [`DEFAULT_MAX_LIDAR_POINTS`].
     pub max_lidar_points: usize,
     /// Most pixels one camera image may have, checked from the image header before decoding (guards against
-    /// decompression bombs). Default 4096 × 3072.
+    /// decompression bombs). Default [`DEFAULT_MAX_IMAGE_PIXELS`].
     pub max_image_pixels: usize,
 }
 
@@ -81,8 +87,8 @@ impl Default for FeatureConfig {
             lidar_ground_plane: false,
             allow_missing_cameras: false,
             allow_missing_lidar: false,
-            max_lidar_points: 1_000_000,
-            max_image_pixels: 4096 * 3072,
+            max_lidar_points: DEFAULT_MAX_LIDAR_POINTS,
+            max_image_pixels: DEFAULT_MAX_IMAGE_PIXELS,
         }
     }
 }
