@@ -130,7 +130,7 @@ fn plan_case(case: &std::path::Path, planner: Option<&str>) -> anyhow::Result<Ex
             println!("{}", serde_json::to_string_pretty(&p)?);
             Ok(ExitCode::SUCCESS)
         }
-        Err(e) => print_error(serve::scoring::error(e)),
+        Err(e) => print_error(serve::service::score::error(e)),
     }
 }
 
@@ -142,7 +142,7 @@ fn score_case(case: &std::path::Path, debug: bool) -> anyhow::Result<ExitCode> {
             println!("{}", serde_json::to_string_pretty(&v)?);
             Ok(ExitCode::SUCCESS)
         }
-        Err(e) => print_error(serve::scoring::error(e)),
+        Err(e) => print_error(serve::service::score::error(e)),
     }
 }
 

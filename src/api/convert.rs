@@ -15,7 +15,7 @@ use crate::pdm::{Metric, epdms::NavsimVersion};
 use crate::planner::PlannerNeeds;
 use crate::scene::{
     Violations,
-    scoring::{
+    context::{
         AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, EpdmsInputs, FrameId, GraphArea, GraphLane,
         GraphRoadblock, LaneGraph, MapLayer, MapPolygon, PLAN_POSES, PastEgoState, Pose, PreviousFrame,
         ReferenceTrajectory, Route, SceneType, ScoringScene, TRAFFIC_LIGHT_KEYFRAMES, TrafficLightStatus, Trajectory,

@@ -8,7 +8,7 @@ use crate::{
     pdm::epdms::NavsimVersion,
     scene::{
         Violations,
-        scoring::{AgentType, MapLayer, SceneType},
+        context::{AgentType, MapLayer, SceneType},
         sensors::{CameraId, DrivingCommand, ImageEncoding},
     },
 };

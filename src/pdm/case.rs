@@ -13,7 +13,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Deserializer, de::IgnoredAny};
 
-use crate::scene::scoring::{
+use crate::scene::context::{
     Agent, AgentKeyframe, AgentType, EgoState, EpdmsInputs, FrameId, GraphArea, GraphLane, GraphRoadblock, LaneGraph,
     MapLayer, MapPolygon, PastEgoState, ReferenceTrajectory, Route, SceneType, ScoringScene, TrafficLightStatus,
     Trajectory,

@@ -37,7 +37,7 @@ pub mod validate;
 #[cfg(test)]
 mod tests;
 
-use crate::scene::scoring::{EgoState, ScoringScene, Trajectory};
+use crate::scene::context::{EgoState, ScoringScene, Trajectory};
 use geometry::P2;
 use observation::Observation;
 use observation::occupancy::DrivableMap;

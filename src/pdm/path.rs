@@ -4,7 +4,7 @@
 
 use super::geometry::P2;
 use super::util::{normalize_angle, unwrap};
-use crate::scene::scoring::Pose;
+use crate::scene::context::Pose;
 
 /// Mirrors `navsim/.../utils/pdm_path.py: PDMPath`.
 #[derive(Debug, Clone)]

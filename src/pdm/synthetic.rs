@@ -1,7 +1,7 @@
 //! A synthetic dense scene, the worst case PDM-Closed meets in a city: what its warm-up plans (so the first
 //! request does not pay for cold caches), what `drama bench pdm` times, and what the tests load-test with.
 
-use crate::scene::scoring::{
+use crate::scene::context::{
     AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, MapLayer, MapPolygon, Pose, ReferenceTrajectory, Route,
     ScoringScene, Trajectory,
 };

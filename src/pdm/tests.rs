@@ -249,7 +249,7 @@ fn pdm_closed_cases() {
         }
         let mut no_ref = scene.clone();
         no_ref.reference = None;
-        let ours_plan = crate::scene::scoring::Trajectory { poses: p.poses.clone() };
+        let ours_plan = crate::scene::context::Trajectory { poses: p.poses.clone() };
         match score(&no_ref, &ours_plan) {
             Ok(r) => {
                 fails.extend(check_expected(&format!("{name} (PDM-Closed reference)"), &r, &v["expected"]));
@@ -280,7 +280,7 @@ fn missing_reference_uses_pdm_closed() {
     }
 }
 
-fn sample_scene() -> (crate::scene::scoring::ScoringScene, crate::scene::scoring::Trajectory) {
+fn sample_scene() -> (crate::scene::context::ScoringScene, crate::scene::context::Trajectory) {
     case::load(format!("{}/tests/data/pdms/cases/col_static_cone.json", env!("CARGO_MANIFEST_DIR"))).unwrap()
 }
 
@@ -342,7 +342,7 @@ fn validation_names_fields() {
 #[test]
 fn hostile_inputs_never_panic() {
     let (scene, plan) = sample_scene();
-    let mut variants: Vec<(crate::scene::scoring::ScoringScene, crate::scene::scoring::Trajectory)> = Vec::new();
+    let mut variants: Vec<(crate::scene::context::ScoringScene, crate::scene::context::Trajectory)> = Vec::new();
     let mut s = scene.clone();
     s.polygons.clear();
     variants.push((s, plan.clone()));
@@ -362,7 +362,7 @@ fn hostile_inputs_never_panic() {
     s.ego.x = 1e7;
     variants.push((s, Trajectory { poses: vec![[0.0; 3]; 8] }));
     let mut s = scene.clone();
-    s.lane_graph = Some(crate::scene::scoring::LaneGraph::default());
+    s.lane_graph = Some(crate::scene::context::LaneGraph::default());
     s.route.roadblock_ids = vec!["nope".into()];
     s.reference = None;
     variants.push((s, plan.clone()));
@@ -413,7 +413,7 @@ fn intersection_area_of_non_convex_polygons() {
     assert_eq!(tris.len(), 4);
 }
 
-fn bare_closed_scene(file: &str) -> crate::scene::scoring::ScoringScene {
+fn bare_closed_scene(file: &str) -> crate::scene::context::ScoringScene {
     let f = format!("{}/tests/data/pdms/pdm-closed-cases/{file}", env!("CARGO_MANIFEST_DIR"));
     let (mut s, _) = case::load(f).unwrap();
     s.route.centerline.clear();
@@ -482,9 +482,9 @@ fn grid_index_matches_brute_force() {
             [10.0 * a.cos() + 0.3 * (5.0 * a).sin(), 7.0 * a.sin()]
         })
         .collect();
-    let m = observation::occupancy::DrivableMap::new(&[crate::scene::scoring::MapPolygon {
+    let m = observation::occupancy::DrivableMap::new(&[crate::scene::context::MapPolygon {
         token: "r".into(),
-        layer: crate::scene::scoring::MapLayer::Roadblock,
+        layer: crate::scene::context::MapLayer::Roadblock,
         exterior: ring.clone(),
     }]);
     for _ in 0..5000 {

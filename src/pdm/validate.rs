@@ -1,7 +1,7 @@
 //! Semantic checks of scoring input before any work, reported as [`FieldViolation`]s with paths relative
 //! to the scoring message (`polygons[3].exterior`, `agents[2].keyframes`, `trajectory.poses`).
 
-use crate::scene::scoring::{AGENT_KEYFRAMES, MapLayer, PLAN_POSES, ScoringScene, TRAFFIC_LIGHT_KEYFRAMES, Trajectory};
+use crate::scene::context::{AGENT_KEYFRAMES, MapLayer, PLAN_POSES, ScoringScene, TRAFFIC_LIGHT_KEYFRAMES, Trajectory};
 use crate::scene::validation::ranges::{
     MAX_ACCEL_MPS2, MAX_ANGLE_RAD, MAX_ANGULAR_RATE, MAX_COORD_M, MAX_PLAN_COORD_M, MAX_SIZE_M, MAX_SPEED_MPS,
 };

@@ -1,7 +1,7 @@
 //! NAVSIM's `ConstantVelocityAgent`: keep the current speed and heading.
 
 use super::{PlanError, PlanInput, Planner, PlannerInfo, PlannerNeeds};
-use crate::scene::scoring::{PLAN_INTERVAL_S, PLAN_POSES, Trajectory};
+use crate::scene::context::{PLAN_INTERVAL_S, PLAN_POSES, Trajectory};
 
 /// Drives straight ahead at the current speed: pose k is at x = speed · 0.5 s · (k + 1), y = 0, heading 0, as
 /// NAVSIM's `constant_velocity_agent.py` computes it (speed = the norm of the ego-frame velocity).

@@ -11,7 +11,7 @@ use crate::{
     features::{CAMERA_HEIGHT, CAMERA_WIDTH, LIDAR_SIZE, STATUS_LEN},
     model::{BatchNormMode, ConvBackend, DramaModel, ModelConfig, Precision, weights},
     scene::{
-        scoring::{PLAN_POSES, Trajectory},
+        context::{PLAN_POSES, Trajectory},
         sensors::{DrivingCommand, EgoStatus},
     },
 };

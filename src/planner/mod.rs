@@ -9,7 +9,7 @@ use std::{collections::BTreeMap, sync::Arc};
 
 use crate::features::Features;
 use crate::scene::{
-    scoring::{ScoringScene, Trajectory},
+    context::{ScoringScene, Trajectory},
     sensors::EgoStatus,
 };
 

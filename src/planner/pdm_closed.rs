@@ -4,7 +4,7 @@
 use super::{PlanError, PlanInput, Planner, PlannerInfo, PlannerNeeds};
 use crate::{
     pdm::{self, PdmError},
-    scene::scoring::Trajectory,
+    scene::context::Trajectory,
 };
 
 /// The PDM-Closed planner (rule-based; needs `scene.scoring`).

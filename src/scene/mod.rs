@@ -3,7 +3,7 @@
 //! One place for what a scene *is*; the wire format lives in `api`, the checks that need decoding or geometry
 //! live with the code that does that work, and all of them report [`FieldViolation`]s.
 
-pub mod scoring;
+pub mod context;
 pub mod sensors;
 pub mod validation;
 

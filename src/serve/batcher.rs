@@ -23,7 +23,7 @@ use super::{
 };
 use crate::{
     planner::{PlanError, PlanInput, Planner},
-    scene::scoring::Trajectory,
+    scene::context::Trajectory,
 };
 
 /// Sizing of one planner pool.

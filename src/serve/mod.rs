@@ -9,7 +9,6 @@ pub mod grpc;
 pub mod grpc_edge;
 pub mod http;
 pub mod metrics;
-pub mod scoring;
 pub mod server;
 pub mod service;
 pub mod shutdown;

@@ -87,7 +87,7 @@ pub fn run(cases_dir: &Path, iterations: usize) -> Value {
     dense_v2.epdms.human_trajectory = Some(dense_plan.clone());
     dense_v2.epdms.past_states = [-1.5, -1.0, -0.5]
         .iter()
-        .map(|&t| crate::scene::scoring::PastEgoState {
+        .map(|&t| crate::scene::context::PastEgoState {
             t,
             x: dense.ego.x + dense.ego.vx * t,
             y: dense.ego.y,

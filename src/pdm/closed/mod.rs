@@ -19,7 +19,7 @@ use super::path::PdmPath;
 use super::scoring::{ProposalScore, score_proposals};
 use super::simulation::simulate;
 use super::{HALF_LENGTH, HALF_WIDTH, PdmError, REAR_AXLE_TO_CENTER, StateArray, box_corners, ego_state_array};
-use crate::scene::scoring::{Pose, ScoringScene};
+use crate::scene::context::{Pose, ScoringScene};
 use generator::{Generator, PROPOSAL_STEPS, SPEED_FRACTIONS, TRAJECTORY_STEPS};
 
 /// NAVSIM's map radius (m).
@@ -67,7 +67,7 @@ pub struct PdmClosedDebug {
     /// Centerline.
     pub centerline: Vec<Pose>,
     /// Drivable map polygons (token, layer name).
-    pub polygons: Vec<crate::scene::scoring::MapPolygon>,
+    pub polygons: Vec<crate::scene::context::MapPolygon>,
     /// Target speeds.
     pub target_speeds_mps: [f64; 5],
     /// Proposal scores.
@@ -100,7 +100,7 @@ struct MapSetup {
     starting_lane: Option<String>,
     speed_limit: Option<f64>,
     centerline: Vec<Pose>,
-    polygons: Vec<crate::scene::scoring::MapPolygon>,
+    polygons: Vec<crate::scene::context::MapPolygon>,
 }
 
 fn ego_center(scene: &ScoringScene) -> [f64; 2] {

@@ -9,7 +9,7 @@ use crate::pdm::geometry::{
     polygons_intersect,
 };
 use crate::pdm::util::normalize_angle;
-use crate::scene::scoring::{GraphLane, GraphRoadblock, LaneGraph, MapLayer, MapPolygon, Pose};
+use crate::scene::context::{GraphLane, GraphRoadblock, LaneGraph, MapLayer, MapPolygon, Pose};
 use std::collections::{HashMap, VecDeque};
 
 /// Id lookups over a lane graph (the parts of nuPlan's map API PDM-Closed uses).

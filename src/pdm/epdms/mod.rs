@@ -26,7 +26,7 @@ use super::scoring::comfort::{ExtendedComfort, extended_comfort};
 use super::scoring::epdms::{EpdmsProposalScore, ScoringInputs, WEIGHTS, score_proposals, weighted_average};
 use super::simulation::resample::{history_states, plan_reference};
 use super::{PdmError, Prepared, START_TIME_US, StateArray, ego_state_array, simulation, validate};
-use crate::scene::scoring::{FrameId, PreviousFrame, SceneType, ScoringScene, Trajectory};
+use crate::scene::context::{FrameId, PreviousFrame, SceneType, ScoringScene, Trajectory};
 
 /// Frames of one log at most this far apart (s) are adjacent (`infer_start_adjacent_mapping`).
 pub const ADJACENT_FRAME_GAP_S: f64 = 0.55;
@@ -323,12 +323,12 @@ pub fn score_single(
                 ));
             }
         }
-        if p.trajectory.poses.len() != crate::scene::scoring::PLAN_POSES
+        if p.trajectory.poses.len() != crate::scene::context::PLAN_POSES
             || p.trajectory.poses.iter().flatten().any(|x| !x.is_finite())
         {
             violations.push(crate::scene::FieldViolation::new(
                 "previous_frame.trajectory.poses",
-                format!("must be {} finite poses", crate::scene::scoring::PLAN_POSES),
+                format!("must be {} finite poses", crate::scene::context::PLAN_POSES),
             ));
         }
     }

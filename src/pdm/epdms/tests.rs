@@ -7,7 +7,7 @@ use crate::pdm::geometry::P2;
 use crate::pdm::observation::occupancy::DrivableMap;
 use crate::pdm::scoring::metrics::{EgoBoxes, lane_keeping};
 use crate::pdm::{REAR_AXLE_TO_CENTER, si};
-use crate::scene::scoring::{MapLayer, MapPolygon, TrafficLightStatus};
+use crate::scene::context::{MapLayer, MapPolygon, TrafficLightStatus};
 use serde_json::Value;
 
 fn case_files() -> Vec<std::path::PathBuf> {

@@ -10,7 +10,7 @@ pub mod traffic_lights;
 use super::geometry::{Aabb, P2, aabb, polygons_intersect};
 use super::util::{normalize_angle, unwrap};
 use super::{HALF_LENGTH, HALF_WIDTH, REAR_AXLE_TO_CENTER, box_corners};
-use crate::scene::scoring::{Agent, AgentType, EgoState};
+use crate::scene::context::{Agent, AgentType, EgoState};
 
 /// One object's box at one step.
 #[derive(Debug, Clone)]

@@ -2,7 +2,7 @@
 //! with bounding boxes as a cheap prefilter and a uniform grid over polygons for large maps.
 
 use crate::pdm::geometry::{Aabb, P2, aabb, aabb_contains};
-use crate::scene::scoring::{MapLayer, MapPolygon};
+use crate::scene::context::{MapLayer, MapPolygon};
 
 /// One polygon of the drivable map.
 #[derive(Debug, Clone)]

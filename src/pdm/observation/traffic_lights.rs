@@ -3,7 +3,7 @@
 //! connectors whose light is red; 10 Hz step k holds keyframe k / 5 (zero-order hold).
 
 use crate::pdm::geometry::{Aabb, P2, aabb};
-use crate::scene::scoring::{MapLayer, MapPolygon, TrafficLightStatus};
+use crate::scene::context::{MapLayer, MapPolygon, TrafficLightStatus};
 
 /// Steps per keyframe (0.5 s at 10 Hz).
 const STEPS_PER_KEYFRAME: usize = 5;

@@ -9,7 +9,7 @@ use super::super::observation::traffic_lights::RedLights;
 use super::super::path::PdmPath;
 use super::super::{StateArray, ego_coords, si};
 use super::EgoAreaFlags;
-use crate::scene::scoring::MapLayer;
+use crate::scene::context::MapLayer;
 
 const TTC_STOPPED_SPEED: f64 = 5e-3;
 const COLLISION_STOPPED_SPEED: f64 = 5e-2;

@@ -3,7 +3,7 @@
 
 use crate::pdm::util::{interp1d, principal_value, unwrap};
 use crate::pdm::{StateArray, ego_state_array};
-use crate::scene::scoring::{EgoState, PastEgoState, Pose};
+use crate::scene::context::{EgoState, PastEgoState, Pose};
 
 /// The ego's timestamp (µs) the shared NAVSIM cases were generated with. It matters: NAVSIM samples at
 /// `int((t + t0) * 1e6)`, and the float sum truncates some samples by 1 µs (for t0 = 1 s: the 3.1 s sample

@@ -1,4 +1,4 @@
-//! The scoring part of a scene: what NAVSIM's PDM scorer and PDM-Closed read.
+//! The scoring context of a scene (the wire's `ScoringContext`): what NAVSIM's PDM scorer and PDM-Closed read.
 //!
 //! Plain data, already validated by whoever built it (the API layer or the NAVSIM case loader).
 //! Units: m, s, rad, m/s, m/s². Global map frame unless a field says otherwise.

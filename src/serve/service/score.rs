@@ -1,17 +1,21 @@
-//! The PDM scorer as the service calls it: validation with request paths, the metric the request chose
-//! (v1 PDMS or v2 EPDMS), and the domain results → `drama.v1.PdmScore` / `drama.v1.EpdmsScore`.
+//! The Score and ScoreBatch calls, and the PDM scorer as the service calls it: validation with request paths,
+//! the metric the request chose (v1 PDMS or v2 EPDMS), and the domain results → `drama.v1.PdmScore` /
+//! `drama.v1.EpdmsScore`.
 
-use super::errors::ServiceError;
+use std::{sync::Arc, time::Instant};
+
+use super::{Admission, CallContext, Service, ms};
 use crate::{
-    api::pb,
+    api::{self, pb},
     pdm::{
         self, Metric, PdmError,
         epdms::{self, EpdmsResult, NavsimVersion},
     },
     scene::{
         FieldViolation,
-        scoring::{PreviousFrame, ScoringScene, Trajectory},
+        context::{PreviousFrame, ScoringScene, Trajectory},
     },
+    serve::errors::ServiceError,
 };
 
 /// A scored plan in the metric its request chose.
@@ -231,4 +235,205 @@ pub fn score(scene: &ScoringScene, trajectory: &Trajectory) -> Result<pb::PdmSco
         score: r.score,
         reference_source: reference_source(scene),
     })
+}
+
+impl Service {
+    /// Scores a given trajectory on a scene.
+    pub async fn score(&self, req: pb::ScoreRequest, ctx: CallContext) -> Result<pb::ScoreResponse, ServiceError> {
+        self.counting_cancellation(self.score_inner(req, ctx, None)).await
+    }
+
+    /// [`Service::score`] for a request admitted already.
+    pub async fn score_admitted(
+        &self,
+        req: pb::ScoreRequest,
+        ctx: CallContext,
+        admission: Admission,
+    ) -> Result<pb::ScoreResponse, ServiceError> {
+        self.score_inner(req, ctx, Some(admission)).await
+    }
+
+    async fn score_inner(
+        &self,
+        req: pb::ScoreRequest,
+        ctx: CallContext,
+        admitted: Option<Admission>,
+    ) -> Result<pb::ScoreResponse, ServiceError> {
+        let start = Instant::now();
+        let _admission = match admitted {
+            Some(a) => a,
+            None => self.admit()?,
+        };
+        let limits = self.inner.limits.clone();
+        let checked = self
+            .offload(move || {
+                let valid = api::convert::score_request(req, &limits)?;
+                let v = validate(&valid.scoring, Some(&valid.trajectory));
+                if v.is_empty() { Ok(valid) } else { Err(v) }
+            })
+            .await?;
+        let valid = checked.map_err(|v| self.invalid(v))?;
+        let decode = start.elapsed();
+        self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
+        let deadline = self.deadline(&ctx, valid.timeout, start);
+        let started = Instant::now();
+        let scored = self
+            .score_scene(Arc::new(valid.scoring), valid.trajectory, valid.metric, valid.previous_frame, deadline)
+            .await?;
+        let (score, epdms) = match scored {
+            Scored::Pdms(p) => (Some(p), None),
+            Scored::Epdms(e) => (None, Some(e)),
+        };
+        Ok(pb::ScoreResponse {
+            request_id: valid.request_id,
+            score,
+            epdms,
+            timings: Some(pb::StageTimings {
+                decode_ms: ms(decode),
+                scoring_ms: ms(started.elapsed()),
+                total_ms: ms(start.elapsed()),
+                ..Default::default()
+            }),
+        })
+    }
+
+    /// Scores many frames as one batch (EPDMS pairs adjacent frames of a log).
+    pub async fn score_batch(
+        &self,
+        req: pb::ScoreBatchRequest,
+        ctx: CallContext,
+    ) -> Result<pb::ScoreBatchResponse, ServiceError> {
+        self.counting_cancellation(self.score_batch_inner(req, ctx, None)).await
+    }
+
+    /// [`Service::score_batch`] for a request admitted already.
+    pub async fn score_batch_admitted(
+        &self,
+        req: pb::ScoreBatchRequest,
+        ctx: CallContext,
+        admission: Admission,
+    ) -> Result<pb::ScoreBatchResponse, ServiceError> {
+        self.score_batch_inner(req, ctx, Some(admission)).await
+    }
+
+    async fn score_batch_inner(
+        &self,
+        req: pb::ScoreBatchRequest,
+        ctx: CallContext,
+        admitted: Option<Admission>,
+    ) -> Result<pb::ScoreBatchResponse, ServiceError> {
+        let start = Instant::now();
+        let _admission = match admitted {
+            Some(a) => a,
+            None => self.admit()?,
+        };
+        let limits = self.inner.limits.clone();
+        let valid = self
+            .offload(move || api::convert::score_batch_request(req, &limits))
+            .await?
+            .map_err(|v| self.invalid(v))?;
+        let decode = start.elapsed();
+        self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
+        let deadline = self.deadline(&ctx, valid.timeout, start);
+        let started = Instant::now();
+        let metric = valid.metric;
+        let items = valid.items;
+        let work = self.offload(move || {
+            let ok: Vec<(usize, &(ScoringScene, Trajectory))> =
+                items.iter().enumerate().filter_map(|(i, r)| r.as_ref().ok().map(|x| (i, x))).collect();
+            let pairs: Vec<(&ScoringScene, &Trajectory)> = ok.iter().map(|(_, (s, t))| (s, t)).collect();
+            let scored = crate::pdm::closed::budget::within(deadline, || score_batch(&pairs, metric));
+            let mut out: Vec<Result<Scored, ServiceError>> = items
+                .iter()
+                .map(|r| match r {
+                    Ok(_) => Err(ServiceError::Internal("not scored".into())),
+                    Err(v) => Err(ServiceError::InvalidArgument(v.clone())),
+                })
+                .collect();
+            for ((i, _), r) in ok.iter().zip(scored) {
+                // the scorer's paths are relative to the item
+                out[*i] = r.map_err(|e| match e {
+                    ServiceError::InvalidArgument(v) => ServiceError::InvalidArgument(
+                        v.into_iter().map(|f| f.prefixed(&format!("items[{i}]"))).collect(),
+                    ),
+                    other => other,
+                });
+            }
+            out
+        });
+        let results = match tokio::time::timeout_at(deadline.into(), work).await {
+            Ok(r) => r?,
+            Err(_) => {
+                self.inner.metrics.reject("deadline");
+                return Err(ServiceError::DeadlineExceeded(start.elapsed()));
+            }
+        };
+        self.inner.metrics.observe_stage("scoring", started.elapsed().as_secs_f64());
+        let results: Vec<Result<Scored, ServiceError>> = results
+            .into_iter()
+            .map(|r| match r {
+                Ok(s) if !s.all_finite() => {
+                    self.inner.metrics.reject("non_finite");
+                    Err(ServiceError::Internal("the scorer produced a non-finite score".into()))
+                }
+                other => other,
+            })
+            .collect();
+        for r in results.iter().flatten() {
+            self.inner.metrics.pdm_score.with_label_values(&[r.metric_name()]).observe(r.value());
+        }
+        let (average_score, average_epdms) = batch_average(&results, metric);
+        let scored = results.iter().filter(|r| r.is_ok()).count() as u32;
+        Ok(pb::ScoreBatchResponse {
+            request_id: valid.request_id,
+            results: results
+                .into_iter()
+                .map(|r| pb::ScoreBatchResult {
+                    result: Some(match r {
+                        Ok(Scored::Pdms(p)) => pb::score_batch_result::Result::Score(p),
+                        Ok(Scored::Epdms(e)) => pb::score_batch_result::Result::Epdms(e),
+                        Err(e) => pb::score_batch_result::Result::Error(e.to_pb()),
+                    }),
+                })
+                .collect(),
+            average_score,
+            average_epdms,
+            scored,
+            timings: Some(pb::StageTimings {
+                decode_ms: ms(decode),
+                scoring_ms: ms(started.elapsed()),
+                total_ms: ms(start.elapsed()),
+                ..Default::default()
+            }),
+        })
+    }
+
+    pub(super) async fn score_scene(
+        &self,
+        scene: Arc<ScoringScene>,
+        trajectory: Trajectory,
+        metric: Metric,
+        previous: Option<PreviousFrame>,
+        deadline: Instant,
+    ) -> Result<Scored, ServiceError> {
+        let started = Instant::now();
+        let work = self.offload(move || {
+            // PDM-Closed's route search (a reference from the lane graph) stops at the deadline too
+            crate::pdm::closed::budget::within(deadline, || score_with(&scene, &trajectory, metric, previous.as_ref()))
+        });
+        let result = match tokio::time::timeout_at(deadline.into(), work).await {
+            Ok(r) => r??,
+            Err(_) => {
+                self.inner.metrics.reject("deadline");
+                return Err(ServiceError::DeadlineExceeded(started.elapsed()));
+            }
+        };
+        self.inner.metrics.observe_stage("scoring", started.elapsed().as_secs_f64());
+        if !result.all_finite() {
+            self.inner.metrics.reject("non_finite");
+            return Err(ServiceError::Internal("the scorer produced a non-finite score".into()));
+        }
+        self.inner.metrics.pdm_score.with_label_values(&[result.metric_name()]).observe(result.value());
+        Ok(result)
+    }
 }

@@ -1,0 +1,155 @@
+//! The Plan call: validation on the CPU pool, the deadline-aware reservation, features, the planner pool,
+//! scoring when asked, and the response with its stage timings.
+
+use std::{sync::Arc, time::Instant};
+
+use tokio::sync::oneshot;
+
+use super::{Admission, CallContext, Service, ms, score::Scored};
+use crate::{
+    api::{self, pb},
+    features::{FeatureBuilder, FeatureConfig},
+    planner::PlanInput,
+    serve::{batcher::Job, errors::ServiceError},
+};
+
+impl Service {
+    /// Plans one scene (and scores it when asked).
+    pub async fn plan(&self, req: pb::PlanRequest, ctx: CallContext) -> Result<pb::PlanResponse, ServiceError> {
+        self.counting_cancellation(self.plan_inner(req, ctx, None)).await
+    }
+
+    /// [`Service::plan`] for a request admitted already ([`Service::admit_request`]); the caller counts a
+    /// cancellation over the whole call ([`Service::counting_cancellation`]), body reading included.
+    pub async fn plan_admitted(
+        &self,
+        req: pb::PlanRequest,
+        ctx: CallContext,
+        admission: Admission,
+    ) -> Result<pb::PlanResponse, ServiceError> {
+        self.plan_inner(req, ctx, Some(admission)).await
+    }
+
+    async fn plan_inner(
+        &self,
+        req: pb::PlanRequest,
+        ctx: CallContext,
+        admitted: Option<Admission>,
+    ) -> Result<pb::PlanResponse, ServiceError> {
+        let start = Instant::now();
+        let _admission = match admitted {
+            Some(a) => a,
+            None => self.admit()?,
+        };
+        // Validation walks every field (a scene can hold 10^5 polygon vertices): on the CPU pool.
+        let this = self.clone();
+        let checked = self
+            .offload(move || {
+                let planners = &this.inner.planners;
+                let valid = api::convert::plan_request(req, &this.inner.limits, |name| {
+                    planners.resolve(name).map(|r| (r.info.name.clone(), r.info.needs))
+                })?;
+                match valid.scoring.as_ref().map(|scene| super::score::validate(scene, None)) {
+                    Some(v) if !v.is_empty() => Err(v),
+                    _ => Ok(valid),
+                }
+            })
+            .await?;
+        let valid = checked.map_err(|v| self.invalid(v))?;
+        let planners = &self.inner.planners;
+        let decode = start.elapsed();
+        self.inner.metrics.observe_stage("decode", decode.as_secs_f64());
+        let deadline = self.deadline(&ctx, valid.timeout, start);
+        let info = &planners.resolve(&valid.planner).map_err(ServiceError::Internal)?.info;
+
+        // Refuse now, before the features are paid for, a request the queue ahead makes late; while they are
+        // built it counts as queued, so a burst is judged as a whole.
+        let reservation = self.pool(&valid.planner)?.reserve(deadline, start)?;
+        let status = valid.sensors.status;
+        // Decode, stitch and rasterise before queueing, so the queue holds fixed-size tensors.
+        let mut features_ms = 0.0;
+        let mut warnings = Vec::new();
+        let features = if info.needs.sensors {
+            let started = Instant::now();
+            let builder = FeatureBuilder::new(FeatureConfig {
+                allow_missing_cameras: valid.allow_missing_cameras,
+                lidar_ground_plane: info.needs.lidar_ground_plane,
+                ..self.inner.features.clone()
+            });
+            let sensors = valid.sensors;
+            // The deadline holds during feature building too (the CPU pool can be backed up under load).
+            let built =
+                match tokio::time::timeout_at(deadline.into(), self.offload(move || builder.build(&sensors))).await {
+                    Ok(built) => built?,
+                    Err(_) => {
+                        self.inner.metrics.reject("deadline");
+                        return Err(ServiceError::DeadlineExceeded(start.elapsed()));
+                    }
+                };
+            let f = built.map_err(|v| self.invalid(v.into_iter().map(|f| f.prefixed("scene")).collect()))?;
+            features_ms = ms(started.elapsed());
+            self.inner.metrics.observe_stage("features", started.elapsed().as_secs_f64());
+            warnings.extend(f.degraded.iter().cloned());
+            Some(Arc::new(f))
+        } else {
+            None
+        };
+        let scoring = valid.scoring.map(Arc::new);
+        let input = PlanInput { status, features, scoring: scoring.clone() };
+        let (tx, rx) = oneshot::channel();
+        drop(reservation);
+        self.pool(&valid.planner)?.submit(Job { input, deadline, enqueued: Instant::now(), reply: tx })?;
+        let out = match tokio::time::timeout_at(deadline.into(), rx).await {
+            Ok(Ok(answer)) => answer?,
+            Ok(Err(_)) => return Err(ServiceError::Internal("the worker dropped the request".into())),
+            Err(_) => {
+                self.inner.metrics.reject("deadline");
+                return Err(ServiceError::DeadlineExceeded(start.elapsed()));
+            }
+        };
+        self.inner.metrics.observe_stage("queue", out.queue_wait.as_secs_f64());
+
+        let mut scoring_ms = 0.0;
+        let (mut score, mut epdms) = (None, None);
+        if let (true, Some(scene)) = (valid.score, scoring) {
+            let started = Instant::now();
+            let s = self
+                .score_scene(scene, out.trajectory.clone(), valid.metric, valid.previous_frame, deadline)
+                .await
+                .map_err(|e| match e {
+                    // the previous frame sits in the options of a plan request
+                    ServiceError::InvalidArgument(v) => ServiceError::InvalidArgument(
+                        v.into_iter()
+                            .map(|f| if f.field.starts_with("previous_frame") { f.prefixed("options") } else { f })
+                            .collect(),
+                    ),
+                    other => other,
+                })?;
+            scoring_ms = ms(started.elapsed());
+            match s {
+                Scored::Pdms(p) => score = Some(p),
+                Scored::Epdms(e) => epdms = Some(e),
+            }
+        }
+        let model = info.model.as_ref();
+        Ok(pb::PlanResponse {
+            request_id: valid.request_id,
+            trajectory: Some(api::convert::trajectory_to_pb(&out.trajectory)),
+            planner: info.name.clone(),
+            model_variant: model.map(|m| m.variant.clone()).unwrap_or_default(),
+            weights_sha256: model.map(|m| m.weights_sha256.clone()).unwrap_or_default(),
+            score,
+            timings: Some(pb::StageTimings {
+                decode_ms: ms(decode),
+                features_ms,
+                queue_ms: ms(out.queue_wait),
+                inference_ms: ms(out.inference),
+                scoring_ms,
+                total_ms: ms(start.elapsed()),
+            }),
+            warnings,
+            batch_size: out.batch_size as u32,
+            epdms,
+        })
+    }
+}
