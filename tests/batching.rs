@@ -161,6 +161,93 @@ async fn concurrent_requests_are_batched_and_split_back_exactly() {
     running.wait().await.unwrap();
 }
 
+/// Plans `reqs` one at a time on a fresh single-worker server: the reference answers.
+async fn planned_alone(reqs: &[pb::PlanRequest]) -> Vec<pb::PlanResponse> {
+    let running = start_single_worker().await;
+    let mut client = grpc(&running).await;
+    let mut out = Vec::new();
+    for r in reqs {
+        out.push(client.plan(r.clone()).await.unwrap().into_inner());
+    }
+    running.shutdown();
+    running.wait().await.unwrap();
+    out
+}
+
+fn assert_same_plans(got: &pb::PlanResponse, want: &pb::PlanResponse, what: &str) {
+    assert_eq!(got.request_id, want.request_id, "{what}");
+    // equal up to float rounding (the kernels block a batch of n differently from a batch of 1)
+    for (a, b) in poses(got).iter().zip(poses(want)) {
+        let close = |x: f64, y: f64| (x - y).abs() <= 1e-5 * (1.0 + y.abs());
+        assert!(close(a.0, b.0) && close(a.1, b.1) && close(a.2, b.2), "{what}: {a:?} vs {b:?}");
+    }
+}
+
+#[tokio::test]
+async fn two_workers_with_their_own_replicas_answer_like_one() {
+    let reqs = requests(8);
+    let alone = planned_alone(&reqs).await;
+    let mut cfg = test_config();
+    cfg.workers = 2;
+    cfg.threads_per_worker = 1;
+    cfg.max_batch_size = 2;
+    cfg.max_batch_delay_ms = 5;
+    let running = start_model(cfg).await;
+    let client = grpc(&running).await;
+    let tasks: Vec<_> = reqs
+        .iter()
+        .cloned()
+        .map(|r| {
+            let mut c = client.clone();
+            tokio::spawn(async move { c.plan(r).await })
+        })
+        .collect();
+    for (i, t) in tasks.into_iter().enumerate() {
+        let resp = t.await.unwrap().expect("planned").into_inner();
+        assert_same_plans(&resp, &alone[i], &format!("request {i}"));
+    }
+    let text = metrics_text(&running).await;
+    let ok = metric(&text, r#"drama_batches_total{outcome="ok",planner="drama"}"#);
+    // the warm-up batch, then the eight requests in batches of one or two
+    assert!((5.0..=9.0).contains(&ok), "{ok} batches: {text}");
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
+#[tokio::test]
+async fn plan_stream_on_the_network_batches_and_answers_in_order() {
+    let reqs = requests(6);
+    let alone = planned_alone(&reqs).await;
+    let mut cfg = test_config();
+    cfg.max_batch_size = 8;
+    cfg.max_batch_delay_ms = 200;
+    cfg.workers = 1;
+    let running = start_model(cfg).await;
+    // one bad frame in the middle gets its error in place
+    let mut frames = reqs.clone();
+    frames.insert(3, pb::PlanRequest { request_id: "bad".into(), ..plan_request(1e39, 0.0) });
+    let mut stream = grpc(&running).await.plan_stream(tokio_stream::iter(frames)).await.unwrap().into_inner();
+    let mut answers = Vec::new();
+    while let Some(a) = stream.message().await.unwrap() {
+        answers.push(a);
+    }
+    assert_eq!(answers.len(), 7);
+    let Some(pb::plan_stream_response::Result::Error(e)) = &answers[3].result else { panic!("{:?}", answers[3]) };
+    assert_eq!((answers[3].request_id.as_str(), e.code.as_str()), ("bad", "INVALID_ARGUMENT"));
+    answers.remove(3);
+    let mut max_batch = 0;
+    for (i, a) in answers.iter().enumerate() {
+        let Some(pb::plan_stream_response::Result::Plan(p)) = &a.result else { panic!("{i}: {a:?}") };
+        assert_eq!(a.request_id, format!("req-{i}"));
+        assert_same_plans(p, &alone[i], &format!("frame {i}"));
+        max_batch = max_batch.max(p.batch_size);
+    }
+    // the stream works on several frames at once, so they share batches
+    assert!(max_batch > 1, "no batch larger than one formed");
+    running.shutdown();
+    running.wait().await.unwrap();
+}
+
 #[tokio::test]
 async fn a_full_queue_is_refused_with_429_and_nothing_else_fails() {
     let mut cfg = test_config();

@@ -358,3 +358,45 @@ fn model_commands_report_exact_sizes_and_round_trip_weights() {
         assert_eq!(ta.data(), tb.data(), "{name}: weights from the file differ from the seeded initialisation");
     }
 }
+
+#[test]
+fn loadgen_drives_both_surfaces_and_reports_what_it_saw() {
+    let (_server, http, grpc) = spawn_server(&[]);
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("good.json");
+    let mut req = plan_request(4.0, 0.0);
+    req.options = Some(pb::PlanOptions { planner: "constant-velocity".into(), ..Default::default() });
+    std::fs::write(&good, to_json(&req)).unwrap();
+    let bad = dir.path().join("bad.json");
+    req.scene.as_mut().unwrap().ego.as_mut().unwrap().velocity = Some(pb::Vector2 { x: 1e39, y: 0.0 });
+    std::fs::write(&bad, to_json(&req)).unwrap();
+    let run = |protocol: &str, target: String, request: &std::path::Path, extra: &[&str]| -> serde_json::Value {
+        let out = Command::new(BIN)
+            .args(["loadgen", "--protocol", protocol, "--target", &target, "--request"])
+            .arg(request)
+            .args(["--duration-s", "30", "--timeout-ms", "10000"])
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    // closed loop, bounded by a request count, on both surfaces
+    for (protocol, target) in [("grpc", grpc.to_string()), ("http", http.to_string())] {
+        let r = run(protocol, target, &good, &["--concurrency", "2", "--max-requests", "20"]);
+        assert_eq!(r["requests"], 20, "{protocol}: {r}");
+        assert_eq!(r["ok"], 20, "{protocol}: {r}");
+        assert!(r["errors"].as_object().unwrap().is_empty(), "{protocol}: {r}");
+        assert!(r["throughput_rps"].as_f64().unwrap() > 0.0);
+        let l = &r["latency_ms"];
+        assert!(l["p50"].as_f64().unwrap() <= l["p99"].as_f64().unwrap(), "{r}");
+        assert_eq!(r["batch_sizes"]["1"], 20, "{r}");
+    }
+    // failures are counted by code, with how fast they came
+    let r = run("grpc", grpc.to_string(), &bad, &["--max-requests", "5"]);
+    assert_eq!((r["ok"].as_u64(), r["errors"]["INVALID_ARGUMENT"].as_u64()), (Some(0), Some(5)), "{r}");
+    assert!(r["error_latency_ms"]["INVALID_ARGUMENT"]["max"].as_f64().is_some(), "{r}");
+    // open loop at a fixed rate
+    let r = run("http", http.to_string(), &good, &["--rate", "50", "--concurrency", "4", "--max-requests", "10"]);
+    assert_eq!(r["ok"], 10, "{r}");
+}
