@@ -10,18 +10,36 @@ pub struct FieldViolation {
     pub field: String,
     /// What is wrong, for a person.
     pub description: String,
+    /// For the one entry past [`MAX_REPORTED_VIOLATIONS`]: how many violations it stands for (0 otherwise).
+    unlisted: usize,
 }
 
 impl FieldViolation {
     /// A violation of `field`.
     pub fn new(field: impl Into<String>, description: impl Into<String>) -> Self {
-        Self { field: field.into(), description: description.into() }
+        Self { field: field.into(), description: description.into(), unlisted: 0 }
+    }
+
+    /// The entry that stands for `n` violations past the cap (field `""`: it is no field of the request).
+    fn unlisted(n: usize) -> Self {
+        Self {
+            field: String::new(),
+            description: format!(
+                "{n} more violation(s) not listed (only the first {MAX_REPORTED_VIOLATIONS} are reported)"
+            ),
+            unlisted: n,
+        }
+    }
+
+    /// How many violations this entry stands for, if it is the count past the cap.
+    pub fn unlisted_count(&self) -> Option<usize> {
+        (self.unlisted > 0).then_some(self.unlisted)
     }
 
     /// The same violation with `prefix.` put in front of its path (`scene` + `cameras[0]` → `scene.cameras[0]`).
     pub fn prefixed(mut self, prefix: &str) -> Self {
         // the count of violations not listed belongs to no field
-        if !prefix.is_empty() && omitted_count(&self).is_none() {
+        if !prefix.is_empty() && self.unlisted_count().is_none() {
             self.field = if self.field.is_empty() { prefix.to_string() } else { format!("{prefix}.{}", self.field) };
         }
         self
@@ -62,20 +80,6 @@ pub const MAX_REPORTED_VIOLATIONS: usize = 100;
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct Violations(pub Vec<FieldViolation>);
 
-/// The description of the entry that counts the violations not listed.
-fn omitted(n: usize) -> String {
-    format!("{n} more violation(s) not listed (only the first {MAX_REPORTED_VIOLATIONS} are reported)")
-}
-
-/// How many violations a count entry stands for (`None` for an ordinary violation).
-fn omitted_count(f: &FieldViolation) -> Option<usize> {
-    if !f.field.is_empty() {
-        return None;
-    }
-    let (n, rest) = f.description.split_once(' ')?;
-    rest.starts_with("more violation(s) not listed").then(|| n.parse().ok()).flatten()
-}
-
 impl Violations {
     /// An empty collector.
     pub fn new() -> Self {
@@ -89,7 +93,7 @@ impl Violations {
 
     fn add(&mut self, f: FieldViolation) {
         // a count entry from another collector stands for that many violations
-        let weight = omitted_count(&f);
+        let weight = f.unlisted_count();
         let len = self.0.len();
         if len < MAX_REPORTED_VIOLATIONS && weight.is_none() {
             self.0.push(f);
@@ -99,12 +103,12 @@ impl Violations {
         match self.0.last_mut() {
             Some(last)
                 if len > MAX_REPORTED_VIOLATIONS
-                    || (len == MAX_REPORTED_VIOLATIONS && omitted_count(last).is_some()) =>
+                    || (len == MAX_REPORTED_VIOLATIONS && last.unlisted_count().is_some()) =>
             {
-                let n = omitted_count(last).unwrap_or(0);
-                last.description = omitted(n + extra);
+                let n = last.unlisted_count().unwrap_or(0);
+                *last = FieldViolation::unlisted(n + extra);
             }
-            _ => self.0.push(FieldViolation::new("", omitted(extra))),
+            _ => self.0.push(FieldViolation::unlisted(extra)),
         }
     }
 

@@ -23,6 +23,7 @@ use super::observation::occupancy::DrivableMap;
 use super::observation::traffic_lights::RedLights;
 use super::path::PdmPath;
 use super::scoring::comfort::{ExtendedComfort, extended_comfort};
+pub use super::scoring::epdms::EpdmsSubScores;
 use super::scoring::epdms::{EpdmsProposalScore, ScoringInputs, WEIGHTS, score_proposals, weighted_average};
 use super::simulation::resample::{history_states, plan_reference};
 use super::{PdmError, Prepared, START_TIME_US, StateArray, ego_state_array, simulation, validate};
@@ -69,22 +70,9 @@ impl NavsimVersion {
 /// The plan's EPDMS sub-scores, named (and serialised) exactly like NAVSIM's result columns.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct EpdmsResult {
-    /// NC ∈ {0, 0.5, 1}.
-    pub no_at_fault_collisions: f64,
-    /// DAC ∈ {0, 1}.
-    pub drivable_area_compliance: f64,
-    /// DDC ∈ {0, 0.5, 1}.
-    pub driving_direction_compliance: f64,
-    /// TLC ∈ {0, 1}.
-    pub traffic_light_compliance: f64,
-    /// EP ∈ [0, 1].
-    pub ego_progress: f64,
-    /// TTC ∈ {0, 1}.
-    pub time_to_collision_within_bound: f64,
-    /// LK ∈ {0, 1}.
-    pub lane_keeping: f64,
-    /// HC ∈ {0, 1}.
-    pub history_comfort: f64,
+    /// NC, DAC, DDC, TLC, EP, TTC, LK, HC.
+    #[serde(flatten)]
+    pub sub: EpdmsSubScores,
     /// EC ∈ {0, 1}; `None` when the frame has no predecessor (its weight is then removed).
     pub two_frame_extended_comfort: Option<f64>,
     /// EPDMS.
@@ -144,16 +132,8 @@ impl FrameScore {
             Some(e) => ([ep, ttc, lk, hc, e], WEIGHTS),
             None => ([ep, ttc, lk, hc, 0.0], [WEIGHTS[0], WEIGHTS[1], WEIGHTS[2], WEIGHTS[3], 0.0]),
         };
-        let p = &self.plan;
         EpdmsResult {
-            no_at_fault_collisions: p.no_at_fault_collisions,
-            drivable_area_compliance: p.drivable_area_compliance,
-            driving_direction_compliance: p.driving_direction_compliance,
-            traffic_light_compliance: p.traffic_light_compliance,
-            ego_progress: p.ego_progress,
-            time_to_collision_within_bound: p.time_to_collision_within_bound,
-            lane_keeping: p.lane_keeping,
-            history_comfort: p.history_comfort,
+            sub: self.plan.sub,
             two_frame_extended_comfort: ec,
             epdms: self.multiplicative_metrics_prod * weighted_average(&metrics, &weights),
         }
@@ -224,10 +204,11 @@ pub fn score_frame(scene: &ScoringScene, plan: &Trajectory, version: NavsimVersi
             .pop()
             .ok_or_else(|| PdmError::NoRoute("no human proposal".into()))?;
         if apply_human_filter(&mut after, &h) && version == NavsimVersion::V2_2 {
-            multiplicative = after.no_at_fault_collisions
-                * after.drivable_area_compliance
-                * after.driving_direction_compliance
-                * after.traffic_light_compliance;
+            let a = &after.sub;
+            multiplicative = a.no_at_fault_collisions
+                * a.drivable_area_compliance
+                * a.driving_direction_compliance
+                * a.traffic_light_compliance;
             weighted = after.weighted_metrics();
         }
         human_debug = Some((h, human_states));
@@ -272,23 +253,15 @@ fn start_us_of(start_time_s: f64) -> i64 {
 /// The human-penalty filter: every sub-score that is exactly 0 for the expert becomes 1 for the plan (a 0.5
 /// is never rescued). Returns whether any changed.
 fn apply_human_filter(plan: &mut EpdmsProposalScore, human: &EpdmsProposalScore) -> bool {
+    let mut scores = plan.sub.to_array();
     let mut changed = false;
-    let pairs = [
-        (&mut plan.no_at_fault_collisions, human.no_at_fault_collisions),
-        (&mut plan.drivable_area_compliance, human.drivable_area_compliance),
-        (&mut plan.driving_direction_compliance, human.driving_direction_compliance),
-        (&mut plan.traffic_light_compliance, human.traffic_light_compliance),
-        (&mut plan.ego_progress, human.ego_progress),
-        (&mut plan.time_to_collision_within_bound, human.time_to_collision_within_bound),
-        (&mut plan.lane_keeping, human.lane_keeping),
-        (&mut plan.history_comfort, human.history_comfort),
-    ];
-    for (p, h) in pairs {
+    for (p, h) in scores.iter_mut().zip(human.sub.to_array()) {
         if h == 0.0 {
             *p = 1.0;
             changed = true;
         }
     }
+    plan.sub = EpdmsSubScores::from_array(scores);
     changed
 }
 
@@ -438,17 +411,8 @@ where
     let mut sum = [0.0f64; 9];
     let (mut n, mut ec_sum, mut ec_n) = (0usize, 0.0, 0usize);
     for r in results.into_iter().flatten() {
-        let v = [
-            r.no_at_fault_collisions,
-            r.drivable_area_compliance,
-            r.driving_direction_compliance,
-            r.traffic_light_compliance,
-            r.ego_progress,
-            r.time_to_collision_within_bound,
-            r.lane_keeping,
-            r.history_comfort,
-            r.epdms,
-        ];
+        let sub = r.sub.to_array();
+        let v: [f64; 9] = std::array::from_fn(|i| if i < 8 { sub[i] } else { r.epdms });
         if !v.iter().all(|x| x.is_finite()) {
             continue;
         }
@@ -466,14 +430,7 @@ where
     }
     let m = |i: usize| sum[i] / n as f64;
     Some(EpdmsResult {
-        no_at_fault_collisions: m(0),
-        drivable_area_compliance: m(1),
-        driving_direction_compliance: m(2),
-        traffic_light_compliance: m(3),
-        ego_progress: m(4),
-        time_to_collision_within_bound: m(5),
-        lane_keeping: m(6),
-        history_comfort: m(7),
+        sub: EpdmsSubScores::from_array(std::array::from_fn(m)),
         two_frame_extended_comfort: (ec_n > 0).then(|| ec_sum / ec_n as f64),
         epdms: m(8),
     })

@@ -177,7 +177,7 @@ fn a_v1_case_is_a_lone_frame_without_history() {
     assert_eq!(scene.epdms, Default::default());
     let r = score_batch(&[(&scene, &plan)], NavsimVersion::V2_2).remove(0).unwrap();
     assert_eq!(r.two_frame_extended_comfort, None);
-    assert_eq!(r.history_comfort, 1.0);
+    assert_eq!(r.sub.history_comfort, 1.0);
     let f = score_frame(&scene, &plan, NavsimVersion::V2_2).unwrap();
     assert!(f.debug.human.is_none(), "no expert trajectory, no human filter");
 }
@@ -302,14 +302,14 @@ fn the_human_filter_rescues_only_exact_zeros() {
     let (_, scene, plan) = cases.iter().find(|(p, _, _)| p.ends_with("clean_straight_frame0.json")).unwrap();
     let f = score_frame(scene, plan, NavsimVersion::V2_2).unwrap();
     let mut p = f.plan.clone();
-    p.no_at_fault_collisions = 0.0;
-    p.driving_direction_compliance = 0.5;
+    p.sub.no_at_fault_collisions = 0.0;
+    p.sub.driving_direction_compliance = 0.5;
     let mut h = f.plan.clone();
-    h.no_at_fault_collisions = 0.0;
-    h.driving_direction_compliance = 0.5;
+    h.sub.no_at_fault_collisions = 0.0;
+    h.sub.driving_direction_compliance = 0.5;
     assert!(apply_human_filter(&mut p, &h));
-    assert_eq!(p.no_at_fault_collisions, 1.0, "a zero is rescued");
-    assert_eq!(p.driving_direction_compliance, 0.5, "a 0.5 is never rescued");
+    assert_eq!(p.sub.no_at_fault_collisions, 1.0, "a zero is rescued");
+    assert_eq!(p.sub.driving_direction_compliance, 0.5, "a 0.5 is never rescued");
     let mut q = f.plan.clone();
     assert!(!apply_human_filter(&mut q, &f.plan), "nothing to rescue");
 }
@@ -322,7 +322,7 @@ fn synthetic_frames_skip_the_human_filter() {
     s.epdms.scene_type = SceneType::Synthetic;
     let f = score_frame(&s, plan, NavsimVersion::V2_2).unwrap();
     assert!(f.debug.human.is_none());
-    assert_eq!(f.plan.no_at_fault_collisions, 0.0, "the collision stands without the filter");
+    assert_eq!(f.plan.sub.no_at_fault_collisions, 0.0, "the collision stands without the filter");
     assert_eq!(f.finish(None).epdms, 0.0);
 }
 

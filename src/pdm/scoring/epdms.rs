@@ -15,9 +15,9 @@ use crate::pdm::path::PdmPath;
 /// The weights of EP, TTC, LK, HC and EC (`PDMScorerConfig`).
 pub const WEIGHTS: [f64; 5] = [5.0, 5.0, 2.0, 2.0, 2.0];
 
-/// Every value the v2 scorer computes for one proposal.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct EpdmsProposalScore {
+/// The eight EPDMS sub-scores of one proposal, named (and serialised) as NAVSIM's result columns.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct EpdmsSubScores {
     /// NC ∈ {0, 0.5, 1}.
     pub no_at_fault_collisions: f64,
     /// DAC ∈ {0, 1}.
@@ -34,6 +34,44 @@ pub struct EpdmsProposalScore {
     pub lane_keeping: f64,
     /// HC ∈ {0, 1}.
     pub history_comfort: f64,
+}
+
+impl EpdmsSubScores {
+    /// In column order (NC, DAC, DDC, TLC, EP, TTC, LK, HC), for averaging.
+    pub fn to_array(&self) -> [f64; 8] {
+        [
+            self.no_at_fault_collisions,
+            self.drivable_area_compliance,
+            self.driving_direction_compliance,
+            self.traffic_light_compliance,
+            self.ego_progress,
+            self.time_to_collision_within_bound,
+            self.lane_keeping,
+            self.history_comfort,
+        ]
+    }
+
+    /// From column order (the inverse of [`EpdmsSubScores::to_array`]).
+    pub fn from_array([nc, dac, ddc, tlc, ep, ttc, lk, hc]: [f64; 8]) -> Self {
+        Self {
+            no_at_fault_collisions: nc,
+            drivable_area_compliance: dac,
+            driving_direction_compliance: ddc,
+            traffic_light_compliance: tlc,
+            ego_progress: ep,
+            time_to_collision_within_bound: ttc,
+            lane_keeping: lk,
+            history_comfort: hc,
+        }
+    }
+}
+
+/// Every value the v2 scorer computes for one proposal.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct EpdmsProposalScore {
+    /// The sub-scores.
+    #[serde(flatten)]
+    pub sub: EpdmsSubScores,
     /// NC·DAC·DDC·TLC.
     pub multiplicative_metrics_prod: f64,
     /// The score without extended comfort (NAVSIM's `pdm_score` column).
@@ -53,7 +91,8 @@ pub struct EpdmsProposalScore {
 impl EpdmsProposalScore {
     /// The weighted metrics EP, TTC, LK, HC in NAVSIM's `WeightedMetricIndex` order (EC comes last).
     pub fn weighted_metrics(&self) -> [f64; 4] {
-        [self.ego_progress, self.time_to_collision_within_bound, self.lane_keeping, self.history_comfort]
+        let s = &self.sub;
+        [s.ego_progress, s.time_to_collision_within_bound, s.lane_keeping, s.history_comfort]
     }
 }
 
@@ -90,7 +129,7 @@ pub fn score_proposals(proposals: &[Vec<StateArray>], inputs: &ScoringInputs<'_>
     let norm =
         scores.iter().map(|s| s.raw_progress_m * s.multiplicative_metrics_prod).fold(f64::NEG_INFINITY, f64::max);
     for s in &mut scores {
-        s.ego_progress =
+        s.sub.ego_progress =
             if norm > PROGRESS_DISTANCE_THRESHOLD { (s.raw_progress_m / norm).clamp(0.0, 1.0) } else { 1.0 };
         s.pdm_score = s.multiplicative_metrics_prod * weighted_average(&s.weighted_metrics(), &WEIGHTS[..4]);
     }
@@ -115,14 +154,16 @@ fn score_one(states: &[StateArray], inputs: &ScoringInputs<'_>, on_route: &[bool
     });
     let hc = if history_checks.is_none_or(|c| c.all()) { 1.0 } else { 0.0 };
     EpdmsProposalScore {
-        no_at_fault_collisions: nc,
-        drivable_area_compliance: dac,
-        driving_direction_compliance: ddc,
-        traffic_light_compliance: tlc,
-        ego_progress: 0.0,
-        time_to_collision_within_bound: ttc,
-        lane_keeping: lk,
-        history_comfort: hc,
+        sub: EpdmsSubScores {
+            no_at_fault_collisions: nc,
+            drivable_area_compliance: dac,
+            driving_direction_compliance: ddc,
+            traffic_light_compliance: tlc,
+            ego_progress: 0.0,
+            time_to_collision_within_bound: ttc,
+            lane_keeping: lk,
+            history_comfort: hc,
+        },
         multiplicative_metrics_prod: nc * dac * ddc * tlc,
         pdm_score: 0.0,
         raw_progress_m: raw_progress,
