@@ -63,6 +63,14 @@ fn spawn_server(extra: &[&str]) -> (Server, SocketAddr, SocketAddr) {
     let model = if extra.contains(&"--model-variant") { &[][..] } else { &["--model-variant", "none"][..] };
     let args: Vec<&str> = model.iter().chain(extra).copied().collect();
     let (child, rx) = spawn_logging(&args);
+    let (http, grpc) = ready_addrs(&rx);
+    // Keep draining stderr so the child never blocks on a full pipe.
+    std::thread::spawn(move || while rx.recv().is_ok() {});
+    (child, http, grpc)
+}
+
+/// Reads log lines until the server says it is ready; returns its HTTP and gRPC addresses.
+fn ready_addrs(rx: &mpsc::Receiver<String>) -> (SocketAddr, SocketAddr) {
     loop {
         let line = rx.recv_timeout(Duration::from_secs(60)).expect("server logs readiness within 60 s");
         let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) else { continue };
@@ -70,9 +78,7 @@ fn spawn_server(extra: &[&str]) -> (Server, SocketAddr, SocketAddr) {
         if fields["message"].as_str().is_some_and(|m| m.starts_with("ready")) {
             let http = fields["http_addr"].as_str().unwrap().parse().unwrap();
             let grpc = fields["grpc_addr"].as_str().unwrap().parse().unwrap();
-            // Keep draining stderr so the child never blocks on a full pipe.
-            std::thread::spawn(move || while rx.recv().is_ok() {});
-            return (child, http, grpc);
+            return (http, grpc);
         }
     }
 }
@@ -399,4 +405,39 @@ fn loadgen_drives_both_surfaces_and_reports_what_it_saw() {
     // open loop at a fixed rate
     let r = run("http", http.to_string(), &good, &["--rate", "50", "--concurrency", "4", "--max-requests", "10"]);
     assert_eq!(r["ok"], 10, "{r}");
+}
+
+#[tokio::test]
+async fn every_log_line_of_a_request_carries_its_id() {
+    let (_server, rx) = spawn_logging(&["--model-variant", "none"]);
+    let (http, grpc) = ready_addrs(&rx);
+    let client = reqwest::Client::new();
+    let resp = client
+        .post(format!("http://{http}/v1/plan"))
+        .header("content-type", "application/json")
+        .header("x-request-id", "rest-trace-1")
+        .body(to_json(&plan_request(3.0, 0.0)))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.headers()["x-request-id"], "rest-trace-1");
+    let channel = tonic::transport::Channel::from_shared(format!("http://{grpc}")).unwrap().connect().await.unwrap();
+    let mut req = tonic::Request::new(plan_request(0.0, 0.0));
+    req.metadata_mut().insert("x-request-id", "grpc-trace-2".parse().unwrap());
+    req.get_mut().scene.as_mut().unwrap().ego.as_mut().unwrap().velocity = None; // invalid
+    let status = pb::planner_service_client::PlannerServiceClient::new(channel).plan(req).await.unwrap_err();
+    assert_eq!(status.metadata().get("x-request-id").unwrap(), "grpc-trace-2");
+    // both calls' log lines are in their request span, with its id
+    let mut seen = std::collections::HashMap::new();
+    while seen.len() < 2 {
+        let line = rx.recv_timeout(Duration::from_secs(30)).expect("the answers are logged");
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) else { continue };
+        if v["fields"]["message"] == "answered" {
+            let id = v["span"]["request_id"].as_str().unwrap_or_default().to_string();
+            assert_eq!(v["span"]["name"], "request", "{line}");
+            seen.insert(id, v["fields"]["code"].as_str().unwrap_or_default().to_string());
+        }
+    }
+    assert_eq!(seen["rest-trace-1"], "OK", "{seen:?}");
+    assert_eq!(seen["grpc-trace-2"], "INVALID_ARGUMENT", "{seen:?}");
 }

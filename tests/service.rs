@@ -52,6 +52,52 @@ async fn request_id_is_echoed() {
     assert_eq!(client.plan(req.clone()).await.unwrap().into_inner().request_id, "abc-123");
     let (_, body) = post_json(&running, "/v1/plan", &req).await;
     assert_eq!(body["requestId"], "abc-123");
+
+    // x-request-id wins over the body's, and comes back in the header, the body and every error body
+    let post = |path: &str, id: Option<&str>, body: Vec<u8>| {
+        let mut r = http().post(url(&running, path)).header("content-type", "application/json").body(body);
+        if let Some(id) = id {
+            r = r.header("x-request-id", id);
+        }
+        r.send()
+    };
+    let resp = post("/v1/plan", Some("hdr-1"), to_json(&req)).await.unwrap();
+    assert_eq!(resp.headers()["x-request-id"], "hdr-1");
+    assert_eq!(resp.json::<serde_json::Value>().await.unwrap()["requestId"], "hdr-1");
+    let mut bad = req.clone();
+    bad.scene.as_mut().unwrap().ego = None;
+    for (path, body, status) in
+        [("/v1/plan", to_json(&bad), 400), ("/v1/plan", b"{not json".to_vec(), 400), ("/v1/nowhere", Vec::new(), 404)]
+    {
+        let resp = post(path, Some("hdr-2"), body.clone()).await.unwrap();
+        assert_eq!(resp.status(), status, "{path}");
+        assert_eq!(resp.headers()["x-request-id"], "hdr-2", "{path}");
+        assert_eq!(resp.json::<serde_json::Value>().await.unwrap()["requestId"], "hdr-2", "{path}");
+        // without a header: the body's id if it could be read, else a fresh one, the same in both places
+        let resp = post(path, None, body).await.unwrap();
+        let header = resp.headers()["x-request-id"].to_str().unwrap().to_string();
+        let body: serde_json::Value = resp.json().await.unwrap();
+        assert_eq!(body["requestId"], header.as_str(), "{path}");
+        assert!(header == "abc-123" || header.len() == 36, "{path}: {header}");
+    }
+    // an invalid body with its own id and no header answers with that id
+    let resp = post("/v1/plan", None, to_json(&bad)).await.unwrap();
+    assert_eq!(resp.headers()["x-request-id"], "abc-123");
+
+    // gRPC: metadata in, metadata out, on success and on error
+    let mut r = tonic::Request::new(req.clone());
+    r.metadata_mut().insert("x-request-id", "md-1".parse().unwrap());
+    let resp = client.plan(r).await.unwrap();
+    assert_eq!(resp.metadata().get("x-request-id").unwrap(), "md-1");
+    assert_eq!(resp.into_inner().request_id, "md-1");
+    let mut r = tonic::Request::new(bad.clone());
+    r.metadata_mut().insert("x-request-id", "md-2".parse().unwrap());
+    let status = client.plan(r).await.unwrap_err();
+    assert_eq!(status.metadata().get("x-request-id").unwrap(), "md-2");
+    let resp = client.plan(req.clone()).await.unwrap();
+    assert_eq!(resp.metadata().get("x-request-id").unwrap(), "abc-123");
+    let resp = client.get_model_info(pb::GetModelInfoRequest {}).await.unwrap();
+    assert_eq!(resp.metadata().get("x-request-id").unwrap().len(), 36, "every answer carries an id");
     running.shutdown();
     running.wait().await.unwrap();
 }

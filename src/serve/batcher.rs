@@ -51,6 +51,24 @@ pub struct Job {
     pub enqueued: Instant,
     /// Where the answer goes.
     pub reply: oneshot::Sender<Result<JobOutput, ServiceError>>,
+    /// The request's tracing span: the worker runs the job's `inference` span inside it.
+    pub span: tracing::Span,
+    /// The `queue` span, open from submission to the start of the job's batch.
+    pub queued: tracing::Span,
+}
+
+impl Job {
+    /// A job queued now, inside the caller's current span.
+    pub fn new(input: PlanInput, deadline: Instant, reply: oneshot::Sender<Result<JobOutput, ServiceError>>) -> Self {
+        Self {
+            input,
+            deadline,
+            enqueued: Instant::now(),
+            reply,
+            span: tracing::Span::current(),
+            queued: tracing::info_span!("queue"),
+        }
+    }
 }
 
 /// A planned request with its timings.
@@ -388,6 +406,14 @@ impl WorkerCtx {
         }
         let n = jobs.len();
         let started = Instant::now();
+        // each member's queue wait ends here and its inference begins, in the member's own span
+        let spans: Vec<tracing::Span> = jobs
+            .iter_mut()
+            .map(|j| {
+                j.queued = tracing::Span::none();
+                tracing::info_span!(parent: &j.span, "inference", batch_size = n)
+            })
+            .collect();
         let inputs: Vec<PlanInput> = jobs.iter().map(|j| j.input.clone()).collect();
         let last_deadline = jobs.iter().map(|j| j.deadline).max().unwrap_or_else(Instant::now);
         let planner = &self.planner;
@@ -410,7 +436,8 @@ impl WorkerCtx {
         let outcome = match result {
             Ok(outputs) if outputs.len() == n => {
                 self.metrics.batches.with_label_values(&[&self.name, "ok"]).inc();
-                for (job, out) in jobs.into_iter().zip(outputs) {
+                for ((job, out), span) in jobs.into_iter().zip(outputs).zip(spans) {
+                    let _entered = span.enter();
                     let queue_wait = started.saturating_duration_since(job.enqueued);
                     let answer = match out {
                         // No response may carry a non-finite number: such a plan fails its request.
@@ -531,8 +558,7 @@ mod tests {
     fn submit(pool: &PlannerPool, v: f32) -> oneshot::Receiver<Result<JobOutput, ServiceError>> {
         let (tx, rx) = oneshot::channel();
         let now = Instant::now();
-        pool.submit(Job { input: input(v), deadline: now + Duration::from_secs(10), enqueued: now, reply: tx })
-            .unwrap();
+        pool.submit(Job::new(input(v), now + Duration::from_secs(10), tx)).unwrap();
         rx
     }
 
@@ -620,8 +646,7 @@ mod tests {
     fn submit_or_refused(pool: &PlannerPool) -> Option<oneshot::Receiver<Result<JobOutput, ServiceError>>> {
         let (tx, rx) = oneshot::channel();
         let now = Instant::now();
-        match pool.submit(Job { input: input(1.0), deadline: now + Duration::from_secs(10), enqueued: now, reply: tx })
-        {
+        match pool.submit(Job::new(input(1.0), now + Duration::from_secs(10), tx)) {
             Ok(()) => Some(rx),
             Err(ServiceError::Unavailable { .. }) => None,
             Err(e) => panic!("unexpected {e:?}"),

@@ -9,7 +9,12 @@ use bytes::Bytes;
 use futures::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
-use super::{CallContext, Service, ServiceError};
+use tracing::Instrument;
+
+use super::{
+    CallContext, Service, ServiceError,
+    request_id::{self, RequestId},
+};
 use crate::api::pb::{self, planner_service_server::PlannerService};
 
 /// How many requests of one PlanStream are worked on at once (answers still go out in order).
@@ -80,7 +85,13 @@ impl GrpcPlanner {
                         }
                     };
                     let (id, result) = match this.svc.decode_proto::<pb::PlanRequest>(bytes).await {
-                        Ok(r) => (r.request_id.clone(), this.svc.plan(r, ctx).await),
+                        Ok(mut r) => {
+                            // each frame is a call of its own: its body's id, or a fresh one
+                            RequestId::from_header(None).settle(&mut r.request_id);
+                            let id = r.request_id.clone();
+                            let span = request_id::span("grpc", "plan_stream", &id);
+                            (id, this.svc.plan(r, ctx).instrument(span).await)
+                        }
                         Err(e) => (String::new(), Err(e)),
                     };
                     this.record("plan_stream", start, &result);

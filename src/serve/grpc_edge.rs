@@ -31,7 +31,13 @@ use tonic::{
 
 use super::codec::{DECODE_ERROR_PREFIX, RawCodec};
 use super::grpc::{GrpcPlanner, PlanStream};
-use super::{CallContext, Service, ServiceError, service::Admission};
+use tracing::Instrument;
+
+use super::{
+    CallContext, Service, ServiceError,
+    request_id::{self, HasRequestId, RequestId},
+    service::Admission,
+};
 use crate::api::pb::{self, planner_service_server::PlannerServiceServer};
 
 /// tonic's messages for a request it could not read (all sent as `INTERNAL`).
@@ -188,7 +194,7 @@ struct Admitted<Req, F> {
 
 impl<Req, Resp, F, Fut> UnaryService<Bytes> for Admitted<Req, F>
 where
-    Req: prost::Message + Default + Send + 'static,
+    Req: prost::Message + Default + HasRequestId + Send + 'static,
     Resp: Send + 'static,
     F: Fn(Service, Req, CallContext, Admission) -> Fut + Copy + Send + 'static,
     Fut: Future<Output = Result<Resp, ServiceError>> + Send + 'static,
@@ -200,18 +206,51 @@ where
         let ctx = GrpcPlanner::context(&req);
         let (planner, method, start, call) = (self.planner.clone(), self.method, self.start, self.call);
         let admission = self.admission.take();
-        Box::pin(async move {
+        let mut id = RequestId::from_header(
+            req.metadata()
+                .get(request_id::HEADER)
+                .and_then(|v| {
+                    // metadata values are header values on the wire
+                    http::HeaderValue::from_bytes(v.as_bytes()).ok()
+                })
+                .as_ref(),
+        );
+        let span = request_id::span("grpc", method, &id.id);
+        let work = async move {
             let svc = planner.service().clone();
             let result = match admission {
                 Some(admission) => match svc.decode_proto::<Req>(req.into_inner()).await {
-                    Ok(msg) => call(svc.clone(), msg, ctx, admission).await,
+                    Ok(mut msg) => {
+                        id.settle(msg.request_id_mut());
+                        tracing::Span::current().record("request_id", id.id.as_str());
+                        call(svc.clone(), msg, ctx, admission).await
+                    }
                     Err(e) => Err(e),
                 },
                 None => Err(ServiceError::Internal("a unary call was answered twice".into())),
             };
             planner.record(method, start, &result);
-            result.map(Response::new).map_err(|e| e.to_status())
-        })
+            let code = result.as_ref().map_or_else(|e| e.code_name(), |_| "OK");
+            tracing::info!(code, ms = start.elapsed().as_secs_f64() * 1e3, "answered");
+            let value = id.id.parse::<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>().ok();
+            match result {
+                Ok(r) => {
+                    let mut resp = Response::new(r);
+                    if let Some(v) = value {
+                        resp.metadata_mut().insert(request_id::HEADER, v);
+                    }
+                    Ok(resp)
+                }
+                Err(e) => {
+                    let mut status = e.to_status();
+                    if let Some(v) = value {
+                        status.metadata_mut().insert(request_id::HEADER, v);
+                    }
+                    Err(status)
+                }
+            }
+        };
+        Box::pin(work.instrument(span))
     }
 }
 
@@ -237,7 +276,7 @@ impl GrpcEdge {
     where
         B: tonic::codegen::Body + Send + 'static,
         B::Error: Into<StdError> + Send + 'static,
-        Req: prost::Message + Default + Send + 'static,
+        Req: prost::Message + Default + HasRequestId + Send + 'static,
         Resp: prost::Message + Send + 'static,
         F: Fn(Service, Req, CallContext, Admission) -> Fut + Copy + Send + 'static,
         Fut: Future<Output = Result<Resp, ServiceError>> + Send + 'static,
@@ -277,6 +316,7 @@ where
     fn call(&mut self, req: http::Request<B>) -> Self::Future {
         let start = Instant::now();
         let method = method_label(req.uri().path());
+        let sent_id = req.headers().get(request_id::HEADER).cloned();
         let is_ours = req.uri().path().starts_with(&format!("/{}/", Self::NAME));
         let answer: Self::Future = match method.filter(|_| is_ours) {
             Some("plan") => self.unary("plan", start, req, |svc, r: pb::PlanRequest, ctx, a| async move {
@@ -306,9 +346,14 @@ where
         let metrics = self.planner.service().metrics().clone();
         Box::pin(async move {
             let Ok(mut resp) = answer.await;
+            let headers = resp.headers_mut();
+            if !headers.contains_key(request_id::HEADER)
+                && let Some(v) = RequestId::from_header(sent_id.as_ref()).header_value()
+            {
+                headers.insert(request_id::HEADER, v);
+            }
             // A handler that ran counted itself; a request refused before one ran is seen here, as a
             // trailers-only answer whose status sits in the headers.
-            let headers = resp.headers_mut();
             let status = headers.get("grpc-status").map(|v| v.as_bytes().to_vec());
             let message = headers.get("grpc-message").map(|v| percent_decoded(v.as_bytes())).unwrap_or_default();
             let code = status.as_deref().and_then(|c| std::str::from_utf8(c).ok()?.parse::<i32>().ok());

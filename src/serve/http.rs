@@ -16,7 +16,13 @@ use serde::Serialize;
 
 use futures::StreamExt;
 
-use super::{CallContext, Service, ServiceError, service::Admission};
+use tracing::Instrument;
+
+use super::{
+    CallContext, Service, ServiceError,
+    request_id::{self, HasRequestId, RequestId},
+    service::Admission,
+};
 use crate::api::pb;
 
 /// The HTTP header a REST client may set to give a request a deadline, in ms.
@@ -113,30 +119,51 @@ async fn handle<Req, Resp, Fut>(
     call: impl FnOnce(Service, Req, CallContext, Admission) -> Fut,
 ) -> Response
 where
-    Req: serde::de::DeserializeOwned + Send + 'static,
+    Req: serde::de::DeserializeOwned + HasRequestId + Send + 'static,
     Resp: Serialize,
     Fut: std::future::Future<Output = Result<Resp, ServiceError>>,
 {
     let start = Instant::now();
+    // the id goes by the header (or a fresh one) until the body is read and may name its own
+    let id = std::sync::Mutex::new(RequestId::from_header(headers.get(request_id::HEADER)));
+    let span = request_id::span("http", method, &lock(&id).id);
     let work = async {
         let ctx = ctx(&headers)?;
         check_content_type(&svc, &headers)?;
         let admission = svc.admit_request()?;
         let bytes = read_body(&svc, &headers, body).await?;
-        let req: Req = svc.decode_json(bytes).await?;
+        let mut req: Req = svc.decode_json(bytes).await?;
+        let settled = {
+            let mut id = lock(&id);
+            id.settle(req.request_id_mut());
+            id.id.clone()
+        };
+        tracing::Span::current().record("request_id", settled.as_str());
         call(svc.clone(), req, ctx, admission).await
     };
     // a client that hangs up at any point (even while its body is read or parsed) is counted as cancelled
-    let result = svc.counting_cancellation(work).await;
+    let result = svc.counting_cancellation(work).instrument(span.clone()).await;
     let code = match &result {
         Ok(_) => "OK",
         Err(e) => e.code_name(),
     };
-    svc.metrics().observe_request("http", method, code, start.elapsed().as_secs_f64());
-    match result {
+    let elapsed = start.elapsed();
+    svc.metrics().observe_request("http", method, code, elapsed.as_secs_f64());
+    let id = lock(&id).clone();
+    span.in_scope(|| tracing::info!(code, ms = elapsed.as_secs_f64() * 1e3, "answered"));
+    let mut resp = match result {
         Ok(resp) => json_response(StatusCode::OK, &resp),
-        Err(e) => e.into_http(""),
+        Err(e) => e.into_http(&id.id),
+    };
+    if let Some(v) = id.header_value() {
+        resp.headers_mut().insert(request_id::HEADER, v);
     }
+    resp
+}
+
+fn lock(id: &std::sync::Mutex<RequestId>) -> std::sync::MutexGuard<'_, RequestId> {
+    // a panic elsewhere cannot leave a RequestId half-written: its fields are replaced whole
+    id.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 async fn plan(State(svc): State<Service>, headers: HeaderMap, body: Body) -> Response {
@@ -194,18 +221,24 @@ async fn metrics(State(svc): State<Service>) -> Response {
     r
 }
 
-fn plain_error(status: StatusCode, code: &str, message: String) -> Response {
+fn plain_error(status: StatusCode, code: &str, message: String, headers: &HeaderMap) -> Response {
+    let id = RequestId::from_header(headers.get(request_id::HEADER));
     let body = pb::ErrorResponse {
         error: Some(pb::Error { code: code.into(), message, details: Vec::new(), retry_after_ms: 0 }),
-        request_id: String::new(),
+        request_id: id.id.clone(),
     };
-    json_response(status, &body)
+    let mut resp = json_response(status, &body);
+    if let Some(v) = id.header_value() {
+        resp.headers_mut().insert(request_id::HEADER, v);
+    }
+    resp
 }
 
-async fn not_found(uri: axum::http::Uri) -> Response {
-    plain_error(StatusCode::NOT_FOUND, "NOT_FOUND", format!("no route {}", uri.path()))
+async fn not_found(uri: axum::http::Uri, headers: HeaderMap) -> Response {
+    plain_error(StatusCode::NOT_FOUND, "NOT_FOUND", format!("no route {}", uri.path()), &headers)
 }
 
-async fn method_not_allowed(method: axum::http::Method, uri: axum::http::Uri) -> Response {
-    plain_error(StatusCode::METHOD_NOT_ALLOWED, "UNIMPLEMENTED", format!("{method} is not supported on {}", uri.path()))
+async fn method_not_allowed(method: axum::http::Method, uri: axum::http::Uri, headers: HeaderMap) -> Response {
+    let message = format!("{method} is not supported on {}", uri.path());
+    plain_error(StatusCode::METHOD_NOT_ALLOWED, "UNIMPLEMENTED", message, &headers)
 }

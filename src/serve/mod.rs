@@ -9,6 +9,7 @@ pub mod grpc;
 pub mod grpc_edge;
 pub mod http;
 pub mod metrics;
+pub mod request_id;
 pub mod server;
 pub mod service;
 pub mod shutdown;

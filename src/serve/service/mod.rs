@@ -161,7 +161,7 @@ impl Service {
             let started = Instant::now();
             let (tx, rx) = oneshot::channel();
             let deadline = Instant::now() + Duration::from_secs(600);
-            self.pool(name)?.submit(Job { input, deadline, enqueued: Instant::now(), reply: tx })?;
+            self.pool(name)?.submit(Job::new(input, deadline, tx))?;
             rx.await
                 .map_err(|_| anyhow::anyhow!("warm-up of {name} got no answer"))?
                 .map_err(|e| anyhow::anyhow!("warm-up of {name} failed: {e}"))?;

@@ -4,6 +4,7 @@
 use std::{sync::Arc, time::Instant};
 
 use tokio::sync::oneshot;
+use tracing::Instrument;
 
 use super::{Admission, CallContext, Service, ms, score::Scored};
 use crate::{
@@ -54,6 +55,7 @@ impl Service {
                     _ => Ok(valid),
                 }
             })
+            .instrument(tracing::info_span!("decode"))
             .await?;
         let valid = checked.map_err(|v| self.invalid(v))?;
         let planners = &self.inner.planners;
@@ -78,14 +80,16 @@ impl Service {
             });
             let sensors = valid.sensors;
             // The deadline holds during feature building too (the CPU pool can be backed up under load).
-            let built =
-                match tokio::time::timeout_at(deadline.into(), self.offload(move || builder.build(&sensors))).await {
-                    Ok(built) => built?,
-                    Err(_) => {
-                        self.inner.metrics.reject("deadline");
-                        return Err(ServiceError::DeadlineExceeded(start.elapsed()));
-                    }
-                };
+            let built = match tokio::time::timeout_at(deadline.into(), self.offload(move || builder.build(&sensors)))
+                .instrument(tracing::info_span!("features"))
+                .await
+            {
+                Ok(built) => built?,
+                Err(_) => {
+                    self.inner.metrics.reject("deadline");
+                    return Err(ServiceError::DeadlineExceeded(start.elapsed()));
+                }
+            };
             let f = built.map_err(|v| self.invalid(v.into_iter().map(|f| f.prefixed("scene")).collect()))?;
             features_ms = ms(started.elapsed());
             self.inner.metrics.observe_stage("features", started.elapsed().as_secs_f64());
@@ -98,7 +102,7 @@ impl Service {
         let input = PlanInput { status, features, scoring: scoring.clone() };
         let (tx, rx) = oneshot::channel();
         drop(reservation);
-        self.pool(&valid.planner)?.submit(Job { input, deadline, enqueued: Instant::now(), reply: tx })?;
+        self.pool(&valid.planner)?.submit(Job::new(input, deadline, tx))?;
         let out = match tokio::time::timeout_at(deadline.into(), rx).await {
             Ok(Ok(answer)) => answer?,
             Ok(Err(_)) => return Err(ServiceError::Internal("the worker dropped the request".into())),

@@ -4,6 +4,8 @@
 
 use std::{sync::Arc, time::Instant};
 
+use tracing::Instrument;
+
 use super::{Admission, CallContext, Service, ms};
 use crate::{
     api::{self, pb},
@@ -423,6 +425,7 @@ impl Service {
             // PDM-Closed's route search (a reference from the lane graph) stops at the deadline too
             crate::pdm::closed::budget::within(deadline, || score_with(&scene, &trajectory, metric, previous.as_ref()))
         });
+        let work = work.instrument(tracing::info_span!("scoring"));
         let result = match tokio::time::timeout_at(deadline.into(), work).await {
             Ok(r) => r??,
             Err(_) => {
