@@ -17,6 +17,10 @@ services:
       # `bf16` runs the network's trunks on AMX tiles where the host CPU has them (about 3x faster on a
       # Sapphire/Emerald Rapids host); it falls back to fp32, with a warning, elsewhere.
       DRAMA_PRECISION: "${DRAMA_PRECISION:-fp32}"
+      # Bearer tokens (comma-separated): set DRAMA_AUTH_TOKENS in the shell or an .env file to require one on
+      # every call; health and /metrics stay open (DRAMA_AUTH_EXEMPT), so probes and Prometheus need none.
+      # For a tokens file that can be rotated with SIGHUP, mount it and set DRAMA_AUTH_TOKENS_FILE instead.
+      DRAMA_AUTH_TOKENS: "${DRAMA_AUTH_TOKENS:-}"
     # Longer than drain grace + shutdown timeout, so SIGKILL never cuts a drain short.
     stop_grace_period: 30s
     restart: unless-stopped

@@ -8,6 +8,7 @@ The stubs are generated from proto/ at start-up with grpcio-tools, so they alway
 The request file is the REST body of POST /v1/plan (proto3 JSON), which the protobuf JSON parser reads as is.
 """
 import argparse
+import os
 import importlib
 import pathlib
 import sys
@@ -40,6 +41,9 @@ def main() -> None:
     ap.add_argument("--target", default="localhost:50051")
     ap.add_argument("--planner", default="", help="override options.planner")
     ap.add_argument("--timeout", type=float, default=30.0, help="gRPC deadline, s")
+    ap.add_argument("--token", default=os.environ.get("DRAMA_TOKEN", ""),
+                    help="bearer token, for a server with --auth-tokens-file (default: $DRAMA_TOKEN)")
+    ap.add_argument("--request-id", default="", help="sent as x-request-id (the server makes one otherwise)")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -54,10 +58,18 @@ def main() -> None:
         options = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)]
         with grpc.insecure_channel(args.target, options=options) as channel:
             stub = planner_pb2_grpc.PlannerServiceStub(channel)
+            metadata = []
+            if args.token:
+                metadata.append(("authorization", f"Bearer {args.token}"))
+            if args.request_id:
+                metadata.append(("x-request-id", args.request_id))
             try:
-                response = stub.Plan(request, timeout=args.timeout)
+                response, call = stub.Plan.with_call(request, timeout=args.timeout, metadata=metadata)
             except grpc.RpcError as err:
                 sys.exit(f"{err.code().name}: {err.details()}")
+            ids = [v for k, v in call.initial_metadata() if k == "x-request-id"]
+            if ids:
+                print(f"x-request-id: {ids[0]}", file=sys.stderr)
         print(json_format.MessageToJson(response))
 
 

@@ -130,6 +130,37 @@ pub struct ServeConfig {
     /// Log as JSON lines instead of human-readable text.
     #[arg(long, env = "DRAMA_LOG_JSON", default_value_t = false)]
     pub log_json: bool,
+
+    /// Bearer tokens, one per line (blank lines and `#` comments skipped), read again on SIGHUP. With any
+    /// token configured (here or in DRAMA_AUTH_TOKENS) every call needs `authorization: Bearer <token>`.
+    #[arg(long, env = "DRAMA_AUTH_TOKENS_FILE")]
+    pub auth_tokens_file: Option<std::path::PathBuf>,
+
+    /// Bearer tokens, comma-separated. Prefer the environment variable (or the file): arguments show in `ps`.
+    #[arg(long, env = "DRAMA_AUTH_TOKENS", default_value = "", hide_env_values = true, hide_default_value = true)]
+    pub auth_tokens: Secret,
+
+    /// What may be called without a token when authentication is on: `health` (/healthz, /readyz, gRPC
+    /// health), `metrics` (/metrics), or `none`.
+    #[arg(long, env = "DRAMA_AUTH_EXEMPT", value_delimiter = ',', default_value = "health,metrics")]
+    pub auth_exempt: Vec<crate::serve::auth::Exempt>,
+}
+
+/// A value that must not show in logs or `Debug` output (tokens).
+#[derive(Clone, Default, PartialEq, Eq)]
+pub struct Secret(pub String);
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_empty() { "\"\"" } else { "<redacted>" })
+    }
+}
+
+impl std::str::FromStr for Secret {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(Self(s.to_string()))
+    }
 }
 
 impl ServeConfig {

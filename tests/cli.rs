@@ -84,8 +84,12 @@ fn ready_addrs(rx: &mpsc::Receiver<String>) -> (SocketAddr, SocketAddr) {
 }
 
 fn sigterm(child: &Server) {
+    signal(child, libc::SIGTERM);
+}
+
+fn signal(child: &Server, sig: libc::c_int) {
     // SAFETY: kill(2) with a pid we own and a valid signal number.
-    let rc = unsafe { libc::kill(child.0.id() as i32, libc::SIGTERM) };
+    let rc = unsafe { libc::kill(child.0.id() as i32, sig) };
     assert_eq!(rc, 0);
 }
 
@@ -440,4 +444,57 @@ async fn every_log_line_of_a_request_carries_its_id() {
     }
     assert_eq!(seen["rest-trace-1"], "OK", "{seen:?}");
     assert_eq!(seen["grpc-trace-2"], "INVALID_ARGUMENT", "{seen:?}");
+}
+
+#[tokio::test]
+async fn tokens_rotate_on_sighup_without_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let tokens = dir.path().join("tokens");
+    std::fs::write(&tokens, "# the fleet's token\nfirst\n").unwrap();
+    let (server, http, _grpc) = spawn_server(&["--auth-tokens-file", tokens.to_str().unwrap()]);
+    let client = reqwest::Client::new();
+    let status = |token: &'static str| {
+        let c = client.clone();
+        async move {
+            c.get(format!("http://{http}/v1/models"))
+                .header("authorization", format!("Bearer {token}"))
+                .send()
+                .await
+                .unwrap()
+                .status()
+                .as_u16()
+        }
+    };
+    assert_eq!(status("first").await, 200);
+    assert_eq!(status("second").await, 401);
+    // rotation: the new token is added, the old one removed, and the server told
+    std::fs::write(&tokens, "second\n").unwrap();
+    signal(&server, libc::SIGHUP);
+    let mut rotated = false;
+    for _ in 0..200 {
+        if status("second").await == 200 {
+            rotated = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+    assert!(rotated, "the new token works after SIGHUP");
+    assert_eq!(status("first").await, 401, "the old one no longer does");
+    // an emptied file keeps the tokens in force
+    std::fs::write(&tokens, "\n").unwrap();
+    signal(&server, libc::SIGHUP);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    assert_eq!(status("second").await, 200);
+}
+
+#[test]
+fn a_missing_tokens_file_stops_start_up_with_its_name() {
+    let out = Command::new(BIN)
+        .args(["serve", "--model-variant", "none", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0"])
+        .args(["--auth-tokens-file", "/nonexistent/drama-tokens"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("/nonexistent/drama-tokens"), "{stderr}");
 }

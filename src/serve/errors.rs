@@ -49,6 +49,9 @@ pub enum ServiceError {
     /// Something broke inside the server.
     #[error("internal error: {0}")]
     Internal(String),
+    /// The call has no valid bearer token.
+    #[error("unauthenticated: {}", .0.message())]
+    Unauthenticated(super::auth::Refusal),
 }
 
 fn summary(v: &[FieldViolation]) -> String {
@@ -82,6 +85,7 @@ impl ServiceError {
             Self::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
             Self::FailedPrecondition(_) => tonic::Code::FailedPrecondition,
             Self::Internal(_) => tonic::Code::Internal,
+            Self::Unauthenticated(_) => tonic::Code::Unauthenticated,
         }
     }
 
@@ -96,6 +100,7 @@ impl ServiceError {
             Self::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
             Self::FailedPrecondition(_) => StatusCode::UNPROCESSABLE_ENTITY,
             Self::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            Self::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
         }
     }
 
@@ -162,6 +167,9 @@ impl ServiceError {
             if let Ok(v) = HeaderValue::from_str(&secs.to_string()) {
                 resp.headers_mut().insert(header::RETRY_AFTER, v);
             }
+        }
+        if let Self::Unauthenticated(r) = &self {
+            resp.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static(r.challenge()));
         }
         resp
     }

@@ -49,7 +49,7 @@ const TONIC_FRAMING_ERRORS: &[&str] = &[
 ];
 
 /// The metric label of a method path (`None` for paths this service does not have).
-fn method_label(path: &str) -> Option<&'static str> {
+pub fn method_label(path: &str) -> Option<&'static str> {
     Some(match path.rsplit('/').next()? {
         "Plan" => "plan",
         "PlanStream" => "plan_stream",

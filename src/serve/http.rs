@@ -44,6 +44,8 @@ pub fn router(svc: Service) -> Router {
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(limit))
+        // outermost: a call without a valid token is refused before anything else runs
+        .layer(axum::middleware::from_fn_with_state(svc.clone(), super::auth::http_layer))
         .with_state(svc)
 }
 

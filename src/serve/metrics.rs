@@ -24,6 +24,7 @@ pub const CODES: &[&str] = &[
     "INTERNAL",
     "CANCELLED",
     "OUT_OF_RANGE",
+    "UNAUTHENTICATED",
 ];
 /// The request stages timed by `drama_stage_duration_seconds`.
 pub const STAGES: &[&str] = &["decode", "features", "queue", "inference", "scoring"];
@@ -38,6 +39,7 @@ pub const REJECTIONS: &[&str] = &[
     "unavailable",
     "non_finite",
     "deadline_unmeetable",
+    "unauthenticated",
 ];
 
 /// All metrics of the service.
@@ -123,7 +125,7 @@ impl Metrics {
             Opts::new(
                 "drama_rejections_total",
                 "Requests refused or dropped, by reason: queue_full, inflight_limit, deadline, cancelled, \
-                 invalid, too_large, unavailable.",
+                 invalid, too_large, unavailable, non_finite, deadline_unmeetable, unauthenticated.",
             ),
             &["reason"],
         )

@@ -1,6 +1,7 @@
 //! The running service: planner pools (queue, batcher, workers), the service functions, both servers, metrics
 //! and shutdown.
 
+pub mod auth;
 pub mod batcher;
 pub mod clock;
 pub mod codec;

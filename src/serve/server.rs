@@ -11,7 +11,7 @@ use tokio::{net::TcpListener, sync::watch, task::JoinHandle};
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic_health::ServingStatus;
 
-use super::{Service, grpc::GrpcPlanner, grpc_edge::GrpcEdge, http};
+use super::{Service, auth::GrpcAuthLayer, grpc::GrpcPlanner, grpc_edge::GrpcEdge, http};
 use crate::{api::FILE_DESCRIPTOR_SET, config::ServeConfig, planner::Planners};
 
 /// The gRPC service name health checks ask about.
@@ -72,11 +72,16 @@ pub async fn start(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Runni
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
 
+    if cfg.auth_tokens_file.is_some() {
+        reload_on_sighup(service.clone())?;
+    }
+
     let (servers_stop, servers_stop_rx) = watch::channel(false);
     let stopped = |mut rx: watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
     };
     let grpc = tonic::transport::Server::builder()
+        .layer(GrpcAuthLayer(service.clone()))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
@@ -125,4 +130,24 @@ pub async fn start(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Runni
         Ok(())
     });
     Ok(Running { http_addr, grpc_addr, service, stop, task })
+}
+
+/// Reads the tokens file again on every SIGHUP (rotation without a restart; connections stay open).
+#[cfg(unix)]
+fn reload_on_sighup(service: Service) -> anyhow::Result<()> {
+    let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup())?;
+    tokio::spawn(async move {
+        while hup.recv().await.is_some() {
+            match service.auth().reload() {
+                Ok(n) => tracing::info!(tokens = n, "SIGHUP: bearer tokens reloaded"),
+                Err(e) => tracing::warn!(error = %e, "SIGHUP: bearer tokens not reloaded; the previous ones stay"),
+            }
+        }
+    });
+    Ok(())
+}
+
+#[cfg(not(unix))]
+fn reload_on_sighup(_service: Service) -> anyhow::Result<()> {
+    Ok(())
 }

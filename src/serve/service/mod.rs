@@ -24,6 +24,7 @@ use tokio::sync::{Semaphore, oneshot, watch};
 pub use admission::Admission;
 
 use super::{
+    auth::Auth,
     batcher::{Job, PlannerPool, PoolConfig},
     errors::ServiceError,
     metrics::Metrics,
@@ -58,6 +59,7 @@ struct Inner {
     /// period the service is not ready (probes say so) but still accepting.
     accepting: AtomicBool,
     draining: AtomicBool,
+    auth: Auth,
 }
 
 /// The planning service. Cheap to clone; all clones share one state.
@@ -127,6 +129,10 @@ impl Service {
             max_image_pixels: cfg.max_image_pixels,
             ..FeatureConfig::default()
         };
+        let auth = Auth::new(cfg.auth_tokens_file.as_deref(), &cfg.auth_tokens.0, &cfg.auth_exempt)?;
+        if auth.enabled() {
+            tracing::info!(exempt = ?cfg.auth_exempt, "bearer-token authentication on");
+        }
         let (ready, _) = watch::channel(false);
         let svc = Self {
             inner: Arc::new(Inner {
@@ -141,6 +147,7 @@ impl Service {
                 ready,
                 accepting: AtomicBool::new(false),
                 draining: AtomicBool::new(false),
+                auth,
             }),
         };
         Ok(svc)
@@ -176,6 +183,11 @@ impl Service {
 
     fn pool(&self, name: &str) -> Result<&PlannerPool, ServiceError> {
         self.inner.pools.get(name).ok_or_else(|| ServiceError::Internal(format!("no pool for planner {name}")))
+    }
+
+    /// The bearer-token check both surfaces apply.
+    pub fn auth(&self) -> &Auth {
+        &self.inner.auth
     }
 
     /// The metrics registry.
