@@ -21,6 +21,14 @@ services:
       # every call; health and /metrics stay open (DRAMA_AUTH_EXEMPT), so probes and Prometheus need none.
       # For a tokens file that can be rotated with SIGHUP, mount it and set DRAMA_AUTH_TOKENS_FILE instead.
       DRAMA_AUTH_TOKENS: "${DRAMA_AUTH_TOKENS:-}"
+      # TLS on both ports: mount a folder with the certificate and key (the volume below) and uncomment these
+      # (the third one for mutual TLS); renewed files are picked up without a restart. The image's HEALTHCHECK
+      # probes plain HTTP, so with TLS on, probe from outside with a TLS client instead.
+      # DRAMA_TLS_CERT: /tls/server.pem
+      # DRAMA_TLS_KEY: /tls/server.key
+      # DRAMA_TLS_CLIENT_CA: /tls/ca.pem
+    # volumes:
+    #   - ./tls:/tls:ro
     # Longer than drain grace + shutdown timeout, so SIGKILL never cuts a drain short.
     stop_grace_period: 30s
     restart: unless-stopped

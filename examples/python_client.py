@@ -3,6 +3,7 @@
 
     pip install grpcio grpcio-tools
     python examples/python_client.py --request examples/plan_request.json [--target localhost:50051]
+        [--token TOKEN] [--tls-ca ca.pem [--tls-cert client.pem --tls-key client.key]]
 
 The stubs are generated from proto/ at start-up with grpcio-tools, so they always match the server's contract.
 The request file is the REST body of POST /v1/plan (proto3 JSON), which the protobuf JSON parser reads as is.
@@ -44,6 +45,9 @@ def main() -> None:
     ap.add_argument("--token", default=os.environ.get("DRAMA_TOKEN", ""),
                     help="bearer token, for a server with --auth-tokens-file (default: $DRAMA_TOKEN)")
     ap.add_argument("--request-id", default="", help="sent as x-request-id (the server makes one otherwise)")
+    ap.add_argument("--tls-ca", type=pathlib.Path, help="CA bundle (PEM) to verify a --tls-cert server: turns TLS on")
+    ap.add_argument("--tls-cert", type=pathlib.Path, help="client certificate (PEM), for a server with --tls-client-ca")
+    ap.add_argument("--tls-key", type=pathlib.Path, help="the client certificate's key (PEM)")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -56,7 +60,16 @@ def main() -> None:
         if args.planner:
             request.options.planner = args.planner
         options = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)]
-        with grpc.insecure_channel(args.target, options=options) as channel:
+        if args.tls_ca:
+            credentials = grpc.ssl_channel_credentials(
+                root_certificates=args.tls_ca.read_bytes(),
+                private_key=args.tls_key.read_bytes() if args.tls_key else None,
+                certificate_chain=args.tls_cert.read_bytes() if args.tls_cert else None,
+            )
+            channel = grpc.secure_channel(args.target, credentials, options=options)
+        else:
+            channel = grpc.insecure_channel(args.target, options=options)
+        with channel:
             stub = planner_pb2_grpc.PlannerServiceStub(channel)
             metadata = []
             if args.token:

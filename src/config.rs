@@ -140,6 +140,19 @@ pub struct ServeConfig {
     #[arg(long, env = "DRAMA_AUTH_TOKENS", default_value = "", hide_env_values = true, hide_default_value = true)]
     pub auth_tokens: Secret,
 
+    /// TLS on both ports: the server's certificate chain (PEM, leaf first). Read again on SIGHUP and when it
+    /// changes.
+    #[arg(long, env = "DRAMA_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<std::path::PathBuf>,
+
+    /// The private key of --tls-cert (PEM: PKCS#8, PKCS#1 or SEC1).
+    #[arg(long, env = "DRAMA_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<std::path::PathBuf>,
+
+    /// Require client certificates signed by one of these CAs (PEM bundle): mutual TLS on both ports.
+    #[arg(long, env = "DRAMA_TLS_CLIENT_CA", requires = "tls_cert")]
+    pub tls_client_ca: Option<std::path::PathBuf>,
+
     /// What may be called without a token when authentication is on: `health` (/healthz, /readyz, gRPC
     /// health), `metrics` (/metrics), or `none`.
     #[arg(long, env = "DRAMA_AUTH_EXEMPT", value_delimiter = ',', default_value = "health,metrics")]
@@ -164,6 +177,18 @@ impl std::str::FromStr for Secret {
 }
 
 impl ServeConfig {
+    /// The TLS files, when TLS is configured.
+    pub fn tls_files(&self) -> Option<crate::serve::tls::TlsFiles> {
+        match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => Some(crate::serve::tls::TlsFiles {
+                cert: cert.clone(),
+                key: key.clone(),
+                client_ca: self.tls_client_ca.clone(),
+            }),
+            _ => None,
+        }
+    }
+
     /// The configuration `drama serve` runs with when given no flags.
     pub fn defaults() -> Self {
         #[derive(clap::Parser)]

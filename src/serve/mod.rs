@@ -14,6 +14,7 @@ pub mod request_id;
 pub mod server;
 pub mod service;
 pub mod shutdown;
+pub mod tls;
 
 pub use errors::ServiceError;
 pub use server::{Running, start};

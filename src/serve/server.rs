@@ -11,7 +11,14 @@ use tokio::{net::TcpListener, sync::watch, task::JoinHandle};
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic_health::ServingStatus;
 
-use super::{Service, auth::GrpcAuthLayer, grpc::GrpcPlanner, grpc_edge::GrpcEdge, http};
+use super::{
+    Service,
+    auth::GrpcAuthLayer,
+    grpc::GrpcPlanner,
+    grpc_edge::GrpcEdge,
+    http,
+    tls::{self, Tls},
+};
 use crate::{api::FILE_DESCRIPTOR_SET, config::ServeConfig, planner::Planners};
 
 /// The gRPC service name health checks ask about.
@@ -49,6 +56,15 @@ pub async fn start(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Runni
     let grpc_addr = grpc_listener.local_addr()?;
 
     let service = Service::new(cfg.clone(), planners)?;
+    let tls = match cfg.tls_files() {
+        Some(files) => {
+            let tls = Tls::load(files)?;
+            Tls::watch(&tls);
+            tracing::info!(mutual = tls.mutual(), "TLS on both ports");
+            Some(tls)
+        }
+        None => None,
+    };
 
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     let mut readiness = service.readiness();
@@ -72,8 +88,8 @@ pub async fn start(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Runni
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
 
-    if cfg.auth_tokens_file.is_some() {
-        reload_on_sighup(service.clone())?;
+    if cfg.auth_tokens_file.is_some() || tls.is_some() {
+        reload_on_sighup(service.clone(), tls.clone())?;
     }
 
     let (servers_stop, servers_stop_rx) = watch::channel(false);
@@ -85,16 +101,36 @@ pub async fn start(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Runni
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
-        .add_service(GrpcEdge::new(GrpcPlanner::new(service.clone())))
-        .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), stopped(servers_stop_rx.clone()));
-    let http =
-        axum::serve(http_listener, http::router(service.clone())).with_graceful_shutdown(stopped(servers_stop_rx));
-    let mut grpc_task = tokio::spawn(grpc);
-    let mut http_task = tokio::spawn(async move { http.await });
+        .add_service(GrpcEdge::new(GrpcPlanner::new(service.clone())));
+    let router = http::router(service.clone());
+    let (mut grpc_task, mut http_task) =
+        match &tls {
+            None => (
+                tokio::spawn(grpc.serve_with_incoming_shutdown(
+                    TcpListenerStream::new(grpc_listener),
+                    stopped(servers_stop_rx.clone()),
+                )),
+                tokio::spawn(
+                    axum::serve(http_listener, router).with_graceful_shutdown(stopped(servers_stop_rx)).into_future(),
+                ),
+            ),
+            Some(tls) => (
+                tokio::spawn(grpc.serve_with_incoming_shutdown(
+                    tls::grpc_incoming(grpc_listener, tls.clone()),
+                    stopped(servers_stop_rx.clone()),
+                )),
+                tokio::spawn(
+                    axum::serve(tls::HttpListener::new(http_listener, tls.clone())?, router)
+                        .with_graceful_shutdown(stopped(servers_stop_rx))
+                        .into_future(),
+                ),
+            ),
+        };
+    let scheme = if tls.is_some() { "https" } else { "http" };
     tracing::info!(%http_addr, %grpc_addr, "listening; warming up");
     // Serving already, so probes get an honest "not ready" during the warm-up instead of no answer.
     service.warm_up().await?;
-    tracing::info!(%http_addr, %grpc_addr, "ready: REST on http://{http_addr}, gRPC on {grpc_addr}");
+    tracing::info!(%http_addr, %grpc_addr, "ready: REST on {scheme}://{http_addr}, gRPC on {grpc_addr}");
 
     let (stop, mut stop_rx) = watch::channel(false);
     let svc = service.clone();
@@ -132,15 +168,26 @@ pub async fn start(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Runni
     Ok(Running { http_addr, grpc_addr, service, stop, task })
 }
 
-/// Reads the tokens file again on every SIGHUP (rotation without a restart; connections stay open).
+/// Reads the tokens file and the TLS files again on every SIGHUP (rotation without a restart; open
+/// connections stay).
 #[cfg(unix)]
-fn reload_on_sighup(service: Service) -> anyhow::Result<()> {
+fn reload_on_sighup(service: Service, tls: Option<std::sync::Arc<Tls>>) -> anyhow::Result<()> {
     let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup())?;
     tokio::spawn(async move {
         while hup.recv().await.is_some() {
-            match service.auth().reload() {
-                Ok(n) => tracing::info!(tokens = n, "SIGHUP: bearer tokens reloaded"),
-                Err(e) => tracing::warn!(error = %e, "SIGHUP: bearer tokens not reloaded; the previous ones stay"),
+            if service.config().auth_tokens_file.is_some() {
+                match service.auth().reload() {
+                    Ok(n) => tracing::info!(tokens = n, "SIGHUP: bearer tokens reloaded"),
+                    Err(e) => tracing::warn!(error = %e, "SIGHUP: bearer tokens not reloaded; the previous ones stay"),
+                }
+            }
+            if let Some(tls) = &tls {
+                match tls.reload() {
+                    Ok(()) => tracing::info!("SIGHUP: TLS certificate reloaded"),
+                    Err(e) => {
+                        tracing::warn!(error = %format!("{e:#}"), "SIGHUP: TLS not reloaded; the previous certificate stays")
+                    }
+                }
             }
         }
     });
@@ -148,6 +195,6 @@ fn reload_on_sighup(service: Service) -> anyhow::Result<()> {
 }
 
 #[cfg(not(unix))]
-fn reload_on_sighup(_service: Service) -> anyhow::Result<()> {
+fn reload_on_sighup(_service: Service, _tls: Option<std::sync::Arc<Tls>>) -> anyhow::Result<()> {
     Ok(())
 }
