@@ -21,6 +21,8 @@ services:
       # every call; health and /metrics stay open (DRAMA_AUTH_EXEMPT), so probes and Prometheus need none.
       # For a tokens file that can be rotated with SIGHUP, mount it and set DRAMA_AUTH_TOKENS_FILE instead.
       DRAMA_AUTH_TOKENS: "${DRAMA_AUTH_TOKENS:-}"
+      # Traces: add DRAMA_OTLP_ENDPOINT: http://otel-collector:4317 (and a collector service) to export the
+      # request spans over OTLP.
       # TLS on both ports: mount a folder with the certificate and key (the volume below) and uncomment these
       # (the third one for mutual TLS); renewed files are picked up without a restart. The image's HEALTHCHECK
       # probes plain HTTP, so with TLS on, probe from outside with a TLS client instead.

@@ -131,6 +131,15 @@ pub struct ServeConfig {
     #[arg(long, env = "DRAMA_LOG_JSON", default_value_t = false)]
     pub log_json: bool,
 
+    /// Export the request spans to this OpenTelemetry collector (OTLP over gRPC, e.g. http://collector:4317).
+    /// Off by default.
+    #[arg(long, env = "DRAMA_OTLP_ENDPOINT")]
+    pub otlp_endpoint: Option<String>,
+
+    /// The `service.name` the exported spans carry.
+    #[arg(long, env = "DRAMA_OTLP_SERVICE_NAME", default_value = "drama-planner")]
+    pub otlp_service_name: String,
+
     /// Bearer tokens, one per line (blank lines and `#` comments skipped), read again on SIGHUP. With any
     /// token configured (here or in DRAMA_AUTH_TOKENS) every call needs `authorization: Bearer <token>`.
     #[arg(long, env = "DRAMA_AUTH_TOKENS_FILE")]
@@ -177,6 +186,14 @@ impl std::str::FromStr for Secret {
 }
 
 impl ServeConfig {
+    /// The OTLP export, when an endpoint is configured.
+    pub fn otlp(&self) -> Option<crate::telemetry::Otlp> {
+        self.otlp_endpoint.as_ref().map(|endpoint| crate::telemetry::Otlp {
+            endpoint: endpoint.clone(),
+            service_name: self.otlp_service_name.clone(),
+        })
+    }
+
     /// The TLS files, when TLS is configured.
     pub fn tls_files(&self) -> Option<crate::serve::tls::TlsFiles> {
         match (&self.tls_cert, &self.tls_key) {

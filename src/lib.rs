@@ -15,3 +15,4 @@ pub mod pdm;
 pub mod planner;
 pub mod scene;
 pub mod serve;
+pub mod telemetry;

@@ -433,13 +433,8 @@ fn healthcheck(url: &str, timeout_ms: u64) -> anyhow::Result<ExitCode> {
 }
 
 fn init_logging(json: bool) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    if json {
-        builder.json().init();
-    } else {
-        builder.init();
+    if let Err(e) = drama::telemetry::init(json, None) {
+        eprintln!("logging not set up: {e}");
     }
 }
 
@@ -453,6 +448,9 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 
 fn serve(cfg: ServeConfig) -> anyhow::Result<()> {
     let rt = runtime()?;
+    // the OTLP exporter runs on tonic, so it is built inside the runtime; dropped (flushed) at the end
+    let otlp = cfg.otlp();
+    let telemetry = rt.block_on(async { drama::telemetry::init(cfg.log_json, otlp.as_ref()) })?;
     let served = rt.block_on(async move {
         let mut signals = serve::shutdown::Signals::install()?;
         tracing::info!("starting: loading the planners");
@@ -475,6 +473,8 @@ fn serve(cfg: ServeConfig) -> anyhow::Result<()> {
         running.shutdown();
         running.wait().await.map(|()| true)
     });
+    // flush the spans while the runtime that exports them still runs
+    drop(telemetry);
     // The model load may still be running on a blocking thread: do not wait for it.
     rt.shutdown_background();
     served.map(|_| ())
@@ -536,10 +536,7 @@ fn loadgen(
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Serve(cfg) => {
-            init_logging(cfg.log_json);
-            serve(cfg).map(|()| ExitCode::SUCCESS)
-        }
+        Command::Serve(cfg) => serve(cfg).map(|()| ExitCode::SUCCESS),
         Command::Plan { request, navsim_case, planner, cfg } => {
             init_logging(cfg.log_json);
             match (request, navsim_case) {

@@ -145,11 +145,7 @@ async fn concurrent_requests_are_batched_and_split_back_exactly() {
         let resp = t.await.unwrap();
         assert_eq!(resp.request_id, format!("req-{i}"));
         max_batch = max_batch.max(resp.batch_size);
-        // Equal up to float rounding: the matrix kernels block a batch of n differently from a batch of 1.
-        for (a, b) in poses(&resp).iter().zip(poses(&alone[i])) {
-            let close = |x: f64, y: f64| (x - y).abs() <= 1e-5 * (1.0 + y.abs());
-            assert!(close(a.0, b.0) && close(a.1, b.1) && close(a.2, b.2), "request {i}: batched {a:?}, alone {b:?}");
-        }
+        assert_same_plans(&resp, &alone[i], &format!("request {i}, batched vs alone"));
         if i > 0 {
             assert_ne!(poses(&resp), poses(&alone[i - 1]), "different scenes get different plans");
         }

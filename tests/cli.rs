@@ -29,10 +29,16 @@ impl Drop for Server {
 
 /// Starts `drama serve` on ephemeral loopback ports with JSON logs; returns the process and its log lines.
 fn spawn_logging(args: &[&str]) -> (Server, mpsc::Receiver<String>) {
+    spawn_logging_with_env(args, &[])
+}
+
+/// [`spawn_logging`] with extra environment variables.
+fn spawn_logging_with_env(args: &[&str], env: &[(&str, &str)]) -> (Server, mpsc::Receiver<String>) {
     let mut child = Server(
         Command::new(BIN)
             .args(["serve", "--http-addr", "127.0.0.1:0", "--grpc-addr", "127.0.0.1:0", "--log-json"])
             .args(args)
+            .envs(env.iter().copied())
             .env_remove("RUST_LOG")
             .stderr(Stdio::piped())
             .stdout(Stdio::null())
@@ -497,4 +503,98 @@ fn a_missing_tokens_file_stops_start_up_with_its_name() {
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("/nonexistent/drama-tokens"), "{stderr}");
+}
+
+/// An OTLP trace collector on loopback that keeps what it is sent.
+#[derive(Default, Clone)]
+struct Collector(
+    std::sync::Arc<std::sync::Mutex<Vec<opentelemetry_proto::tonic::collector::trace::v1::ExportTraceServiceRequest>>>,
+);
+
+#[tonic::async_trait]
+impl opentelemetry_proto::tonic::collector::trace::v1::trace_service_server::TraceService for Collector {
+    async fn export(
+        &self,
+        request: tonic::Request<opentelemetry_proto::tonic::collector::trace::v1::ExportTraceServiceRequest>,
+    ) -> Result<
+        tonic::Response<opentelemetry_proto::tonic::collector::trace::v1::ExportTraceServiceResponse>,
+        tonic::Status,
+    > {
+        self.0.lock().unwrap().push(request.into_inner());
+        Ok(tonic::Response::new(Default::default()))
+    }
+}
+
+#[tokio::test]
+async fn request_spans_are_exported_over_otlp_with_their_stages() {
+    use opentelemetry_proto::tonic::{
+        collector::trace::v1::trace_service_server::TraceServiceServer, common::v1::any_value,
+    };
+    let collector = Collector::default();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let served = collector.clone();
+    tokio::spawn(async move {
+        tonic::transport::Server::builder()
+            .add_service(TraceServiceServer::new(served))
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
+            .await
+    });
+    let endpoint = format!("http://{addr}");
+    let (_server, rx) = spawn_logging_with_env(
+        &["--model-variant", "none", "--otlp-endpoint", &endpoint],
+        &[("OTEL_BSP_SCHEDULE_DELAY", "100")],
+    );
+    let (http, _grpc) = ready_addrs(&rx);
+    std::thread::spawn(move || while rx.recv().is_ok() {});
+    let resp = reqwest::Client::new()
+        .post(format!("http://{http}/v1/plan"))
+        .header("content-type", "application/json")
+        .header("x-request-id", "otel-1")
+        .body(to_json(&plan_request(3.0, 0.0)))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 200);
+    // the request's span and its stages arrive, linked, with the id and the service's name
+    let attr = |attrs: &[opentelemetry_proto::tonic::common::v1::KeyValue], key: &str| -> Option<String> {
+        attrs.iter().find(|kv| kv.key == key).and_then(|kv| match kv.value.as_ref()?.value.as_ref()? {
+            any_value::Value::StringValue(s) => Some(s.clone()),
+            _ => None,
+        })
+    };
+    let mut found = None;
+    for _ in 0..300 {
+        let batches = collector.0.lock().unwrap().clone();
+        let mut spans = Vec::new();
+        for b in &batches {
+            for rs in &b.resource_spans {
+                let service = rs.resource.as_ref().and_then(|r| attr(&r.attributes, "service.name"));
+                for ss in &rs.scope_spans {
+                    spans.extend(ss.spans.iter().map(|s| (service.clone(), s.clone())));
+                }
+            }
+        }
+        let request = spans
+            .iter()
+            .find(|(_, s)| s.name == "request" && attr(&s.attributes, "request_id").as_deref() == Some("otel-1"));
+        if let Some((service, request)) = request {
+            let children: Vec<&str> = spans
+                .iter()
+                .filter(|(_, s)| s.parent_span_id == request.span_id && s.trace_id == request.trace_id)
+                .map(|(_, s)| s.name.as_str())
+                .collect();
+            if ["decode", "queue", "inference"].iter().all(|n| children.contains(n)) {
+                found = Some((service.clone(), children.iter().map(|s| s.to_string()).collect::<Vec<_>>()));
+                break;
+            }
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    let (service, children) = found.expect("the request span and its stages were exported");
+    assert_eq!(service.as_deref(), Some("drama-planner"));
+    assert!(
+        children.iter().all(|c| ["decode", "features", "queue", "inference", "scoring"].contains(&c.as_str())),
+        "{children:?}"
+    );
 }
