@@ -1,0 +1,5 @@
+#![no_main]
+//! libFuzzer target: `drama::cli::fuzz::targets::image`.
+libfuzzer_sys::fuzz_target!(|data: &[u8]| {
+    let _ = drama::cli::fuzz::targets::image(data);
+});
