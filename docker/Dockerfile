@@ -23,9 +23,11 @@ COPY --from=build /src/target/release/drama /usr/local/bin/drama
 USER drama:drama
 ENV DRAMA_HTTP_ADDR=0.0.0.0:8080 DRAMA_GRPC_ADDR=0.0.0.0:50051 RUST_LOG=info
 EXPOSE 8080 50051
-# Ready = weights loaded and a warm-up batch done; probed with the binary itself (no curl in the image).
+# Ready = weights loaded and a warm-up batch done; probed with the binary itself (no curl in the image): /readyz
+# on 127.0.0.1:8080, over https pinned to the service's own certificate when DRAMA_TLS_CERT is set (with mutual
+# TLS, give the probe a client certificate: DRAMA_HEALTHCHECK_CERT and DRAMA_HEALTHCHECK_KEY).
 HEALTHCHECK --interval=10s --timeout=3s --start-period=120s --retries=3 \
-    CMD ["drama", "healthcheck", "--url", "http://127.0.0.1:8080/readyz"]
+    CMD ["drama", "healthcheck"]
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["drama"]
 CMD ["serve"]

@@ -25,7 +25,7 @@ services:
       # request spans over OTLP.
       # TLS on both ports: mount a folder with the certificate and key (the volume below) and uncomment these
       # (the third one for mutual TLS); renewed files are picked up without a restart. The image's HEALTHCHECK
-      # probes plain HTTP, so with TLS on, probe from outside with a TLS client instead.
+      # then probes over https (with mutual TLS, also set DRAMA_HEALTHCHECK_CERT and DRAMA_HEALTHCHECK_KEY).
       # DRAMA_TLS_CERT: /tls/server.pem
       # DRAMA_TLS_KEY: /tls/server.key
       # DRAMA_TLS_CLIENT_CA: /tls/ca.pem

@@ -109,12 +109,24 @@ enum Command {
     },
     /// Probe a running server: GET the URL, exit 0 on HTTP 200 (the container's HEALTHCHECK).
     Healthcheck {
-        /// The URL to GET (plain http).
-        #[arg(long, default_value = "http://127.0.0.1:8080/readyz")]
-        url: String,
+        /// The URL to GET: http or https (default: /readyz on 127.0.0.1:8080, https when DRAMA_TLS_CERT is set).
+        #[arg(long)]
+        url: Option<String>,
         /// Give up after this many ms.
         #[arg(long, default_value_t = 2000)]
         timeout_ms: u64,
+        /// https: the server's certificate, which the probe pins (the service's own --tls-cert).
+        #[arg(long, env = "DRAMA_TLS_CERT")]
+        tls_cert: Option<PathBuf>,
+        /// https: check the server against this CA bundle instead of pinning its certificate.
+        #[arg(long, env = "DRAMA_HEALTHCHECK_CA")]
+        ca: Option<PathBuf>,
+        /// https with mutual TLS: the probe's client certificate (PEM).
+        #[arg(long, env = "DRAMA_HEALTHCHECK_CERT", requires = "key")]
+        cert: Option<PathBuf>,
+        /// The key of --cert (PEM).
+        #[arg(long, env = "DRAMA_HEALTHCHECK_KEY", requires = "cert")]
+        key: Option<PathBuf>,
     },
 }
 
@@ -412,20 +424,47 @@ fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
 }
 
 /// A dependency-free HTTP/1.1 GET: the runtime image has no curl.
-fn healthcheck(url: &str, timeout_ms: u64) -> anyhow::Result<ExitCode> {
+/// What `drama healthcheck` probes and how.
+struct Probe {
+    url: Option<String>,
+    timeout_ms: u64,
+    tls_cert: Option<PathBuf>,
+    ca: Option<PathBuf>,
+    identity: Option<(PathBuf, PathBuf)>,
+}
+
+fn healthcheck(probe: Probe) -> anyhow::Result<ExitCode> {
     use std::io::{Read, Write};
-    let rest = url.strip_prefix("http://").ok_or_else(|| anyhow::anyhow!("only http:// URLs: {url}"))?;
+    let default_scheme = if probe.tls_cert.is_some() { "https" } else { "http" };
+    let url = probe.url.clone().unwrap_or_else(|| format!("{default_scheme}://127.0.0.1:8080/readyz"));
+    let (tls, rest) = match (url.strip_prefix("https://"), url.strip_prefix("http://")) {
+        (Some(rest), _) => (true, rest),
+        (None, Some(rest)) => (false, rest),
+        _ => anyhow::bail!("only http:// and https:// URLs: {url}"),
+    };
     let (authority, path) = rest.split_once('/').map_or((rest, "/".to_string()), |(a, p)| (a, format!("/{p}")));
-    let timeout = std::time::Duration::from_millis(timeout_ms);
+    let timeout = std::time::Duration::from_millis(probe.timeout_ms);
     let addr = std::net::ToSocketAddrs::to_socket_addrs(authority)?
         .next()
         .ok_or_else(|| anyhow::anyhow!("cannot resolve {authority}"))?;
-    let mut stream = std::net::TcpStream::connect_timeout(&addr, timeout)?;
-    stream.set_read_timeout(Some(timeout))?;
-    stream.set_write_timeout(Some(timeout))?;
-    write!(stream, "GET {path} HTTP/1.1\r\nHost: {authority}\r\nConnection: close\r\n\r\n")?;
+    let mut tcp = std::net::TcpStream::connect_timeout(&addr, timeout)?;
+    tcp.set_read_timeout(Some(timeout))?;
+    tcp.set_write_timeout(Some(timeout))?;
+    let request = format!("GET {path} HTTP/1.1\r\nHost: {authority}\r\nConnection: close\r\n\r\n");
     let mut head = [0u8; 64];
-    let n = stream.read(&mut head)?;
+    let n = if tls {
+        let identity = probe.identity.as_ref().map(|(c, k)| (c.as_path(), k.as_path()));
+        let config = serve::tls::probe_client(probe.tls_cert.as_deref(), probe.ca.as_deref(), identity)?;
+        let host = authority.rsplit_once(':').map_or(authority, |(h, _)| h).trim_matches(['[', ']']);
+        let name = rustls::pki_types::ServerName::try_from(host.to_string())?;
+        let mut conn = rustls::ClientConnection::new(std::sync::Arc::new(config), name)?;
+        let mut stream = rustls::Stream::new(&mut conn, &mut tcp);
+        stream.write_all(request.as_bytes())?;
+        stream.read(&mut head)?
+    } else {
+        tcp.write_all(request.as_bytes())?;
+        tcp.read(&mut head)?
+    };
     let status_line = String::from_utf8_lossy(&head[..n]);
     let ok = status_line.split_whitespace().nth(1) == Some("200");
     eprintln!("{url}: {}", status_line.lines().next().unwrap_or("no answer"));
@@ -552,7 +591,9 @@ fn main() -> ExitCode {
                 (_, many) => score_cases(many),
             }
         }
-        Command::Healthcheck { url, timeout_ms } => healthcheck(&url, timeout_ms),
+        Command::Healthcheck { url, timeout_ms, tls_cert, ca, cert, key } => {
+            healthcheck(Probe { url, timeout_ms, tls_cert, ca, identity: cert.zip(key) })
+        }
         Command::Loadgen { request, planner, load } => loadgen(request, planner, load),
         Command::Features { request, output, png, lidar_ground_plane } => {
             features(request, output, png, lidar_ground_plane)

@@ -260,3 +260,41 @@ async fn the_python_grpcio_client_plans_over_mutual_tls_with_a_token() {
     running.shutdown();
     running.wait().await.unwrap();
 }
+
+/// `drama healthcheck` (the container's HEALTHCHECK) over https: pinned to the service's own certificate,
+/// and with a client certificate under mutual TLS.
+#[tokio::test]
+async fn the_health_probe_speaks_tls_pinned_to_the_services_certificate() {
+    let dir = tempfile::tempdir().unwrap();
+    let ca = Ca::new("drama test CA");
+    write_server_cert(&ca, dir.path());
+    let clients = Ca::new("fleet clients");
+    let running = start(tls_config(dir.path(), Some(&clients))).await;
+    let (cert, key) = clients.issue(&["health-probe"], ExtendedKeyUsagePurpose::ClientAuth);
+    std::fs::write(dir.path().join("probe.pem"), cert).unwrap();
+    std::fs::write(dir.path().join("probe.key"), key).unwrap();
+    // another certificate for the same names: a probe pinned to it must refuse this server
+    let other = tempfile::tempdir().unwrap();
+    write_server_cert(&Ca::new("impostor"), other.path());
+    let url = format!("https://127.0.0.1:{}/readyz", running.http_addr.port());
+    let probe = |pinned: &Path, identity: bool| {
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_drama"));
+        cmd.args(["healthcheck", "--url", &url, "--timeout-ms", "10000"]).env("DRAMA_TLS_CERT", pinned);
+        if identity {
+            cmd.env("DRAMA_HEALTHCHECK_CERT", dir.path().join("probe.pem"))
+                .env("DRAMA_HEALTHCHECK_KEY", dir.path().join("probe.key"));
+        } else {
+            cmd.env_remove("DRAMA_HEALTHCHECK_CERT").env_remove("DRAMA_HEALTHCHECK_KEY");
+        }
+        tokio::task::spawn_blocking(move || cmd.output().unwrap())
+    };
+    let ok = probe(&dir.path().join("server.pem"), true).await.unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    assert!(String::from_utf8_lossy(&ok.stderr).contains("200"), "{}", String::from_utf8_lossy(&ok.stderr));
+    let unpinned = probe(&other.path().join("server.pem"), true).await.unwrap();
+    assert!(!unpinned.status.success(), "a certificate other than the pinned one is refused");
+    let no_identity = probe(&dir.path().join("server.pem"), false).await.unwrap();
+    assert!(!no_identity.status.success(), "mutual TLS wants the probe's certificate too");
+    running.shutdown();
+    running.wait().await.unwrap();
+}

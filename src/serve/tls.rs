@@ -306,3 +306,101 @@ mod tests {
         assert!(err.contains("does not match"), "{err}");
     }
 }
+
+// ---------------------------------------------------------------------------------------------------------------
+// The client side of `drama healthcheck`.
+
+/// The health probe's check of the server: the server must present exactly the certificate the service was
+/// given (`--tls-cert`, pinned), so a probe inside the container needs no CA and trusts nothing else.
+#[derive(Debug)]
+struct Pinned {
+    leaf: CertificateDer<'static>,
+    algorithms: rustls::crypto::WebPkiSupportedAlgorithms,
+}
+
+impl rustls::client::danger::ServerCertVerifier for Pinned {
+    fn verify_server_cert(
+        &self,
+        end_entity: &CertificateDer<'_>,
+        _intermediates: &[CertificateDer<'_>],
+        _server_name: &rustls::pki_types::ServerName<'_>,
+        _ocsp_response: &[u8],
+        _now: rustls::pki_types::UnixTime,
+    ) -> Result<rustls::client::danger::ServerCertVerified, rustls::Error> {
+        if end_entity.as_ref() == self.leaf.as_ref() {
+            Ok(rustls::client::danger::ServerCertVerified::assertion())
+        } else {
+            Err(rustls::Error::InvalidCertificate(rustls::CertificateError::ApplicationVerificationFailure))
+        }
+    }
+
+    fn verify_tls12_signature(
+        &self,
+        message: &[u8],
+        cert: &CertificateDer<'_>,
+        dss: &rustls::DigitallySignedStruct,
+    ) -> Result<rustls::client::danger::HandshakeSignatureValid, rustls::Error> {
+        rustls::crypto::verify_tls12_signature(message, cert, dss, &self.algorithms)
+    }
+
+    fn verify_tls13_signature(
+        &self,
+        message: &[u8],
+        cert: &CertificateDer<'_>,
+        dss: &rustls::DigitallySignedStruct,
+    ) -> Result<rustls::client::danger::HandshakeSignatureValid, rustls::Error> {
+        rustls::crypto::verify_tls13_signature(message, cert, dss, &self.algorithms)
+    }
+
+    fn supported_verify_schemes(&self) -> Vec<rustls::SignatureScheme> {
+        self.algorithms.supported_schemes()
+    }
+}
+
+/// The TLS client of the health probe: the server is checked against `ca` when given, else pinned to the
+/// first certificate of `server_cert`; `identity` (certificate and key) is presented for mutual TLS.
+pub fn probe_client(
+    server_cert: Option<&Path>,
+    ca: Option<&Path>,
+    identity: Option<(&Path, &Path)>,
+) -> anyhow::Result<rustls::ClientConfig> {
+    let provider = provider();
+    let builder = rustls::ClientConfig::builder_with_provider(provider.clone())
+        .with_safe_default_protocol_versions()
+        .context("TLS protocol versions")?;
+    let builder = match (ca, server_cert) {
+        (Some(ca), _) => {
+            let mut roots = RootCertStore::empty();
+            let cas: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(ca)
+                .with_context(|| format!("{}: not readable as PEM", ca.display()))?
+                .collect::<Result<_, _>>()
+                .with_context(|| format!("{}: a certificate does not parse", ca.display()))?;
+            roots.add_parsable_certificates(cas);
+            builder.with_root_certificates(roots)
+        }
+        (None, Some(cert)) => {
+            let leaf = CertificateDer::pem_file_iter(cert)
+                .with_context(|| format!("{}: not readable as PEM", cert.display()))?
+                .next()
+                .with_context(|| format!("{}: no certificate", cert.display()))?
+                .with_context(|| format!("{}: the certificate does not parse", cert.display()))?;
+            let pinned = Pinned { leaf, algorithms: provider.signature_verification_algorithms };
+            builder.dangerous().with_custom_certificate_verifier(Arc::new(pinned))
+        }
+        (None, None) => anyhow::bail!("an https probe needs --ca or the server's certificate (DRAMA_TLS_CERT)"),
+    };
+    let mut config = match identity {
+        Some((cert, key)) => {
+            let chain: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(cert)
+                .with_context(|| format!("{}: not readable as PEM", cert.display()))?
+                .collect::<Result<_, _>>()
+                .with_context(|| format!("{}: a certificate does not parse", cert.display()))?;
+            let key =
+                PrivateKeyDer::from_pem_file(key).with_context(|| format!("{}: no private key", key.display()))?;
+            builder.with_client_auth_cert(chain, key).context("the probe's client certificate")?
+        }
+        None => builder.with_no_client_auth(),
+    };
+    config.alpn_protocols = vec![b"http/1.1".to_vec()];
+    Ok(config)
+}
