@@ -66,13 +66,19 @@ fn provider() -> Arc<rustls::crypto::CryptoProvider> {
     Arc::new(rustls::crypto::ring::default_provider())
 }
 
+/// Every certificate in a PEM file; an error names the file.
+fn read_certs(path: &Path) -> anyhow::Result<Vec<CertificateDer<'static>>> {
+    let certs: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(path)
+        .with_context(|| format!("{}: not readable as PEM", path.display()))?
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("{}: a certificate does not parse", path.display()))?;
+    anyhow::ensure!(!certs.is_empty(), "{}: no certificate", path.display());
+    Ok(certs)
+}
+
 /// Builds the configuration from the files (ALPN left to the caller).
 fn build(files: &TlsFiles) -> anyhow::Result<ServerConfig> {
-    let certs: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(&files.cert)
-        .with_context(|| format!("{}: not readable as PEM", files.cert.display()))?
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("{}: a certificate does not parse", files.cert.display()))?;
-    anyhow::ensure!(!certs.is_empty(), "{}: no certificate", files.cert.display());
+    let certs = read_certs(&files.cert)?;
     let key = PrivateKeyDer::from_pem_file(&files.key)
         .with_context(|| format!("{}: no private key (PKCS#8, PKCS#1 or SEC1 PEM)", files.key.display()))?;
     let builder = ServerConfig::builder_with_provider(provider())
@@ -82,11 +88,7 @@ fn build(files: &TlsFiles) -> anyhow::Result<ServerConfig> {
         None => builder.with_no_client_auth(),
         Some(ca) => {
             let mut roots = RootCertStore::empty();
-            let cas: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(ca)
-                .with_context(|| format!("{}: not readable as PEM", ca.display()))?
-                .collect::<Result<_, _>>()
-                .with_context(|| format!("{}: a certificate does not parse", ca.display()))?;
-            let (added, _) = roots.add_parsable_certificates(cas);
+            let (added, _) = roots.add_parsable_certificates(read_certs(ca)?);
             anyhow::ensure!(added > 0, "{}: no CA certificate", ca.display());
             let verifier = WebPkiClientVerifier::builder_with_provider(Arc::new(roots), provider())
                 .build()
@@ -371,19 +373,11 @@ pub fn probe_client(
     let builder = match (ca, server_cert) {
         (Some(ca), _) => {
             let mut roots = RootCertStore::empty();
-            let cas: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(ca)
-                .with_context(|| format!("{}: not readable as PEM", ca.display()))?
-                .collect::<Result<_, _>>()
-                .with_context(|| format!("{}: a certificate does not parse", ca.display()))?;
-            roots.add_parsable_certificates(cas);
+            roots.add_parsable_certificates(read_certs(ca)?);
             builder.with_root_certificates(roots)
         }
         (None, Some(cert)) => {
-            let leaf = CertificateDer::pem_file_iter(cert)
-                .with_context(|| format!("{}: not readable as PEM", cert.display()))?
-                .next()
-                .with_context(|| format!("{}: no certificate", cert.display()))?
-                .with_context(|| format!("{}: the certificate does not parse", cert.display()))?;
+            let leaf = read_certs(cert)?.swap_remove(0);
             let pinned = Pinned { leaf, algorithms: provider.signature_verification_algorithms };
             builder.dangerous().with_custom_certificate_verifier(Arc::new(pinned))
         }
@@ -391,10 +385,7 @@ pub fn probe_client(
     };
     let mut config = match identity {
         Some((cert, key)) => {
-            let chain: Vec<CertificateDer<'static>> = CertificateDer::pem_file_iter(cert)
-                .with_context(|| format!("{}: not readable as PEM", cert.display()))?
-                .collect::<Result<_, _>>()
-                .with_context(|| format!("{}: a certificate does not parse", cert.display()))?;
+            let chain = read_certs(cert)?;
             let key =
                 PrivateKeyDer::from_pem_file(key).with_context(|| format!("{}: no private key", key.display()))?;
             builder.with_client_auth_cert(chain, key).context("the probe's client certificate")?
