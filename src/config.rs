@@ -163,8 +163,8 @@ pub struct ServeConfig {
     pub tls_client_ca: Option<std::path::PathBuf>,
 
     /// What may be called without a token when authentication is on: `health` (/healthz, /readyz, gRPC
-    /// health), `metrics` (/metrics), or `none`.
-    #[arg(long, env = "DRAMA_AUTH_EXEMPT", value_delimiter = ',', default_value = "health,metrics")]
+    /// health), `metrics` (/metrics), `web` (the page at / and its example request), or `none`.
+    #[arg(long, env = "DRAMA_AUTH_EXEMPT", value_delimiter = ',', default_value = "health,metrics,web")]
     pub auth_exempt: Vec<crate::serve::auth::Exempt>,
 }
 

@@ -36,6 +36,29 @@ enum Command {
         #[command(flatten)]
         cfg: ServeConfig,
     },
+    /// Draw a scene and its plan from above as a PNG: a REST-style request is planned (and scored with
+    /// `--score`) as `POST /v1/render` does, and the response without the picture is printed; a NAVSIM case file
+    /// is drawn with its `trajectory` (or PDM-Closed's plan with `--planner pdm-closed`), scored, and its
+    /// sub-scores printed.
+    Render {
+        /// The request file (proto3 JSON of drama.v1.PlanRequest).
+        #[arg(long, required_unless_present = "navsim_case", conflicts_with = "navsim_case")]
+        request: Option<PathBuf>,
+        /// A NAVSIM case file (tests/data/pdms/SCHEMA.md).
+        #[arg(long)]
+        navsim_case: Option<PathBuf>,
+        /// Planner to use, overriding the request's options.planner (a case: only pdm-closed).
+        #[arg(long)]
+        planner: Option<String>,
+        /// Score the plan too (sets options.score; the request needs scene.scoring). A case is always scored.
+        #[arg(long)]
+        score: bool,
+        /// Where to write the PNG.
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        cfg: ServeConfig,
+    },
     /// Drive a running server with load over gRPC or HTTP and print a JSON report.
     Loadgen {
         /// The request to send (proto3 JSON of drama.v1.PlanRequest); default: an ego-status-only scene.
@@ -542,6 +565,48 @@ fn plan(request: PathBuf, planner: Option<String>, cfg: ServeConfig) -> anyhow::
     })
 }
 
+fn render_request(
+    request: PathBuf,
+    planner: Option<String>,
+    score: bool,
+    out: PathBuf,
+    cfg: ServeConfig,
+) -> anyhow::Result<ExitCode> {
+    let body = std::fs::read(&request).map_err(|e| anyhow::anyhow!("{}: {e}", request.display()))?;
+    runtime()?.block_on(async move {
+        let svc = Service::start(cfg.clone(), planners(&cfg)?).await?;
+        let result = match json::parse::<pb::PlanRequest>(&body) {
+            Ok(mut req) => {
+                let options = req.options.get_or_insert_with(Default::default);
+                if let Some(p) = planner {
+                    options.planner = p;
+                }
+                options.render = true;
+                options.score |= score;
+                svc.plan(req, CallContext { protocol: "cli", deadline: None }).await
+            }
+            Err(v) => Err(serve::ServiceError::InvalidArgument(vec![v])),
+        };
+        Ok(match result {
+            Ok(mut resp) => {
+                let png = std::mem::take(&mut resp.render_png);
+                std::fs::write(&out, &png).map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
+                println!("{}", serde_json::to_string_pretty(&resp)?);
+                ExitCode::SUCCESS
+            }
+            Err(e) => print_error(e)?,
+        })
+    })
+}
+
+fn render_case(case: PathBuf, planner: Option<String>, out: PathBuf) -> anyhow::Result<ExitCode> {
+    let scores = drama::cli::render::navsim_case(&case, planner.as_deref(), &out)?;
+    let obj: serde_json::Map<String, serde_json::Value> =
+        scores.into_iter().map(|(k, v)| (k, serde_json::Value::from(v))).collect();
+    println!("{}", serde_json::to_string_pretty(&obj)?);
+    Ok(ExitCode::SUCCESS)
+}
+
 fn loadgen(
     request: Option<PathBuf>,
     planner: Option<String>,
@@ -594,6 +659,11 @@ fn main() -> ExitCode {
         Command::Healthcheck { url, timeout_ms, tls_cert, ca, cert, key } => {
             healthcheck(Probe { url, timeout_ms, tls_cert, ca, identity: cert.zip(key) })
         }
+        Command::Render { request, navsim_case, planner, score, out, cfg } => match (request, navsim_case) {
+            (_, Some(case)) => render_case(case, planner, out),
+            (Some(request), None) => render_request(request, planner, score, out, cfg),
+            (None, None) => Err(anyhow::anyhow!("--request or --navsim-case is required")),
+        },
         Command::Loadgen { request, planner, load } => loadgen(request, planner, load),
         Command::Features { request, output, png, lidar_ground_plane } => {
             features(request, output, png, lidar_ground_plane)

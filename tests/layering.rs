@@ -1,4 +1,4 @@
-//! The module boundaries, checked: the core (`scene`, `features`, `model`, `kernels`, `pdm`) never reaches up
+//! The module boundaries, checked: the core (`scene`, `features`, `model`, `kernels`, `pdm`, `render`) never reaches up
 //! into the planners, the wire layer (`api`), the server (`serve`), the command's glue (`cli`) or its
 //! configuration (`config`); the planners never reach the wire layer, the server or the command. A `use` or a
 //! path in code (doc comments may point anywhere) that crosses a boundary fails here with its file and line.
@@ -12,6 +12,7 @@ const RULES: &[(&str, &[&str])] = &[
     ("model", &["planner", "api", "serve", "cli", "config"]),
     ("kernels", &["planner", "api", "serve", "cli", "config", "model"]),
     ("pdm", &["planner", "api", "serve", "cli", "config", "features", "model"]),
+    ("render", &["planner", "api", "serve", "cli", "config", "model"]),
     ("planner", &["api", "serve", "cli"]),
     ("api", &["serve", "cli"]),
     ("serve", &["cli"]),

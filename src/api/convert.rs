@@ -83,6 +83,8 @@ pub struct ValidPlanRequest {
     pub previous_frame: Option<PreviousFrame>,
     /// Whether missing cameras may be zero-filled.
     pub allow_missing_cameras: bool,
+    /// Whether to draw the scene and the plan (`PlanResponse.render_png`).
+    pub render: bool,
     /// The request's own deadline, if it set one.
     pub timeout: Option<Duration>,
     /// Cameras, LiDAR and ego status.
@@ -242,6 +244,7 @@ pub fn plan_request(
         metric: chosen,
         previous_frame: previous,
         allow_missing_cameras: options.allow_missing_cameras,
+        render: options.render,
         timeout: timeout(options.timeout_ms),
         sensors: SensorScene { cameras, lidar, status },
         scoring,

@@ -6,4 +6,5 @@ pub mod bench;
 pub mod fuzz;
 pub mod loadgen;
 pub mod model;
+pub mod render;
 pub mod synth;

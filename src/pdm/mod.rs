@@ -312,6 +312,12 @@ pub fn score(scene: &ScoringScene, plan: &Trajectory) -> Result<PdmResult, PdmEr
     })
 }
 
+/// The reference `plan` is scored against in `scene` (proposal 0): the scene's own, or PDM-Closed's when it
+/// has none, as the 41 poses at 10 Hz the tracker follows, global frame. For pictures of a scored plan.
+pub fn reference_poses(scene: &ScoringScene) -> Result<Vec<[f64; 3]>, PdmError> {
+    Ok(Prepared::new(scene)?.reference_poses)
+}
+
 /// A validated scene made ready for scoring: the map derived from the lane graph where needed and the
 /// reference (proposal 0) resampled to the 41 poses the tracker follows.
 pub(crate) struct Prepared<'a> {

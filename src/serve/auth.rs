@@ -3,7 +3,7 @@
 //! `--auth-tokens-file` (one per line; blank lines and `#` comments are skipped; read again on SIGHUP, so a
 //! new token can be added before an old one is removed) and from `DRAMA_AUTH_TOKENS` (comma-separated). Only
 //! their SHA-256 digests are kept, and a presented token is compared with every one of them in constant time.
-//! Health probes and `/metrics` can be left open (`--auth-exempt`). With no token configured, authentication
+//! Health probes, `/metrics` and the web page can be left open (`--auth-exempt`). With no token configured, authentication
 //! is off.
 
 use std::{
@@ -25,6 +25,9 @@ pub enum Exempt {
     Health,
     /// `/metrics`.
     Metrics,
+    /// The web page (`/`) and its built-in example request (`/v1/example`): static files, no planning. A browser
+    /// cannot send a token when it opens a page; the page asks for one and sends it with its API calls.
+    Web,
     /// Nothing.
     None,
 }
@@ -65,6 +68,7 @@ pub struct Auth {
     from_env: Vec<[u8; 32]>,
     exempt_health: bool,
     exempt_metrics: bool,
+    exempt_web: bool,
 }
 
 fn digest(token: &str) -> [u8; 32] {
@@ -91,7 +95,14 @@ fn same(a: &[u8; 32], b: &[u8; 32]) -> bool {
 impl Auth {
     /// Authentication off: every call is let through.
     pub fn off() -> Self {
-        Self { digests: Arc::default(), file: None, from_env: Vec::new(), exempt_health: true, exempt_metrics: true }
+        Self {
+            digests: Arc::default(),
+            file: None,
+            from_env: Vec::new(),
+            exempt_health: true,
+            exempt_metrics: true,
+            exempt_web: true,
+        }
     }
 
     /// From the configuration: the tokens file (if any), the comma-separated `env_tokens`, what is exempt.
@@ -108,6 +119,7 @@ impl Auth {
             from_env,
             exempt_health: exempt.contains(&Exempt::Health),
             exempt_metrics: exempt.contains(&Exempt::Metrics),
+            exempt_web: exempt.contains(&Exempt::Web),
         })
     }
 
@@ -137,6 +149,7 @@ impl Auth {
         match path {
             "/healthz" | "/readyz" => self.exempt_health,
             "/metrics" => self.exempt_metrics,
+            "/" | "/v1/example" => self.exempt_web,
             _ => false,
         }
     }
@@ -173,6 +186,7 @@ impl Auth {
 fn http_method(path: &str) -> Option<&'static str> {
     Some(match path {
         "/v1/plan" => "plan",
+        "/v1/render" => "render",
         "/v1/score" => "score",
         "/v1/score/batch" => "score_batch",
         "/v1/models" | "/v1/info" => "model_info",
@@ -298,6 +312,9 @@ mod tests {
         let auth = Auth::new(None, "t", &[Exempt::Health]).unwrap();
         assert!(auth.http_exempt("/healthz") && auth.http_exempt("/readyz"));
         assert!(!auth.http_exempt("/metrics") && !auth.http_exempt("/v1/plan"));
+        assert!(!auth.http_exempt("/") && !auth.http_exempt("/v1/render"));
+        let web = Auth::new(None, "t", &[Exempt::Web]).unwrap();
+        assert!(web.http_exempt("/") && web.http_exempt("/v1/example") && !web.http_exempt("/v1/plan"));
         assert!(auth.grpc_exempt("/grpc.health.v1.Health/Check"));
         assert!(!auth.grpc_exempt("/drama.v1.PlannerService/Plan"));
         let none = Auth::new(None, "t", &[Exempt::None]).unwrap();

@@ -33,11 +33,14 @@ pub fn router(svc: Service) -> Router {
     let limit = svc.config().max_request_bytes;
     Router::new()
         .route("/v1/plan", post(plan))
+        .route("/v1/render", post(render))
         .route("/v1/score", post(score))
         .route("/v1/score/batch", post(score_batch))
         .route("/v1/models", get(model_info))
         .route("/v1/info", get(model_info))
         .route("/v1/planners", get(list_planners))
+        .route("/", get(super::web::index))
+        .route("/v1/example", get(super::web::example))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -112,13 +115,30 @@ fn check_content_type(svc: &Service, headers: &HeaderMap) -> Result<(), ServiceE
 }
 
 /// One REST call: admitted (an in-flight slot) before the body is read, the body read to the size limit and
-/// parsed on the CPU pool, then the service call.
+/// parsed on the CPU pool, then the service call; its answer as JSON.
 async fn handle<Req, Resp, Fut>(
     svc: Service,
     method: &'static str,
     headers: HeaderMap,
     body: Body,
     call: impl FnOnce(Service, Req, CallContext, Admission) -> Fut,
+) -> Response
+where
+    Req: serde::de::DeserializeOwned + HasRequestId + Send + 'static,
+    Resp: Serialize,
+    Fut: std::future::Future<Output = Result<Resp, ServiceError>>,
+{
+    handle_with(svc, method, headers, body, call, |r| json_response(StatusCode::OK, &r)).await
+}
+
+/// [`handle`] with the success answer made by `ok` (errors are always the JSON error body).
+async fn handle_with<Req, Resp, Fut>(
+    svc: Service,
+    method: &'static str,
+    headers: HeaderMap,
+    body: Body,
+    call: impl FnOnce(Service, Req, CallContext, Admission) -> Fut,
+    ok: impl FnOnce(Resp) -> Response,
 ) -> Response
 where
     Req: serde::de::DeserializeOwned + HasRequestId + Send + 'static,
@@ -154,7 +174,7 @@ where
     let id = lock(&id).clone();
     span.in_scope(|| tracing::info!(code, ms = elapsed.as_secs_f64() * 1e3, "answered"));
     let mut resp = match result {
-        Ok(resp) => json_response(StatusCode::OK, &resp),
+        Ok(resp) => ok(resp),
         Err(e) => e.into_http(&id.id),
     };
     if let Some(v) = id.header_value() {
@@ -173,6 +193,45 @@ async fn plan(State(svc): State<Service>, headers: HeaderMap, body: Body) -> Res
         svc.plan_admitted(req, ctx, a).await
     })
     .await
+}
+
+/// `POST /v1/render`: the body of `/v1/plan`, planned (and scored when asked) with `options.render` set; the
+/// answer is the picture (`image/png`), with the planner, the total time and the headline score in headers.
+async fn render(State(svc): State<Service>, headers: HeaderMap, body: Body) -> Response {
+    let call = |svc: Service, mut req: pb::PlanRequest, ctx, a| async move {
+        req.options.get_or_insert_with(Default::default).render = true;
+        svc.plan_admitted(req, ctx, a).await
+    };
+    handle_with(svc, "render", headers, body, call, png_response).await
+}
+
+/// The header names `/v1/render` answers with beside the PNG.
+pub mod render_headers {
+    /// The planner that planned.
+    pub const PLANNER: &str = "x-drama-planner";
+    /// PDMS or EPDMS of the plan, when it was scored.
+    pub const SCORE: &str = "x-drama-score";
+    /// The server's total time for the request, ms.
+    pub const TOTAL_MS: &str = "x-drama-total-ms";
+}
+
+fn png_response(resp: pb::PlanResponse) -> Response {
+    let score = resp.score.as_ref().map(|s| s.score).or(resp.epdms.as_ref().map(|e| e.epdms));
+    let total = resp.timings.as_ref().map_or(0.0, |t| t.total_ms);
+    let mut r = (StatusCode::OK, resp.render_png).into_response();
+    let h = r.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static("image/png"));
+    let mut put = |name: &'static str, value: String| {
+        if let Ok(v) = HeaderValue::from_str(&value) {
+            h.insert(name, v);
+        }
+    };
+    put(render_headers::PLANNER, resp.planner);
+    put(render_headers::TOTAL_MS, format!("{total:.3}"));
+    if let Some(s) = score {
+        put(render_headers::SCORE, format!("{s}"));
+    }
+    r
 }
 
 async fn score(State(svc): State<Service>, headers: HeaderMap, body: Body) -> Response {

@@ -12,7 +12,7 @@ const LATENCY_BUCKETS: &[f64] = &[0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.0
 /// The protocols requests arrive on.
 pub const PROTOCOLS: &[&str] = &["grpc", "http"];
 /// The methods, as metric label values.
-pub const METHODS: &[&str] = &["plan", "plan_stream", "score", "score_batch", "model_info", "list_planners"];
+pub const METHODS: &[&str] = &["plan", "plan_stream", "render", "score", "score_batch", "model_info", "list_planners"];
 /// The status codes pre-created on `drama_requests_total`.
 pub const CODES: &[&str] = &[
     "OK",
@@ -27,7 +27,7 @@ pub const CODES: &[&str] = &[
     "UNAUTHENTICATED",
 ];
 /// The request stages timed by `drama_stage_duration_seconds`.
-pub const STAGES: &[&str] = &["decode", "features", "queue", "inference", "scoring"];
+pub const STAGES: &[&str] = &["decode", "features", "queue", "inference", "scoring", "render"];
 /// Why requests are refused or dropped (`drama_rejections_total`).
 pub const REJECTIONS: &[&str] = &[
     "queue_full",
@@ -97,7 +97,7 @@ impl Metrics {
         let stage_duration = HistogramVec::new(
             HistogramOpts::new(
                 "drama_stage_duration_seconds",
-                "Duration of each request stage: decode, features, queue, inference, scoring.",
+                "Duration of each request stage: decode, features, queue, inference, scoring, render.",
             )
             .buckets(LATENCY_BUCKETS.to_vec()),
             &["stage"],

@@ -15,6 +15,7 @@ pub mod server;
 pub mod service;
 pub mod shutdown;
 pub mod tls;
+pub mod web;
 
 pub use errors::ServiceError;
 pub use server::{Running, start};

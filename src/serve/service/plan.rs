@@ -9,8 +9,13 @@ use tracing::Instrument;
 use super::{Admission, CallContext, Service, ms, score::Scored};
 use crate::{
     api::{self, pb},
-    features::{FeatureBuilder, FeatureConfig},
+    features::{FeatureBuilder, FeatureConfig, Features},
     planner::PlanInput,
+    render,
+    scene::{
+        context::{Pose, ScoringScene},
+        sensors::LidarPointCloud,
+    },
     serve::{batcher::Job, errors::ServiceError},
 };
 
@@ -68,6 +73,11 @@ impl Service {
         // built it counts as queued, so a burst is judged as a whole.
         let reservation = self.pool(&valid.planner)?.reserve(deadline, start)?;
         let status = valid.sensors.status;
+        // the picture shows the raw sweep (cheap to keep: the bytes are shared)
+        let lidar = if valid.render { valid.sensors.lidar.clone() } else { None };
+        // a picture shows the cameras even when the planner does not read them
+        let picture_sensors =
+            (valid.render && !info.needs.sensors && !valid.sensors.cameras.is_empty()).then(|| valid.sensors.clone());
         // Decode, stitch and rasterise before queueing, so the queue holds fixed-size tensors.
         let mut features_ms = 0.0;
         let mut warnings = Vec::new();
@@ -98,8 +108,22 @@ impl Service {
         } else {
             None
         };
+        // Best effort: images that do not decode only leave the picture's strip out, with a note.
+        let mut picture_features = features.clone();
+        if let Some(sensors) = picture_sensors {
+            let builder =
+                FeatureBuilder::new(FeatureConfig { allow_missing_cameras: true, ..self.inner.features.clone() });
+            match tokio::time::timeout_at(deadline.into(), self.offload(move || builder.build(&sensors))).await {
+                Ok(Ok(Ok(f))) => picture_features = Some(Arc::new(f)),
+                Ok(Ok(Err(v))) => warnings.push(format!(
+                    "render: cameras left out ({})",
+                    v.first().map_or_else(String::new, |f| f.clone().prefixed("scene").to_string())
+                )),
+                _ => warnings.push("render: cameras left out (no time left to decode them)".into()),
+            }
+        }
         let scoring = valid.scoring.map(Arc::new);
-        let input = PlanInput { status, features, scoring: scoring.clone() };
+        let input = PlanInput { status, features: features.clone(), scoring: scoring.clone() };
         let (tx, rx) = oneshot::channel();
         drop(reservation);
         self.pool(&valid.planner)?.submit(Job::new(input, deadline, tx))?;
@@ -114,8 +138,8 @@ impl Service {
         self.inner.metrics.observe_stage("queue", out.queue_wait.as_secs_f64());
 
         let mut scoring_ms = 0.0;
-        let (mut score, mut epdms) = (None, None);
-        if let (true, Some(scene)) = (valid.score, scoring) {
+        let (mut score, mut epdms, mut scored) = (None, None, None);
+        if let (true, Some(scene)) = (valid.score, scoring.clone()) {
             let started = Instant::now();
             let s = self
                 .score_scene(scene, out.trajectory.clone(), valid.metric, valid.previous_frame, deadline)
@@ -130,10 +154,27 @@ impl Service {
                     other => other,
                 })?;
             scoring_ms = ms(started.elapsed());
-            match s {
-                Scored::Pdms(p) => score = Some(p),
-                Scored::Epdms(e) => epdms = Some(e),
+            match &s {
+                Scored::Pdms(p) => score = Some(p.clone()),
+                Scored::Epdms(e) => epdms = Some(e.clone()),
             }
+            scored = Some(s);
+        }
+        let (mut render_png, mut render_ms) = (Vec::new(), 0.0);
+        if valid.render {
+            let started = Instant::now();
+            let picture = Picture {
+                title: info.name.clone(),
+                scene: scoring,
+                lidar,
+                features: picture_features,
+                plan: out.trajectory.poses.clone(),
+                scored,
+                notes: warnings.clone(),
+            };
+            render_png = self.render(picture, deadline).await?;
+            render_ms = ms(started.elapsed());
+            self.inner.metrics.observe_stage("render", started.elapsed().as_secs_f64());
         }
         let model = info.model.as_ref();
         Ok(pb::PlanResponse {
@@ -150,10 +191,55 @@ impl Service {
                 inference_ms: ms(out.inference),
                 scoring_ms,
                 total_ms: ms(start.elapsed()),
+                render_ms,
             }),
             warnings,
             batch_size: out.batch_size as u32,
             epdms,
+            render_png: render_png.into(),
         })
     }
+
+    /// Draws a planned (and maybe scored) scene on the CPU pool, within the request's deadline.
+    async fn render(&self, p: Picture, deadline: Instant) -> Result<Vec<u8>, ServiceError> {
+        let started = Instant::now();
+        let work = self.offload(move || {
+            // the reference a scored plan was measured against (PDM-Closed's, when the scene has none)
+            let reference = match (&p.scored, &p.scene) {
+                (Some(_), Some(scene)) => {
+                    crate::pdm::closed::budget::within(deadline, || crate::pdm::reference_poses(scene)).ok()
+                }
+                _ => None,
+            };
+            let drawing = render::Drawing {
+                title: p.title,
+                scene: p.scene.as_deref(),
+                lidar: p.lidar.as_ref(),
+                camera: p.features.as_ref().map(|f| f.camera.as_slice()),
+                plan: Some(&p.plan),
+                reference: reference.as_deref(),
+                scores: p.scored.as_ref().map(Scored::labelled).unwrap_or_default(),
+                notes: p.notes,
+            };
+            render::png(&drawing)
+        });
+        match tokio::time::timeout_at(deadline.into(), work.instrument(tracing::info_span!("render"))).await {
+            Ok(r) => r?.map_err(|e| ServiceError::Internal(format!("render: {e}"))),
+            Err(_) => {
+                self.inner.metrics.reject("deadline");
+                Err(ServiceError::DeadlineExceeded(started.elapsed()))
+            }
+        }
+    }
+}
+
+/// What the picture of one planned request shows.
+struct Picture {
+    title: String,
+    scene: Option<Arc<ScoringScene>>,
+    lidar: Option<LidarPointCloud>,
+    features: Option<Arc<Features>>,
+    plan: Vec<Pose>,
+    scored: Option<Scored>,
+    notes: Vec<String>,
 }

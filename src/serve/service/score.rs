@@ -66,6 +66,38 @@ impl Scored {
         v.iter().all(|x| x.is_finite())
     }
 
+    /// The sub-scores with NAVSIM's abbreviations, the total last (for the picture's panel).
+    pub fn labelled(&self) -> Vec<(String, f64)> {
+        let rows: Vec<(&str, f64)> = match self {
+            Scored::Pdms(s) => vec![
+                ("NC", s.no_at_fault_collisions),
+                ("DAC", s.drivable_area_compliance),
+                ("EP", s.ego_progress),
+                ("TTC", s.time_to_collision_within_bound),
+                ("C", s.comfort),
+                ("PDMS", s.score),
+            ],
+            Scored::Epdms(s) => {
+                let mut rows = vec![
+                    ("NC", s.no_at_fault_collisions),
+                    ("DAC", s.drivable_area_compliance),
+                    ("DDC", s.driving_direction_compliance),
+                    ("TLC", s.traffic_light_compliance),
+                    ("EP", s.ego_progress),
+                    ("TTC", s.time_to_collision_within_bound),
+                    ("LK", s.lane_keeping),
+                    ("HC", s.history_comfort),
+                ];
+                if let Some(ec) = s.two_frame_extended_comfort {
+                    rows.push(("EC", ec));
+                }
+                rows.push(("EPDMS", s.epdms));
+                rows
+            }
+        };
+        rows.into_iter().map(|(k, v)| (k.to_string(), v)).collect()
+    }
+
     /// The metric's label.
     pub fn metric_name(&self) -> &'static str {
         match self {
