@@ -18,7 +18,8 @@ services:
       # Sapphire/Emerald Rapids host); it falls back to fp32, with a warning, elsewhere.
       DRAMA_PRECISION: "${DRAMA_PRECISION:-fp32}"
       # Bearer tokens (comma-separated): set DRAMA_AUTH_TOKENS in the shell or an .env file to require one on
-      # every call; health and /metrics stay open (DRAMA_AUTH_EXEMPT), so probes and Prometheus need none.
+      # every call; health, /metrics and the web page stay open (DRAMA_AUTH_EXEMPT), so probes, Prometheus and a
+      # browser need none.
       # For a tokens file that can be rotated with SIGHUP, mount it and set DRAMA_AUTH_TOKENS_FILE instead.
       DRAMA_AUTH_TOKENS: "${DRAMA_AUTH_TOKENS:-}"
       # Traces: add DRAMA_OTLP_ENDPOINT: http://otel-collector:4317 (and a collector service) to export the

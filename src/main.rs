@@ -311,6 +311,13 @@ struct ModelSource {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// The bird's-eye picture of a dense scene with ~100k LiDAR points and the camera strip: drawing and PNG
+    /// encoding, ms per picture.
+    Render {
+        /// Timed iterations (after one warm-up).
+        #[arg(long, default_value_t = 20)]
+        iterations: usize,
+    },
     /// Decode + stitch + resize + LiDAR raster of three 1920x1080 JPEGs and ~100k points, ms per scene.
     Features {
         /// Timed iterations (after one warm-up).
@@ -429,6 +436,7 @@ fn features(request: PathBuf, output: PathBuf, png: Option<PathBuf>, ground: boo
 
 fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
     let report = match what {
+        BenchCommand::Render { iterations } => drama::cli::bench::render::run(iterations)?,
         BenchCommand::Features { iterations } => drama::cli::bench::features::run(iterations),
         BenchCommand::Pdm { cases, iterations } => drama::cli::bench::pdm::run(&cases, iterations),
         BenchCommand::Kernels { iterations } => drama::cli::bench::model::kernels(iterations)?,

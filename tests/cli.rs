@@ -261,6 +261,37 @@ fn plan_command_runs_a_request_file() {
 }
 
 #[test]
+fn render_command_draws_a_request_and_a_case_and_benches() {
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("plan.png");
+    let example = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/plan_request.json");
+    let out = Command::new(BIN)
+        .args(["render", "--model-variant", "none", "--planner", "constant-velocity", "--score", "--request", example])
+        .arg("--out")
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let resp: pb::PlanResponse = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(resp.score.is_some() && resp.render_png.is_empty(), "the picture goes to the file, not stdout");
+    let pm = tiny_skia::Pixmap::load_png(&png).unwrap();
+    assert_eq!((pm.width(), pm.height()), (1024, 1024));
+
+    let case = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/pdms/cases/easy_curve_left_r50.json");
+    let out = Command::new(BIN).args(["render", "--navsim-case", case, "--out"]).arg(&png).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let scores: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(scores["PDMS"].as_f64().is_some(), "{scores}");
+    assert_eq!(tiny_skia::Pixmap::load_png(&png).unwrap().height(), 768);
+
+    let out = Command::new(BIN).args(["bench", "render", "--iterations", "1"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(report["total_ms"]["median"].as_f64().unwrap() > 0.0);
+    assert_eq!(report["scene"]["lidar_points"], 100_000);
+}
+
+#[test]
 fn serve_help_documents_every_knob() {
     let out = Command::new(BIN).args(["serve", "--help"]).output().unwrap();
     let help = String::from_utf8(out.stdout).unwrap();

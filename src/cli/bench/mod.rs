@@ -4,3 +4,4 @@
 pub mod features;
 pub mod model;
 pub mod pdm;
+pub mod render;
