@@ -3,7 +3,7 @@
 
     pip install grpcio grpcio-tools
     python examples/python_client.py --request examples/plan_request.json [--target localhost:50051]
-        [--token TOKEN] [--tls-ca ca.pem [--tls-cert client.pem --tls-key client.key]]
+        [--token TOKEN] [--tls-ca ca.pem [--tls-cert client.pem --tls-key client.key]] [--render-out plan.png]
 
 The stubs are generated from proto/ at start-up with grpcio-tools, so they always match the server's contract.
 The request file is the REST body of POST /v1/plan (proto3 JSON), which the protobuf JSON parser reads as is.
@@ -48,6 +48,8 @@ def main() -> None:
     ap.add_argument("--tls-ca", type=pathlib.Path, help="CA bundle (PEM) to verify a --tls-cert server: turns TLS on")
     ap.add_argument("--tls-cert", type=pathlib.Path, help="client certificate (PEM), for a server with --tls-client-ca")
     ap.add_argument("--tls-key", type=pathlib.Path, help="the client certificate's key (PEM)")
+    ap.add_argument("--render-out", type=pathlib.Path,
+                    help="also ask for the bird's-eye picture (options.render) and write the PNG here")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -59,6 +61,8 @@ def main() -> None:
         request = json_format.Parse(args.request.read_text(), planner_pb2.PlanRequest())
         if args.planner:
             request.options.planner = args.planner
+        if args.render_out:
+            request.options.render = True
         options = [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)]
         if args.tls_ca:
             credentials = grpc.ssl_channel_credentials(
@@ -83,6 +87,10 @@ def main() -> None:
             ids = [v for k, v in call.initial_metadata() if k == "x-request-id"]
             if ids:
                 print(f"x-request-id: {ids[0]}", file=sys.stderr)
+        if args.render_out:
+            args.render_out.write_bytes(response.render_png)
+            print(f"picture: {args.render_out} ({len(response.render_png)} bytes)", file=sys.stderr)
+            response.ClearField("render_png")
         print(json_format.MessageToJson(response))
 
 

@@ -241,8 +241,14 @@ async fn the_python_grpcio_client_plans_over_mutual_tls_with_a_token() {
             token.to_string(),
         ]
     };
-    let out = run(with_cert("py-token")).await.unwrap();
+    let picture = dir.path().join("plan.png");
+    let mut args = with_cert("py-token");
+    args.extend(["--render-out".to_string(), picture.display().to_string()]);
+    let out = run(args).await.unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // the picture, asked for through options.render and written by the client
+    let pm = tiny_skia::Pixmap::load_png(&picture).unwrap();
+    assert_eq!((pm.width(), pm.height()), (1024, 768), "no cameras in this request: the view and the panel");
     let resp: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(resp["requestId"], "py-1");
     assert_eq!(resp["trajectory"]["poses"].as_array().unwrap().len(), 8);
