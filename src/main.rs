@@ -17,6 +17,20 @@ struct Cli {
     command: Command,
 }
 
+/// Where `plan` and `render` take their scene from, and who plans it.
+#[derive(clap::Args)]
+struct SceneSource {
+    /// The request file (proto3 JSON of drama.v1.PlanRequest).
+    #[arg(long, required_unless_present = "navsim_case", conflicts_with = "navsim_case")]
+    request: Option<PathBuf>,
+    /// A NAVSIM case file (tests/data/pdms/SCHEMA.md); it has no sensors, so only pdm-closed plans it.
+    #[arg(long)]
+    navsim_case: Option<PathBuf>,
+    /// Planner to use, overriding the request's options.planner.
+    #[arg(long)]
+    planner: Option<String>,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run the gRPC and REST servers until SIGINT/SIGTERM.
@@ -24,15 +38,8 @@ enum Command {
     /// Run one REST-style JSON request (`POST /v1/plan` body) offline and print the JSON response; or, with
     /// `--navsim-case`, run PDM-Closed on a NAVSIM case file and print its poses and chosen proposal.
     Plan {
-        /// The request file (proto3 JSON of drama.v1.PlanRequest).
-        #[arg(long, required_unless_present = "navsim_case", conflicts_with = "navsim_case")]
-        request: Option<PathBuf>,
-        /// A NAVSIM case file (tests/data/pdms/SCHEMA.md); needs `--planner pdm-closed`.
-        #[arg(long)]
-        navsim_case: Option<PathBuf>,
-        /// Planner to use, overriding the request's options.planner.
-        #[arg(long)]
-        planner: Option<String>,
+        #[command(flatten)]
+        scene: SceneSource,
         #[command(flatten)]
         cfg: ServeConfig,
     },
@@ -41,15 +48,8 @@ enum Command {
     /// is drawn with its `trajectory` (or PDM-Closed's plan with `--planner pdm-closed`), scored, and its
     /// sub-scores printed.
     Render {
-        /// The request file (proto3 JSON of drama.v1.PlanRequest).
-        #[arg(long, required_unless_present = "navsim_case", conflicts_with = "navsim_case")]
-        request: Option<PathBuf>,
-        /// A NAVSIM case file (tests/data/pdms/SCHEMA.md).
-        #[arg(long)]
-        navsim_case: Option<PathBuf>,
-        /// Planner to use, overriding the request's options.planner (a case: only pdm-closed).
-        #[arg(long)]
-        planner: Option<String>,
+        #[command(flatten)]
+        scene: SceneSource,
         /// Score the plan too (sets options.score; the request needs scene.scoring). A case is always scored.
         #[arg(long)]
         score: bool,
@@ -609,9 +609,12 @@ fn render_request(
 
 fn render_case(case: PathBuf, planner: Option<String>, out: PathBuf) -> anyhow::Result<ExitCode> {
     let scores = drama::cli::render::navsim_case(&case, planner.as_deref(), &out)?;
-    let obj: serde_json::Map<String, serde_json::Value> =
-        scores.into_iter().map(|(k, v)| (k, serde_json::Value::from(v))).collect();
-    println!("{}", serde_json::to_string_pretty(&obj)?);
+    // NAVSIM's column order (a JSON map would sort the keys)
+    let rows: Vec<String> = scores
+        .iter()
+        .map(|(k, v)| Ok(format!("  {}: {}", serde_json::to_string(k)?, serde_json::to_string(v)?)))
+        .collect::<serde_json::Result<_>>()?;
+    println!("{{\n{}\n}}", rows.join(",\n"));
     Ok(ExitCode::SUCCESS)
 }
 
@@ -649,7 +652,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Serve(cfg) => serve(cfg).map(|()| ExitCode::SUCCESS),
-        Command::Plan { request, navsim_case, planner, cfg } => {
+        Command::Plan { scene: SceneSource { request, navsim_case, planner }, cfg } => {
             init_logging(cfg.log_json);
             match (request, navsim_case) {
                 (Some(request), _) => plan(request, planner, cfg),
@@ -667,11 +670,13 @@ fn main() -> ExitCode {
         Command::Healthcheck { url, timeout_ms, tls_cert, ca, cert, key } => {
             healthcheck(Probe { url, timeout_ms, tls_cert, ca, identity: cert.zip(key) })
         }
-        Command::Render { request, navsim_case, planner, score, out, cfg } => match (request, navsim_case) {
-            (_, Some(case)) => render_case(case, planner, out),
-            (Some(request), None) => render_request(request, planner, score, out, cfg),
-            (None, None) => Err(anyhow::anyhow!("--request or --navsim-case is required")),
-        },
+        Command::Render { scene: SceneSource { request, navsim_case, planner }, score, out, cfg } => {
+            match (request, navsim_case) {
+                (_, Some(case)) => render_case(case, planner, out),
+                (Some(request), None) => render_request(request, planner, score, out, cfg),
+                (None, None) => Err(anyhow::anyhow!("--request or --navsim-case is required")),
+            }
+        }
         Command::Loadgen { request, planner, load } => loadgen(request, planner, load),
         Command::Features { request, output, png, lidar_ground_plane } => {
             features(request, output, png, lidar_ground_plane)

@@ -43,3 +43,21 @@ fn every_input_ever_found_is_handled() {
     }
     eprintln!("replayed {n} recorded findings");
 }
+
+#[test]
+fn seed_corpora_are_written_for_the_cargo_fuzz_targets() {
+    let dir = tempfile::tempdir().unwrap();
+    let seeds = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/pdms");
+    let out =
+        std::process::Command::new(BIN).arg("--write-seeds").arg(dir.path()).args(["--seeds", seeds]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // one folder per cargo-fuzz target (fuzz/Cargo.toml's names), none empty
+    let manifest = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/fuzz/Cargo.toml")).unwrap();
+    let names: Vec<&str> =
+        manifest.lines().filter_map(|l| l.strip_prefix("name = \"")?.strip_suffix('"')).skip(1).collect();
+    assert_eq!(names.len(), 7, "{names:?}");
+    for name in names {
+        let n = std::fs::read_dir(dir.path().join(name)).map(|d| d.count()).unwrap_or(0);
+        assert!(n > 0, "no seeds for {name}");
+    }
+}

@@ -42,6 +42,10 @@ struct Args {
     /// Run the one input in this file (a finding) on the first --target, and say how far it got.
     #[arg(long)]
     replay: Option<PathBuf>,
+    /// Write each target's seeds into DIR/<target> (underscored, as the cargo-fuzz targets are named) and
+    /// exit: the seed corpora of `cargo fuzz run T DIR/T`.
+    #[arg(long)]
+    write_seeds: Option<PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -58,6 +62,22 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         };
+    }
+    if let Some(dir) = &args.write_seeds {
+        let from = args.seeds.is_dir().then_some(args.seeds.as_path());
+        for t in &targets {
+            let out = dir.join(t.name().replace('-', "_"));
+            let seeds = fuzz::seeds::seeds(*t, from);
+            let written = std::fs::create_dir_all(&out).and_then(|()| {
+                seeds.iter().enumerate().try_for_each(|(i, s)| std::fs::write(out.join(format!("seed-{i:04}")), s))
+            });
+            if let Err(e) = written {
+                eprintln!("{}: {e}", out.display());
+                return ExitCode::FAILURE;
+            }
+            println!("{}: {} seeds", out.display(), seeds.len());
+        }
+        return ExitCode::SUCCESS;
     }
     let cfg = FuzzConfig {
         targets,
