@@ -10,6 +10,20 @@ use drama::{
     serve::{self, CallContext, Service},
 };
 
+/// `println!` for the command's output: a closed pipe (`drama plan ... | head`) ends the command quietly, as a
+/// Unix filter does, instead of panicking; any other write error is the command's error.
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        if let Err(e) = writeln!(std::io::stdout().lock(), $($arg)*) {
+            if e.kind() == std::io::ErrorKind::BrokenPipe {
+                std::process::exit(0);
+            }
+            return Err(e.into());
+        }
+    }};
+}
+
 #[derive(Parser)]
 #[command(name = "drama", version, about = "DRAMA planning service: NAVSIM planners over gRPC and REST")]
 struct Cli {
@@ -162,7 +176,7 @@ fn plan_case(case: &std::path::Path, planner: Option<&str>) -> anyhow::Result<Ex
     let scene = drama::pdm::case::load_case(case).map_err(|e| anyhow::anyhow!("{}: {e}", case.display()))?.scene;
     match drama::pdm::closed::plan(&scene) {
         Ok(p) => {
-            println!("{}", serde_json::to_string_pretty(&p)?);
+            out!("{}", serde_json::to_string_pretty(&p)?);
             Ok(ExitCode::SUCCESS)
         }
         Err(e) => print_error(serve::service::score::error(e)),
@@ -174,7 +188,7 @@ fn score_case(case: &std::path::Path, debug: bool) -> anyhow::Result<ExitCode> {
     match drama::pdm::score(&scene, &trajectory) {
         Ok(r) => {
             let v = if debug { r.to_debug_json() } else { r.to_json() };
-            println!("{}", serde_json::to_string_pretty(&v)?);
+            out!("{}", serde_json::to_string_pretty(&v)?);
             Ok(ExitCode::SUCCESS)
         }
         Err(e) => print_error(serve::service::score::error(e)),
@@ -206,7 +220,7 @@ fn score_cases(cases: &[PathBuf]) -> anyhow::Result<ExitCode> {
         "average": drama::pdm::average(&results).map(|a| a.to_json()),
         "per_scene": per_scene,
     });
-    println!("{}", serde_json::to_string_pretty(&out)?);
+    out!("{}", serde_json::to_string_pretty(&out)?);
     Ok(if scored == cases.len() { ExitCode::SUCCESS } else { ExitCode::from(2) })
 }
 
@@ -254,13 +268,13 @@ fn score_epdms_cases(cases: &[PathBuf], version: &str, debug: bool) -> anyhow::R
         "average": epdms::average(&results).map(|a| a.to_json()),
         "per_scene": per_scene,
     });
-    println!("{}", serde_json::to_string_pretty(&out)?);
+    out!("{}", serde_json::to_string_pretty(&out)?);
     Ok(if n_ok == cases.len() { ExitCode::SUCCESS } else { ExitCode::from(2) })
 }
 
 fn print_error(e: serve::ServiceError) -> anyhow::Result<ExitCode> {
     let body = pb::ErrorResponse { error: Some(e.to_pb()), request_id: String::new() };
-    println!("{}", serde_json::to_string_pretty(&body)?);
+    out!("{}", serde_json::to_string_pretty(&body)?);
     Ok(ExitCode::from(2))
 }
 
@@ -390,7 +404,7 @@ fn model(what: ModelCommand) -> anyhow::Result<ExitCode> {
             cli::run_with_config(&cfg, model.weights.as_deref(), &input, &output, conv_backend, precision)?
         }
     };
-    println!("{}", serde_json::to_string_pretty(&out)?);
+    out!("{}", serde_json::to_string_pretty(&out)?);
     Ok(ExitCode::SUCCESS)
 }
 
@@ -420,7 +434,7 @@ fn features(request: PathBuf, output: PathBuf, png: Option<PathBuf>, ground: boo
         written.extend(export::write_pngs(&feats, &dir)?.iter().map(|p| p.display().to_string()));
     }
     let t = feats.timings;
-    println!(
+    out!(
         "{}",
         serde_json::to_string_pretty(&serde_json::json!({
             "written": written,
@@ -450,7 +464,7 @@ fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
             drama::cli::bench::model::run(&variants, &batch_sizes, iterations, &settings)?
         }
     };
-    println!("{}", serde_json::to_string_pretty(&report)?);
+    out!("{}", serde_json::to_string_pretty(&report)?);
     Ok(ExitCode::SUCCESS)
 }
 
@@ -565,7 +579,7 @@ fn plan(request: PathBuf, planner: Option<String>, cfg: ServeConfig) -> anyhow::
         };
         Ok(match result {
             Ok(resp) => {
-                println!("{}", serde_json::to_string_pretty(&resp)?);
+                out!("{}", serde_json::to_string_pretty(&resp)?);
                 ExitCode::SUCCESS
             }
             Err(e) => print_error(e)?,
@@ -599,7 +613,7 @@ fn render_request(
             Ok(mut resp) => {
                 let png = std::mem::take(&mut resp.render_png);
                 std::fs::write(&out, &png).map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
-                println!("{}", serde_json::to_string_pretty(&resp)?);
+                out!("{}", serde_json::to_string_pretty(&resp)?);
                 ExitCode::SUCCESS
             }
             Err(e) => print_error(e)?,
@@ -614,7 +628,7 @@ fn render_case(case: PathBuf, planner: Option<String>, out: PathBuf) -> anyhow::
         .iter()
         .map(|(k, v)| Ok(format!("  {}: {}", serde_json::to_string(k)?, serde_json::to_string(v)?)))
         .collect::<serde_json::Result<_>>()?;
-    println!("{{\n{}\n}}", rows.join(",\n"));
+    out!("{{\n{}\n}}", rows.join(",\n"));
     Ok(ExitCode::SUCCESS)
 }
 
@@ -644,7 +658,7 @@ fn loadgen(
         req.options.get_or_insert_with(Default::default).planner = p;
     }
     let report = runtime()?.block_on(drama::cli::loadgen::run(&load, req))?;
-    println!("{}", serde_json::to_string_pretty(&report)?);
+    out!("{}", serde_json::to_string_pretty(&report)?);
     Ok(ExitCode::SUCCESS)
 }
 

@@ -292,6 +292,23 @@ fn render_command_draws_a_request_and_a_case_and_benches() {
 }
 
 #[test]
+fn a_closed_output_pipe_ends_a_command_quietly() {
+    // as `drama score --debug ... | head -1` does: the reader is gone before the command writes
+    let case = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/pdms/cases/easy_curve_left_r50.json");
+    let mut child = Command::new(BIN)
+        .args(["score", "--debug", "--navsim-case", case])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+}
+
+#[test]
 fn serve_help_documents_every_knob() {
     let out = Command::new(BIN).args(["serve", "--help"]).output().unwrap();
     let help = String::from_utf8(out.stdout).unwrap();
