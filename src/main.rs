@@ -687,7 +687,10 @@ fn main() -> ExitCode {
         Command::Render { scene: SceneSource { request, navsim_case, planner }, score, out, cfg } => {
             match (request, navsim_case) {
                 (_, Some(case)) => render_case(case, planner, out),
-                (Some(request), None) => render_request(request, planner, score, out, cfg),
+                (Some(request), None) => {
+                    init_logging(cfg.log_json);
+                    render_request(request, planner, score, out, cfg)
+                }
                 (None, None) => Err(anyhow::anyhow!("--request or --navsim-case is required")),
             }
         }

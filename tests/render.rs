@@ -104,8 +104,6 @@ fn a_case_without_a_trajectory_needs_pdm_closed() {
     assert!(e.to_string().contains("--planner pdm-closed"), "{e}");
     // and with it, the case is planned, scored and drawn
     drama::cli::render::navsim_case(&planning_only, Some("pdm-closed"), &dir.join("x.png")).unwrap();
-    let e = drama::cli::render::navsim_case(&planning_only, None, &dir.join("x.png")).unwrap_err();
-    assert!(e.to_string().contains("--planner pdm-closed"), "{e}");
     let e = drama::cli::render::navsim_case(
         &data("pdms/cases/easy_curve_left_r50.json"),
         Some("drama"),

@@ -43,6 +43,8 @@ def check(name, objs, version, problems):
     def bad(msg):
         problems.append(f"{name}: {msg}")
 
+    before = len(problems)
+
     by_kind = {}
     for o in objs:
         by_kind.setdefault(o["kind"], []).append(o)
@@ -57,7 +59,8 @@ def check(name, objs, version, problems):
     for kind in ["Deployment", "Service", "PodDisruptionBudget", "HorizontalPodAutoscaler", "ServiceMonitor"]:
         if kind not in by_kind:
             bad(f"no {kind}")
-    if problems:
+    # the checks below read what the schemas guarantee: only on objects that passed them
+    if len(problems) > before:
         return
 
     (deploy,) = by_kind["Deployment"]
@@ -66,6 +69,8 @@ def check(name, objs, version, problems):
     spec = pod["spec"]
     if not matches(deploy["spec"]["selector"]["matchLabels"], pod_labels):
         bad("the Deployment's selector does not select its pods")
+    if "replicas" in deploy["spec"]:
+        bad("the Deployment sets replicas, which the autoscaler owns (each apply would reset it)")
 
     # security: non-root, read-only root filesystem, no privilege escalation, no capabilities, seccomp
     psc = spec.get("securityContext", {})

@@ -118,6 +118,78 @@ fn path<I: IntoIterator<Item = (f32, f32)>>(points: I, close: bool) -> Option<Pa
     pb.finish()
 }
 
+/// The view plus a margin, in pixels: what lines are clipped to and polygons culled by. tiny-skia lays a dash
+/// pattern along a whole path before it clips, so a stroke must not reach far outside the view (a hostile
+/// polygon 100 km wide would be millions of dashes).
+pub(super) const CLIP: (f32, f32) = (-16.0, BEV_PX as f32 + 16.0);
+
+/// The part of segment `a`-`b` inside [`CLIP`] (Liang-Barsky); `None` when none is, or a point is not finite.
+pub(super) fn clip_segment(a: (f32, f32), b: (f32, f32)) -> Option<((f32, f32), (f32, f32))> {
+    if ![a.0, a.1, b.0, b.1].iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let (lo, hi) = CLIP;
+    let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+    let (mut t0, mut t1) = (0.0f32, 1.0f32);
+    for (p, q) in [(-dx, a.0 - lo), (dx, hi - a.0), (-dy, a.1 - lo), (dy, hi - a.1)] {
+        if p == 0.0 {
+            if q < 0.0 {
+                return None;
+            }
+        } else {
+            let r = q / p;
+            if p < 0.0 {
+                if r > t1 {
+                    return None;
+                }
+                t0 = t0.max(r);
+            } else {
+                if r < t0 {
+                    return None;
+                }
+                t1 = t1.min(r);
+            }
+        }
+    }
+    Some(((a.0 + t0 * dx, a.1 + t0 * dy), (a.0 + t1 * dx, a.1 + t1 * dy)))
+}
+
+/// A line through pixel points (back to the first when `close`), clipped to the view: what every stroke draws.
+pub(super) fn line<I: IntoIterator<Item = (f32, f32)>>(points: I, close: bool) -> Option<Path> {
+    let pts: Vec<(f32, f32)> = points.into_iter().collect();
+    let n = pts.len();
+    let segments = if close && n > 2 { n } else { n.saturating_sub(1) };
+    let mut pb = PathBuilder::new();
+    let mut end = None;
+    for i in 0..segments {
+        let Some((a, b)) = clip_segment(pts[i], pts[(i + 1) % n]) else {
+            end = None;
+            continue;
+        };
+        if end != Some(a) {
+            pb.move_to(a.0, a.1);
+        }
+        pb.line_to(b.0, b.1);
+        end = Some(b);
+    }
+    pb.finish()
+}
+
+/// Whether a polygon's pixel bounding box meets the view (the rest is not filled at all).
+fn visible(points: &[(f32, f32)]) -> bool {
+    let (lo, hi) = CLIP;
+    let (mut x0, mut y0, mut x1, mut y1) = (f32::INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::NEG_INFINITY);
+    for &(x, y) in points {
+        (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
+    }
+    x1 >= lo && x0 <= hi && y1 >= lo && y0 <= hi
+}
+
+/// Stops a drawing whose request's deadline has passed (the map's items are checked one by one).
+fn in_time() -> Result<(), RenderError> {
+    if closed::budget::expired() { Err(RenderError::DeadlinePassed) } else { Ok(()) }
+}
+
 /// Draws the view of `d`.
 pub(super) fn draw(d: &Drawing) -> Result<Pixmap, RenderError> {
     let mut pm = Pixmap::new(BEV_PX, BEV_PX).ok_or(RenderError::Allocation(BEV_PX, BEV_PX))?;
@@ -134,19 +206,20 @@ pub(super) fn draw(d: &Drawing) -> Result<Pixmap, RenderError> {
     let scene = scene.as_deref();
     let view = View::new(scene);
     if let Some(s) = scene {
-        map(&mut pm, &view, s);
+        map(&mut pm, &view, s)?;
     }
     if let Some(l) = d.lidar {
         lidar(&mut pm, &view, l);
     }
     if let Some(s) = scene {
         for a in &s.agents {
+            in_time()?;
             agent(&mut pm, &view, a);
         }
     }
     if let Some(r) = d.reference {
         let pts = r.iter().map(|p| view.px([p[0], p[1]]));
-        if let Some(p) = path(pts, false) {
+        if let Some(p) = line(pts, false) {
             // wider than the plan, so it shows on both sides where the two coincide
             pm.stroke_path(
                 &p,
@@ -160,7 +233,7 @@ pub(super) fn draw(d: &Drawing) -> Result<Pixmap, RenderError> {
     ego(&mut pm, &view);
     if let Some(plan) = d.plan {
         let pts = std::iter::once(view.ego_px(0.0, 0.0)).chain(plan.iter().map(|p| view.ego_px(p[0], p[1])));
-        if let Some(p) = path(pts, false) {
+        if let Some(p) = line(pts, false) {
             pm.stroke_path(&p, &paint(colour::PLAN, 240), &stroke(3.5, None), Transform::identity(), None);
         }
         for p in plan {
@@ -179,13 +252,20 @@ fn fill(pm: &mut Pixmap, p: &Path, rgb: [u8; 3], alpha: u8) {
     pm.fill_path(p, &paint(rgb, alpha), FillRule::EvenOdd, Transform::identity(), None);
 }
 
-fn map(pm: &mut Pixmap, view: &View, s: &ScoringScene) {
-    let polygon = |pts: &[[f64; 2]]| path(pts.iter().map(|&p| view.px(p)), true);
+fn map(pm: &mut Pixmap, view: &View, s: &ScoringScene) -> Result<(), RenderError> {
+    let pixels = |pts: &[[f64; 2]]| pts.iter().map(|&p| view.px(p)).collect::<Vec<_>>();
+    // a polygon off the view is skipped; one on it is filled whole (fills are clipped cheaply) and outlined
+    // along its clipped edges
+    let polygon = |pts: &[[f64; 2]]| {
+        let px = pixels(pts);
+        if visible(&px) { path(px.iter().copied(), true).map(|p| (p, px)) } else { None }
+    };
     // areas first, then lanes over them, then the markings
     for layer in [MapLayer::Roadblock, MapLayer::RoadblockConnector, MapLayer::CarparkArea, MapLayer::Intersection] {
         let rgb = if layer == MapLayer::Intersection { colour::INTERSECTION } else { colour::DRIVABLE };
         for p in s.polygons.iter().filter(|p| p.layer == layer) {
-            if let Some(path) = polygon(&p.exterior) {
+            in_time()?;
+            if let Some((path, _)) = polygon(&p.exterior) {
                 fill(pm, &path, rgb, 255);
             }
         }
@@ -193,17 +273,21 @@ fn map(pm: &mut Pixmap, view: &View, s: &ScoringScene) {
     let lane_stroke = stroke(1.0, None);
     let connector_stroke = stroke(1.0, Some([4.0, 4.0]));
     for p in s.polygons.iter().filter(|p| matches!(p.layer, MapLayer::Lane | MapLayer::LaneConnector)) {
-        if let Some(path) = polygon(&p.exterior) {
+        in_time()?;
+        if let Some((path, px)) = polygon(&p.exterior) {
             fill(pm, &path, colour::DRIVABLE, 255);
             let st = if p.layer == MapLayer::Lane { &lane_stroke } else { &connector_stroke };
-            pm.stroke_path(&path, &paint(colour::LANE, 255), st, Transform::identity(), None);
+            if let Some(outline) = line(px, true) {
+                pm.stroke_path(&outline, &paint(colour::LANE, 255), st, Transform::identity(), None);
+            }
         }
     }
     if let Some(g) = &s.lane_graph {
         for l in &g.lanes {
-            if let Some(path) = polygon(&l.polygon) {
+            in_time()?;
+            if let Some(outline) = line(pixels(&l.polygon), true) {
                 let st = if l.layer == MapLayer::Lane { &lane_stroke } else { &connector_stroke };
-                pm.stroke_path(&path, &paint(colour::LANE, 200), st, Transform::identity(), None);
+                pm.stroke_path(&outline, &paint(colour::LANE, 200), st, Transform::identity(), None);
             }
         }
     }
@@ -213,15 +297,17 @@ fn map(pm: &mut Pixmap, view: &View, s: &ScoringScene) {
         (MapLayer::StopLine, colour::STOP_LINE, 200),
     ] {
         for p in s.polygons.iter().filter(|p| p.layer == layer) {
-            if let Some(path) = polygon(&p.exterior) {
+            in_time()?;
+            if let Some((path, _)) = polygon(&p.exterior) {
                 fill(pm, &path, rgb, alpha);
             }
         }
     }
     let centerline = s.route.centerline.iter().map(|p| view.px([p[0], p[1]]));
-    if let Some(p) = path(centerline, false) {
+    if let Some(p) = line(centerline, false) {
         pm.stroke_path(&p, &paint(colour::ROUTE, 170), &stroke(3.0, None), Transform::identity(), None);
     }
+    Ok(())
 }
 
 /// Points are splatted straight into the pixels (a sweep has 10^5 of them: one path each would cost far more).
@@ -267,7 +353,7 @@ fn agent(pm: &mut Pixmap, view: &View, a: &Agent) {
     let Some(Some(now)) = a.keyframes.first() else { return };
     // the future keyframes: a thin line with a dot at each
     let future: Vec<(f32, f32)> = a.keyframes.iter().flatten().map(|k| view.px([k.x, k.y])).collect();
-    if let Some(p) = path(future.iter().copied(), false) {
+    if let Some(p) = line(future.iter().copied(), false) {
         pm.stroke_path(&p, &paint(rgb, 140), &stroke(1.5, None), Transform::identity(), None);
         for &(x, y) in &future[1..] {
             if let Some(c) = PathBuilder::from_circle(x, y, 1.8) {
@@ -276,7 +362,11 @@ fn agent(pm: &mut Pixmap, view: &View, a: &Agent) {
         }
     }
     let corners = pdm::box_corners([now.x, now.y], now.heading, a.length / 2.0, a.width / 2.0);
-    if let Some(b) = path(corners.iter().map(|&c| view.px(c)), true) {
+    let corners: Vec<(f32, f32)> = corners.iter().map(|&c| view.px(c)).collect();
+    if !visible(&corners) {
+        return;
+    }
+    if let Some(b) = path(corners, true) {
         fill(pm, &b, rgb, 200);
         pm.stroke_path(&b, &paint(rgb, 255), &stroke(1.2, None), Transform::identity(), None);
     }
@@ -288,7 +378,7 @@ fn nose(centre: [f64; 2], heading: f64, half_length: f64) -> [f64; 2] {
 }
 
 fn heading_tick(pm: &mut Pixmap, from: (f32, f32), to: (f32, f32)) {
-    if let Some(p) = path([from, to], false) {
+    if let Some(p) = line([from, to], false) {
         pm.stroke_path(&p, &paint([255, 255, 255], 230), &stroke(1.5, None), Transform::identity(), None);
     }
 }

@@ -68,6 +68,9 @@ pub enum RenderError {
     /// The PNG encoder failed.
     #[error("PNG encoding failed: {0}")]
     Encode(String),
+    /// The deadline of the caller's [`crate::pdm::closed::budget::within`] passed while drawing.
+    #[error("the deadline passed while drawing")]
+    DeadlinePassed,
 }
 
 /// Draws `d`: the camera strip (when given) above the bird's-eye view and its side panel.

@@ -83,18 +83,20 @@ enum Swatch {
     Dots,
 }
 
-fn legend() -> [(&'static str, [u8; 3], Swatch); 13] {
+fn legend() -> [(&'static str, [u8; 3], Swatch); 15] {
     [
         ("drivable area", colour::DRIVABLE, Swatch::Area),
         ("intersection", colour::INTERSECTION, Swatch::Area),
         ("lane / connector", colour::LANE, Swatch::Line),
         ("crosswalk", colour::CROSSWALK, Swatch::Area),
         ("walkway", colour::WALKWAY, Swatch::Area),
+        ("stop line", colour::STOP_LINE, Swatch::Area),
         ("route centerline", colour::ROUTE, Swatch::Line),
         ("LiDAR points", colour::LIDAR, Swatch::Dots),
         ("vehicle (+ future)", colour::VEHICLE, Swatch::Area),
         ("pedestrian", colour::PEDESTRIAN, Swatch::Area),
-        ("bicycle / static", colour::BICYCLE, Swatch::Area),
+        ("bicycle", colour::BICYCLE, Swatch::Area),
+        ("static object", colour::STATIC, Swatch::Area),
         ("ego", colour::EGO, Swatch::Area),
         ("plan", colour::PLAN, Swatch::Line),
         ("reference (scored)", colour::REFERENCE, Swatch::Dashed),

@@ -183,3 +183,45 @@ fn text_advances_and_stays_inside() {
     text::draw(&mut pm, "clipped", 50.0, 40.0, 30.0, [0, 0, 0]);
     text::draw(&mut pm, "clipped", -30.0, -5.0, 30.0, [0, 0, 0]);
 }
+
+#[test]
+fn lines_are_clipped_to_the_view_before_they_are_stroked() {
+    let (lo, hi) = bev::CLIP;
+    // inside: unchanged; crossing: cut at the border; outside or not finite: nothing
+    assert_eq!(bev::clip_segment((10.0, 10.0), (20.0, 30.0)), Some(((10.0, 10.0), (20.0, 30.0))));
+    let ((ax, ay), (bx, by)) = bev::clip_segment((100.0, 100.0), (1e7, 100.0)).unwrap();
+    assert_eq!((ax, ay, by), (100.0, 100.0, 100.0));
+    assert!((bx - hi).abs() < 0.5, "{bx}");
+    assert_eq!(bev::clip_segment((-1e6, -5e5), (-1e6, 5e5)), None);
+    assert_eq!(bev::clip_segment((f32::NAN, 0.0), (10.0, 10.0)), None);
+    assert_eq!(bev::clip_segment((f32::INFINITY, 0.0), (10.0, 10.0)), None);
+    // a dashed outline 100 km long stays within the view, so its dashes are bounded by what is seen
+    let p = bev::line([(-1e6, 300.0), (1e6, 300.0), (1e6, 1e6), (-1e6, 1e6)], true).unwrap();
+    let b = p.bounds();
+    // (f32 arithmetic on a 2e6-pixel segment: a fraction of a pixel)
+    let tol = 0.5;
+    assert!(b.left() >= lo - tol && b.right() <= hi + tol && b.top() >= lo - tol && b.bottom() <= hi + tol, "{b:?}");
+}
+
+#[test]
+fn a_huge_dashed_map_draws_and_a_passed_deadline_stops_the_drawing() {
+    // 2,000 lane connectors 200 km across, each crossing the view: drawn within the view only
+    let mut s = scene();
+    let (e, h) = (s.ego, s.ego.heading);
+    s.polygons = (0..2000)
+        .map(|k| {
+            let off = k as f64 * 0.01;
+            let g = |x: f64, y: f64| [e.x + h.cos() * x - h.sin() * y, e.y + h.sin() * x + h.cos() * y];
+            MapPolygon {
+                token: format!("c{k}"),
+                layer: MapLayer::LaneConnector,
+                exterior: vec![g(-1e5, off), g(1e5, off), g(1e5, off + 1e5)],
+            }
+        })
+        .collect();
+    let pm = render(&Drawing { scene: Some(&s), ..Default::default() }).unwrap();
+    assert_eq!(pm.width(), WIDTH_PX);
+    let now = std::time::Instant::now();
+    let late = crate::pdm::closed::budget::within(now, || render(&Drawing { scene: Some(&s), ..Default::default() }));
+    assert!(matches!(late, Err(RenderError::DeadlinePassed)), "{:?}", late.map(|p| p.width()));
+}

@@ -5,7 +5,8 @@ kind: Deployment
 metadata:
   name: drama-planner
 spec:
-  replicas: 2
+  # no `replicas`: the HorizontalPodAutoscaler owns the count (hpa.yaml, at least 2), and an apply must not
+  # reset it
   revisionHistoryLimit: 5
   strategy:
     type: RollingUpdate
@@ -74,12 +75,16 @@ spec:
               path: /healthz
               port: http
             periodSeconds: 5
+            timeoutSeconds: 3
             failureThreshold: 60
+          # a pod busy with a batch still answers its probes from the reactor; the timeouts leave room for a
+          # saturated node
           readinessProbe:
             httpGet:
               path: /readyz
               port: http
             periodSeconds: 5
+            timeoutSeconds: 3
             failureThreshold: 2
           livenessProbe:
             httpGet:

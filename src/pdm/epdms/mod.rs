@@ -236,6 +236,12 @@ pub fn score_frame(scene: &ScoringScene, plan: &Trajectory, version: NavsimVersi
     })
 }
 
+/// The reference EPDMS scores a plan in `scene` against: the 41 poses at 10 Hz (global frame) of the scene's own
+/// reference or PDM-Closed's, sampled from the frame's start time as [`score_single`] samples them.
+pub fn reference_poses(scene: &ScoringScene) -> Result<Vec<[f64; 3]>, PdmError> {
+    Ok(Prepared::at(scene, frame_start_us(scene))?.reference_poses)
+}
+
 /// The ego's timestamp (µs): the frame's start time in its log, else the v1 cases' 1 s. NAVSIM samples at
 /// `int((t + t0) * 1e6)`, so the timestamp decides which samples lose a microsecond.
 fn frame_start_us(scene: &ScoringScene) -> i64 {

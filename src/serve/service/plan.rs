@@ -76,8 +76,8 @@ impl Service {
         // the picture shows the raw sweep (cheap to keep: the bytes are shared)
         let lidar = if valid.render { valid.sensors.lidar.clone() } else { None };
         // a picture shows the cameras even when the planner does not read them
-        let picture_sensors =
-            (valid.render && !info.needs.sensors && !valid.sensors.cameras.is_empty()).then(|| valid.sensors.clone());
+        let picture_sensors = (valid.render && !info.needs.sensors && !valid.sensors.cameras.is_empty())
+            .then(|| crate::scene::sensors::SensorScene { lidar: None, ..valid.sensors.clone() });
         // Decode, stitch and rasterise before queueing, so the queue holds fixed-size tensors.
         let mut features_ms = 0.0;
         let mut warnings = Vec::new();
@@ -110,9 +110,15 @@ impl Service {
         };
         // Best effort: images that do not decode only leave the picture's strip out, with a note.
         let mut picture_features = features.clone();
+        // the picture's own camera decode counts as drawing time
+        let mut picture_decode = std::time::Duration::ZERO;
         if let Some(sensors) = picture_sensors {
-            let builder =
-                FeatureBuilder::new(FeatureConfig { allow_missing_cameras: true, ..self.inner.features.clone() });
+            let started = Instant::now();
+            let builder = FeatureBuilder::new(FeatureConfig {
+                allow_missing_cameras: true,
+                allow_missing_lidar: true,
+                ..self.inner.features.clone()
+            });
             match tokio::time::timeout_at(deadline.into(), self.offload(move || builder.build(&sensors))).await {
                 Ok(Ok(Ok(f))) => picture_features = Some(Arc::new(f)),
                 Ok(Ok(Err(v))) => warnings.push(format!(
@@ -121,6 +127,7 @@ impl Service {
                 )),
                 _ => warnings.push("render: cameras left out (no time left to decode them)".into()),
             }
+            picture_decode = started.elapsed();
         }
         let scoring = valid.scoring.map(Arc::new);
         let input = PlanInput { status, features: features.clone(), scoring: scoring.clone() };
@@ -173,8 +180,9 @@ impl Service {
                 notes: warnings.clone(),
             };
             render_png = self.render(picture, deadline).await?;
-            render_ms = ms(started.elapsed());
-            self.inner.metrics.observe_stage("render", started.elapsed().as_secs_f64());
+            let took = started.elapsed() + picture_decode;
+            render_ms = ms(took);
+            self.inner.metrics.observe_stage("render", took.as_secs_f64());
         }
         let model = info.model.as_ref();
         Ok(pb::PlanResponse {
@@ -203,32 +211,38 @@ impl Service {
     /// Draws a planned (and maybe scored) scene on the CPU pool, within the request's deadline.
     async fn render(&self, p: Picture, deadline: Instant) -> Result<Vec<u8>, ServiceError> {
         let started = Instant::now();
+        // The whole drawing runs under the deadline: the map derivation and PDM-Closed's route search stop at
+        // it, and so does the drawing between map items (a late picture is not finished for nobody).
         let work = self.offload(move || {
-            // the reference a scored plan was measured against (PDM-Closed's, when the scene has none)
-            let reference = match (&p.scored, &p.scene) {
-                (Some(_), Some(scene)) => {
-                    crate::pdm::closed::budget::within(deadline, || crate::pdm::reference_poses(scene)).ok()
-                }
-                _ => None,
-            };
-            let drawing = render::Drawing {
-                title: p.title,
-                scene: p.scene.as_deref(),
-                lidar: p.lidar.as_ref(),
-                camera: p.features.as_ref().map(|f| f.camera.as_slice()),
-                plan: Some(&p.plan),
-                reference: reference.as_deref(),
-                scores: p.scored.as_ref().map(Scored::labelled).unwrap_or_default(),
-                notes: p.notes,
-            };
-            render::png(&drawing)
+            crate::pdm::closed::budget::within(deadline, || {
+                // the reference the plan was scored against (PDM-Closed's, when the scene has none)
+                let reference = match (&p.scored, &p.scene) {
+                    (Some(Scored::Pdms(_)), Some(scene)) => crate::pdm::reference_poses(scene).ok(),
+                    (Some(Scored::Epdms(_)), Some(scene)) => crate::pdm::epdms::reference_poses(scene).ok(),
+                    _ => None,
+                };
+                let drawing = render::Drawing {
+                    title: p.title,
+                    scene: p.scene.as_deref(),
+                    lidar: p.lidar.as_ref(),
+                    camera: p.features.as_ref().map(|f| f.camera.as_slice()),
+                    plan: Some(&p.plan),
+                    reference: reference.as_deref(),
+                    scores: p.scored.as_ref().map(Scored::labelled).unwrap_or_default(),
+                    notes: p.notes,
+                };
+                render::png(&drawing)
+            })
         });
+        let late = || {
+            self.inner.metrics.reject("deadline");
+            ServiceError::DeadlineExceeded(started.elapsed())
+        };
         match tokio::time::timeout_at(deadline.into(), work.instrument(tracing::info_span!("render"))).await {
-            Ok(r) => r?.map_err(|e| ServiceError::Internal(format!("render: {e}"))),
-            Err(_) => {
-                self.inner.metrics.reject("deadline");
-                Err(ServiceError::DeadlineExceeded(started.elapsed()))
-            }
+            Ok(Ok(Ok(png))) => Ok(png),
+            Ok(Ok(Err(render::RenderError::DeadlinePassed))) | Err(_) => Err(late()),
+            Ok(Ok(Err(e))) => Err(ServiceError::Internal(format!("render: {e}"))),
+            Ok(Err(e)) => Err(e),
         }
     }
 }

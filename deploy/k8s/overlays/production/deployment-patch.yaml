@@ -5,7 +5,6 @@ kind: Deployment
 metadata:
   name: drama-planner
 spec:
-  replicas: 3
   template:
     spec:
       # drain grace 10 s + shutdown timeout 20 s, plus margin
