@@ -138,6 +138,12 @@ pub fn seeds(target: Target, dir: Option<&Path>) -> Vec<Vec<u8>> {
             let scenes = scenes(dir);
             let mut reqs = vec![plan_request(None)];
             reqs.extend(scenes.iter().take(8).map(|(s, _)| plan_request(Some(s))));
+            // two that ask for the picture, with and without a map
+            for scene in [None, scenes.first().map(|(s, _)| s)] {
+                let mut r = plan_request(scene);
+                r.options.get_or_insert_with(Default::default).render = true;
+                reqs.push(r);
+            }
             reqs.iter()
                 .map(|r| match target {
                     Target::PlanProto => r.encode_to_vec(),

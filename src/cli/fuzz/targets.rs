@@ -12,6 +12,7 @@ use crate::{
     features::{FeatureConfig, camera, lidar},
     pdm,
     planner::PlannerNeeds,
+    render,
     scene::{
         Violations,
         context::{ScoringScene, Trajectory},
@@ -64,8 +65,20 @@ fn sensors(s: &SensorScene) {
 fn plan(req: pb::PlanRequest) -> Depth {
     let Ok(valid) = convert::plan_request(req, &Limits::default(), resolve) else { return Depth::Decoded };
     sensors(&valid.sensors);
-    if let Some(scene) = &valid.scoring {
-        score_scene(scene, &straight_plan(scene));
+    let plan = valid.scoring.as_ref().map(straight_plan);
+    if let (Some(scene), Some(plan)) = (&valid.scoring, &plan) {
+        score_scene(scene, plan);
+    }
+    // the picture, as `options.render` asks the service for it (the map, LiDAR and plan; no cameras: their
+    // decoding is fuzzed above)
+    if valid.render {
+        let drawing = render::Drawing {
+            scene: valid.scoring.as_ref(),
+            lidar: valid.sensors.lidar.as_ref(),
+            plan: plan.as_ref().map(|p| p.poses.as_slice()),
+            ..Default::default()
+        };
+        let _ = pdm::closed::budget::within(Instant::now() + WORK_BUDGET, || render::png(&drawing));
     }
     Depth::Used
 }
