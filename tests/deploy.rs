@@ -133,23 +133,18 @@ async fn probes_scrapes_and_autoscaler_metrics_exist_on_a_real_server() {
 
 #[test]
 fn the_manifests_build_and_validate_against_the_kubernetes_schemas() {
-    let python = std::env::var("DRAMA_PYTHON").unwrap_or_else(|_| "python3".into());
+    let python = python();
     let kubectl = std::env::var("KUBECTL").unwrap_or_else(|_| "kubectl".into());
-    let required = std::env::var("DRAMA_REQUIRE_K8S_TOOLS").is_ok_and(|v| v == "1");
-    let has_modules = std::process::Command::new(&python)
-        .args(["-c", "import kubernetes_validate, yaml"])
-        .output()
-        .is_ok_and(|o| o.status.success());
     let has_kustomize =
         std::process::Command::new(&kubectl).args(["kustomize", "--help"]).output().is_ok_and(|o| o.status.success());
-    if !(has_modules && has_kustomize) {
-        let missing = [
-            (!has_modules).then_some("kubernetes-validate and pyyaml (pip install kubernetes-validate pyyaml)"),
-            (!has_kustomize).then_some("kubectl with kustomize (apt-get install kubernetes-client)"),
-        ];
-        let missing: Vec<&str> = missing.into_iter().flatten().collect();
-        assert!(!required, "DRAMA_REQUIRE_K8S_TOOLS=1 but missing: {}", missing.join(", "));
-        eprintln!("SKIPPED: missing {}", missing.join(", "));
+    let needs = [
+        (
+            python_imports(&python, "kubernetes_validate, yaml"),
+            "kubernetes-validate and pyyaml (pip install kubernetes-validate pyyaml)",
+        ),
+        (has_kustomize, "kubectl with kustomize (apt-get install kubernetes-client)"),
+    ];
+    if !tools_present("DRAMA_REQUIRE_K8S_TOOLS", &needs) {
         return;
     }
     let out = std::process::Command::new(&python)

@@ -195,15 +195,10 @@ fn a_bad_certificate_file_stops_start_up_with_its_name() {
 /// elsewhere the test says it was skipped when grpcio is missing.
 #[tokio::test]
 async fn the_python_grpcio_client_plans_over_mutual_tls_with_a_token() {
-    let python = std::env::var("DRAMA_PYTHON").unwrap_or_else(|_| "python3".into());
-    let required = std::env::var("DRAMA_REQUIRE_PYTHON_GRPC").is_ok_and(|v| v == "1");
-    let has_grpc = std::process::Command::new(&python)
-        .args(["-c", "import grpc, grpc_tools"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !has_grpc {
-        assert!(!required, "DRAMA_REQUIRE_PYTHON_GRPC=1 but {python} cannot import grpc and grpc_tools");
-        eprintln!("SKIPPED: {python} has no grpcio / grpcio-tools (pip install grpcio grpcio-tools)");
+    let python = python();
+    let needs =
+        [(python_imports(&python, "grpc, grpc_tools"), "grpcio and grpcio-tools (pip install grpcio grpcio-tools)")];
+    if !tools_present("DRAMA_REQUIRE_PYTHON_GRPC", &needs) {
         return;
     }
     let dir = tempfile::tempdir().unwrap();

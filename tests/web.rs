@@ -13,23 +13,15 @@ use common::*;
 
 #[tokio::test]
 async fn the_page_plans_the_example_and_shows_field_errors_in_chromium() {
-    let python = std::env::var("DRAMA_PYTHON").unwrap_or_else(|_| "python3".into());
-    let required = std::env::var("DRAMA_REQUIRE_CHROMIUM").is_ok_and(|v| v == "1");
+    let python = python();
     let chromium = std::env::var("DRAMA_CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into());
     let driver = std::env::var("DRAMA_CHROMEDRIVER").unwrap_or_else(|_| "/usr/bin/chromedriver".into());
-    let has_selenium =
-        std::process::Command::new(&python).args(["-c", "import selenium"]).output().is_ok_and(|o| o.status.success());
-    let missing: Vec<&str> = [
-        (!has_selenium).then_some("selenium (pip install selenium)"),
-        (!Path::new(&chromium).exists()).then_some("chromium (apt-get install chromium)"),
-        (!Path::new(&driver).exists()).then_some("chromedriver (apt-get install chromium-driver)"),
-    ]
-    .into_iter()
-    .flatten()
-    .collect();
-    if !missing.is_empty() {
-        assert!(!required, "DRAMA_REQUIRE_CHROMIUM=1 but missing: {}", missing.join(", "));
-        eprintln!("SKIPPED: missing {}", missing.join(", "));
+    let needs = [
+        (python_imports(&python, "selenium"), "selenium (pip install selenium)"),
+        (Path::new(&chromium).exists(), "chromium (apt-get install chromium)"),
+        (Path::new(&driver).exists(), "chromedriver (apt-get install chromium-driver)"),
+    ];
+    if !tools_present("DRAMA_REQUIRE_CHROMIUM", &needs) {
         return;
     }
     let running = start(test_config()).await;

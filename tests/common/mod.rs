@@ -12,6 +12,33 @@ use drama::{
 };
 use tonic::transport::Channel;
 
+/// The Python the tests drive (`DRAMA_PYTHON`, else `python3`).
+pub fn python() -> String {
+    std::env::var("DRAMA_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+/// Whether `python` can import `modules` (comma-separated, as in an `import` line).
+pub fn python_imports(python: &str, modules: &str) -> bool {
+    std::process::Command::new(python)
+        .args(["-c", &format!("import {modules}")])
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
+/// For a test that needs tools from outside the crate: `needs` pairs each tool's presence with how to install
+/// it. Returns whether the test can run; when something is missing the test is skipped with a message, unless
+/// `required_env` is `1` (CI installs the tools and sets it), where that is a failure.
+pub fn tools_present(required_env: &str, needs: &[(bool, &str)]) -> bool {
+    let missing: Vec<&str> = needs.iter().filter(|(present, _)| !present).map(|&(_, what)| what).collect();
+    if missing.is_empty() {
+        return true;
+    }
+    let required = std::env::var(required_env).is_ok_and(|v| v == "1");
+    assert!(!required, "{required_env}=1 but missing: {}", missing.join(", "));
+    eprintln!("SKIPPED: missing {}", missing.join(", "));
+    false
+}
+
 /// A test configuration: loopback, ephemeral ports, no drain grace.
 pub fn test_config() -> ServeConfig {
     let mut cfg = ServeConfig::defaults();
