@@ -95,7 +95,7 @@ spec:
             failureThreshold: 3
           # CPU: workers x threads per worker for the model, matched by --cpu-threads for decoding and scoring
           # on the same cores (the service warns when workers x threads exceed the cores it sees).
-          # Memory: peak RSS 2.5 GiB under a 4x overload soak with the full model (README, "Overload").
+          # Memory: peak RSS 2.1 GiB (fp32) under a 4x overload soak with the full model (README, "Overload").
           resources:
             requests:
               cpu: "2"
