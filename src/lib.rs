@@ -17,3 +17,4 @@ pub mod render;
 pub mod scene;
 pub mod serve;
 pub mod telemetry;
+pub mod train;

@@ -311,6 +311,19 @@ enum ModelCommand {
         #[arg(long, env = "DRAMA_CONV_BACKEND", default_value = "nhwc")]
         conv_backend: drama::model::ConvBackend,
     },
+    /// Run the network in inference mode on feature tensors and print TransFuser's loss terms against
+    /// targets (`trajectory`, `agent_states`, `agent_labels`, `bev_semantic_map`) as JSON.
+    Loss {
+        #[command(flatten)]
+        model: ModelSource,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        targets: PathBuf,
+        /// Trunk convolution implementation (`nhwc`, `candle`).
+        #[arg(long, env = "DRAMA_CONV_BACKEND", default_value = "nhwc")]
+        conv_backend: drama::model::ConvBackend,
+    },
 }
 
 /// Which network, with which weights.
@@ -402,6 +415,10 @@ fn model(what: ModelCommand) -> anyhow::Result<ExitCode> {
         ModelCommand::Run { model, input, output, precision, conv_backend } => {
             let cfg = drama::model::ModelConfig::variant(&model.variant)?;
             cli::run_with_config(&cfg, model.weights.as_deref(), &input, &output, conv_backend, precision)?
+        }
+        ModelCommand::Loss { model, input, targets, conv_backend } => {
+            let cfg = drama::model::ModelConfig::variant(&model.variant)?;
+            cli::loss_with_config(&cfg, model.weights.as_deref(), &input, &targets, conv_backend)?
         }
     };
     out!("{}", serde_json::to_string_pretty(&out)?);

@@ -14,6 +14,7 @@ const RULES: &[(&str, &[&str])] = &[
     ("pdm", &["planner", "api", "serve", "cli", "config", "features", "model"]),
     ("render", &["planner", "api", "serve", "cli", "config", "model"]),
     ("planner", &["api", "serve", "cli"]),
+    ("train", &["api", "serve", "cli", "config"]),
     ("api", &["serve", "cli"]),
     ("serve", &["cli"]),
 ];

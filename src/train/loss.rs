@@ -1,0 +1,321 @@
+//! TransFuser's training loss (NAVSIM's `transfuser_loss.py`, which DRAMA keeps unchanged): L1 on the
+//! trajectory, the agent loss after Hungarian matching (BCE on the box logits, L1 on the matched boxes)
+//! and cross-entropy on the BEV semantic map, weighted 10 / 10 / 1 / 10.
+//!
+//! Every term is a differentiable candle tensor; the matching itself is computed on detached values,
+//! as the official code does under `torch.no_grad()`. Because the loss keeps the predictions in slot
+//! order and gathers the ground truth into it, no gradient flows through an index.
+
+use candle_core::{D, DType, Result, Tensor, bail};
+
+use crate::model::ModelOutput;
+use crate::train::assignment::linear_sum_assignment;
+use crate::train::targets::Targets;
+
+/// Loss weights (TransfuserConfig's defaults in [`Default`]).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LossWeights {
+    /// `trajectory_weight` (10).
+    pub trajectory: f64,
+    /// `agent_class_weight` (10); also the weight of the classification cost in the matching.
+    pub agent_class: f64,
+    /// `agent_box_weight` (1); also the weight of the L1 cost in the matching.
+    pub agent_box: f64,
+    /// `bev_semantic_weight` (10).
+    pub bev_semantic: f64,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        Self { trajectory: 10.0, agent_class: 10.0, agent_box: 1.0, bev_semantic: 10.0 }
+    }
+}
+
+/// The loss terms (scalar tensors): each unweighted, as the official code computes it, and the
+/// weighted total that training differentiates.
+#[derive(Clone, Debug)]
+pub struct LossTerms {
+    /// Mean L1 over every trajectory element.
+    pub trajectory: Tensor,
+    /// Mean BCE-with-logits over every box slot, against the matched labels.
+    pub agent_class: Tensor,
+    /// L1 summed over the 5 box values of matched valid slots, divided by the number of valid boxes
+    /// in the batch (at least 1).
+    pub agent_box: Tensor,
+    /// Mean cross-entropy over every BEV pixel.
+    pub bev_semantic: Tensor,
+    /// The weighted sum.
+    pub total: Tensor,
+}
+
+impl LossTerms {
+    /// The five values as f64, in the order trajectory, agent_class, agent_box, bev_semantic, total.
+    pub fn values(&self) -> Result<[f64; 5]> {
+        let f = |t: &Tensor| -> Result<f64> { t.to_dtype(DType::F64)?.to_scalar::<f64>() };
+        Ok([f(&self.trajectory)?, f(&self.agent_class)?, f(&self.agent_box)?, f(&self.bev_semantic)?, f(&self.total)?])
+    }
+}
+
+/// Checks that the targets fit the predictions, naming the first tensor that does not.
+fn check_shapes(pred: &ModelOutput, t: &Targets) -> Result<()> {
+    let pairs = [
+        ("trajectory", pred.trajectory.dims(), t.trajectory.dims().to_vec()),
+        ("agent_states", pred.agent_states.dims(), t.agent_states.dims().to_vec()),
+        ("agent_labels", pred.agent_labels.dims(), t.agent_labels.dims().to_vec()),
+    ];
+    for (name, want, got) in pairs {
+        if want != got.as_slice() {
+            bail!("target {name} has shape {got:?}, the network predicts {want:?}");
+        }
+    }
+    let (b, _, h, w) = pred.bev_semantic_map.dims4()?;
+    if t.bev_semantic_map.dims() != [b, h, w] {
+        bail!("target bev_semantic_map has shape {:?}, the network predicts [{b}, {h}, {w}] pixels", t.bev_semantic_map.dims());
+    }
+    Ok(())
+}
+
+/// `binary_cross_entropy_with_logits` elementwise, in torch's stable form
+/// `(1 − y)·x + m + log(exp(−m) + exp(−x − m))` with `m = max(−x, 0)`.
+fn bce_with_logits(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let m = x.neg()?.relu()?;
+    let one_minus_y = y.affine(-1.0, 1.0)?;
+    let log_term = (m.neg()?.exp()? + (x.neg()? - &m)?.exp()?)?.log()?;
+    (one_minus_y.mul(x)? + m)? + log_term
+}
+
+/// The same expression on one f32 pair, as `_get_ce_cost` evaluates it for the matching.
+fn bce_cost(x: f32, y: f32) -> f32 {
+    let m = (-x).max(0.0);
+    (1.0 - y) * x + m + ((-m).exp() + (-x - m).exp()).ln()
+}
+
+/// For each sample, the ground-truth slot matched to each predicted slot (`col[b][p]`), from the
+/// matching cost `w_class·BCE(logit_p, valid_g) + w_box·valid_g·(|Δx| + |Δy|)` evaluated in f32 like
+/// the official code.
+pub fn match_agents(pred: &ModelOutput, t: &Targets, w: &LossWeights) -> Result<Vec<Vec<usize>>> {
+    let ps: Vec<Vec<Vec<f32>>> = pred.agent_states.to_dtype(DType::F32)?.to_vec3()?;
+    let pl: Vec<Vec<f32>> = pred.agent_labels.to_dtype(DType::F32)?.to_vec2()?;
+    let gs: Vec<Vec<Vec<f32>>> = t.agent_states.to_dtype(DType::F32)?.to_vec3()?;
+    let gv: Vec<Vec<f32>> = t.agent_labels.to_dtype(DType::F32)?.to_vec2()?;
+    let (wc, wb) = (w.agent_class as f32, w.agent_box as f32);
+    let mut out = Vec::with_capacity(ps.len());
+    for b in 0..ps.len() {
+        let n = ps[b].len();
+        let cost: Vec<Vec<f64>> = (0..n)
+            .map(|p| {
+                (0..n)
+                    .map(|g| {
+                        let l1 = gv[b][g] * ((gs[b][g][0] - ps[b][p][0]).abs() + (gs[b][g][1] - ps[b][p][1]).abs());
+                        f64::from(wc * bce_cost(pl[b][p], gv[b][g]) + wb * l1)
+                    })
+                    .collect()
+            })
+            .collect();
+        let pairs = linear_sum_assignment(&cost).map_err(|e| candle_core::Error::Msg(format!("agent matching: {e}")))?;
+        out.push(pairs.into_iter().map(|(_, g)| g).collect());
+    }
+    Ok(out)
+}
+
+/// The agent terms `(class, box)` given a matching.
+fn agent_loss(pred: &ModelOutput, t: &Targets, matching: &[Vec<usize>]) -> Result<(Tensor, Tensor)> {
+    let dev = pred.agent_states.device();
+    let (b, n, k) = pred.agent_states.dims3()?;
+    // Gather the ground truth into the predicted slot order (constants: no gradient needed).
+    let flat: Vec<u32> = matching.iter().enumerate().flat_map(|(bi, m)| m.iter().map(move |&g| (bi * n + g) as u32)).collect();
+    let idx = Tensor::from_vec(flat, b * n, dev)?;
+    let gt_states = t.agent_states.to_dtype(DType::F32)?.reshape((b * n, k))?.index_select(&idx, 0)?.reshape((b, n, k))?;
+    let gt_valid = t.agent_labels.to_dtype(DType::F32)?.reshape(b * n)?.index_select(&idx, 0)?.reshape((b, n))?;
+    let num_gt = t.agent_labels.to_dtype(DType::F32)?.sum_all()?.to_scalar::<f32>()?;
+    let num_gt = if num_gt > 0.0 { num_gt } else { num_gt + 1.0 };
+    let l1 = (pred.agent_states.sub(&gt_states)?.abs()?.sum(D::Minus1)? * &gt_valid)?.sum_all()?;
+    let box_loss = (l1 / f64::from(num_gt))?;
+    let class_loss = bce_with_logits(&pred.agent_labels, &gt_valid)?.mean_all()?;
+    Ok((class_loss, box_loss))
+}
+
+/// Mean cross-entropy of `[B, C, H, W]` logits against `[B, H, W]` classes.
+fn bev_cross_entropy(logits: &Tensor, classes: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = logits.dims4()?;
+    let flat = logits.permute((0, 2, 3, 1))?.reshape((b * h * w, c))?;
+    let target = classes.to_dtype(DType::U32)?.reshape(b * h * w)?;
+    let max = target.max_all()?.to_scalar::<u32>()?;
+    if max as usize >= c {
+        bail!("target bev_semantic_map holds class {max}, the network has {c} classes");
+    }
+    candle_nn::loss::cross_entropy(&flat, &target)
+}
+
+/// The full loss of one batch: the matching, then the four terms and their weighted sum.
+pub fn transfuser_loss(pred: &ModelOutput, t: &Targets, w: &LossWeights) -> Result<LossTerms> {
+    check_shapes(pred, t)?;
+    let trajectory = pred.trajectory.sub(&t.trajectory.to_dtype(DType::F32)?)?.abs()?.mean_all()?;
+    let matching = match_agents(pred, t, w)?;
+    let (agent_class, agent_box) = agent_loss(pred, t, &matching)?;
+    let bev_semantic = bev_cross_entropy(&pred.bev_semantic_map, &t.bev_semantic_map)?;
+    let total = (((trajectory.affine(w.trajectory, 0.0)? + agent_class.affine(w.agent_class, 0.0)?)?
+        + agent_box.affine(w.agent_box, 0.0)?)?
+        + bev_semantic.affine(w.bev_semantic, 0.0)?)?;
+    Ok(LossTerms { trajectory, agent_class, agent_box, bev_semantic, total })
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::Device;
+
+    use super::*;
+    use crate::model::weights::Prng;
+
+    fn rand(rng: &mut Prng, dims: &[usize], scale: f64) -> Tensor {
+        let n: usize = dims.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| (rng.normal() * scale) as f32).collect();
+        Tensor::from_vec(v, dims, &Device::Cpu).unwrap()
+    }
+
+    fn example(seed: u64, b: usize, n: usize, valid: &[usize]) -> (ModelOutput, Targets) {
+        let mut rng = Prng::new(seed);
+        let pred = ModelOutput {
+            trajectory: rand(&mut rng, &[b, 8, 3], 2.0),
+            agent_states: rand(&mut rng, &[b, n, 5], 5.0),
+            agent_labels: rand(&mut rng, &[b, n], 2.0),
+            bev_semantic_map: rand(&mut rng, &[b, 7, 4, 6], 1.5),
+        };
+        let labels: Vec<f32> = (0..b).flat_map(|bi| (0..n).map(move |i| f32::from(u8::from(i < valid[bi])))).collect();
+        let classes: Vec<u32> = (0..b * 4 * 6).map(|_| (rng.next_u64() % 7) as u32).collect();
+        let t = Targets {
+            trajectory: rand(&mut rng, &[b, 8, 3], 2.0),
+            agent_states: rand(&mut rng, &[b, n, 5], 5.0),
+            agent_labels: Tensor::from_vec(labels, (b, n), &Device::Cpu).unwrap(),
+            bev_semantic_map: Tensor::from_vec(classes, (b, 4, 6), &Device::Cpu).unwrap(),
+        };
+        (pred, t)
+    }
+
+    /// Every term recomputed in f64 loops straight from the definitions, with the matching found by
+    /// exhaustive search (n = 5, so 120 permutations per sample).
+    #[test]
+    fn terms_equal_a_direct_f64_evaluation() {
+        let (b, n) = (3, 5);
+        let (pred, t) = example(3, b, n, &[2, 0, 5]);
+        let w = LossWeights::default();
+        let got = transfuser_loss(&pred, &t, &w).unwrap().values().unwrap();
+
+        let pt: Vec<f32> = pred.trajectory.flatten_all().unwrap().to_vec1().unwrap();
+        let tt: Vec<f32> = t.trajectory.flatten_all().unwrap().to_vec1().unwrap();
+        let traj = pt.iter().zip(&tt).map(|(a, b)| f64::from((a - b).abs())).sum::<f64>() / pt.len() as f64;
+
+        let ps: Vec<Vec<Vec<f32>>> = pred.agent_states.to_vec3().unwrap();
+        let pl: Vec<Vec<f32>> = pred.agent_labels.to_vec2().unwrap();
+        let gs: Vec<Vec<Vec<f32>>> = t.agent_states.to_vec3().unwrap();
+        let gv: Vec<Vec<f32>> = t.agent_labels.to_vec2().unwrap();
+        let bce = |x: f64, y: f64| x.max(0.0) - x * y + (1.0 + (-x.abs()).exp()).ln();
+        let num_gt = gv.iter().flatten().sum::<f32>().max(1.0) as f64;
+        let (mut ce_sum, mut l1_sum) = (0.0, 0.0);
+        for bi in 0..b {
+            let mut perm: Vec<usize> = (0..n).collect();
+            let mut best = (f64::INFINITY, 0.0, 0.0);
+            permute(&mut perm, 0, &mut |m: &[usize]| {
+                let mut cost = 0.0;
+                let (mut ce, mut l1) = (0.0, 0.0);
+                for p in 0..n {
+                    let g = m[p];
+                    let (x, y) = (f64::from(pl[bi][p]), f64::from(gv[bi][g]));
+                    let dxy = f64::from((gs[bi][g][0] - ps[bi][p][0]).abs() + (gs[bi][g][1] - ps[bi][p][1]).abs());
+                    cost += 10.0 * bce(x, y) + y * dxy;
+                    ce += bce(x, y);
+                    l1 += y * (0..5).map(|k| f64::from((ps[bi][p][k] - gs[bi][g][k]).abs())).sum::<f64>();
+                }
+                if cost < best.0 {
+                    best = (cost, ce, l1);
+                }
+            });
+            ce_sum += best.1;
+            l1_sum += best.2;
+        }
+        let class = ce_sum / (b * n) as f64;
+        let boxes = l1_sum / num_gt;
+
+        let logits: Vec<Vec<Vec<Vec<f32>>>> = (0..b)
+            .map(|bi| pred.bev_semantic_map.get(bi).unwrap().to_vec3().unwrap())
+            .collect();
+        let cls: Vec<Vec<Vec<u32>>> = t.bev_semantic_map.to_vec3().unwrap();
+        let mut ce = 0.0;
+        for bi in 0..b {
+            for y in 0..4 {
+                for x in 0..6 {
+                    let z: Vec<f64> = (0..7).map(|c| f64::from(logits[bi][c][y][x])).collect();
+                    let mx = z.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let lse = mx + z.iter().map(|v| (v - mx).exp()).sum::<f64>().ln();
+                    ce += lse - z[cls[bi][y][x] as usize];
+                }
+            }
+        }
+        let bev = ce / (b * 24) as f64;
+        let total = 10.0 * traj + 10.0 * class + boxes + 10.0 * bev;
+        let want = [traj, class, boxes, bev, total];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() <= 1e-5 * w.abs().max(1.0), "{got:?} vs {want:?}");
+        }
+    }
+
+    fn permute(v: &mut Vec<usize>, k: usize, f: &mut impl FnMut(&[usize])) {
+        if k == v.len() {
+            f(v);
+            return;
+        }
+        for i in k..v.len() {
+            v.swap(k, i);
+            permute(v, k + 1, f);
+            v.swap(k, i);
+        }
+    }
+
+    #[test]
+    fn no_valid_box_divides_by_one_and_box_term_is_zero() {
+        let (pred, t) = example(4, 2, 6, &[0, 0]);
+        let v = transfuser_loss(&pred, &t, &LossWeights::default()).unwrap().values().unwrap();
+        assert_eq!(v[2], 0.0);
+        assert!(v[1] > 0.0);
+    }
+
+    #[test]
+    fn gradients_reach_every_prediction() {
+        let (pred, t) = example(5, 2, 4, &[3, 1]);
+        let vars: Vec<candle_core::Var> = [&pred.trajectory, &pred.agent_states, &pred.agent_labels, &pred.bev_semantic_map]
+            .iter()
+            .map(|x| candle_core::Var::from_tensor(x).unwrap())
+            .collect();
+        let p = ModelOutput {
+            trajectory: vars[0].as_tensor().clone(),
+            agent_states: vars[1].as_tensor().clone(),
+            agent_labels: vars[2].as_tensor().clone(),
+            bev_semantic_map: vars[3].as_tensor().clone(),
+        };
+        let loss = transfuser_loss(&p, &t, &LossWeights::default()).unwrap();
+        let grads = loss.total.backward().unwrap();
+        for v in &vars {
+            let g = grads.get(v.as_tensor()).expect("gradient");
+            assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+        }
+        // The analytic gradient of one trajectory element: d total / d x = 10 · sign(x − t) / 48.
+        let g = grads.get(vars[0].as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!((g[0].abs() - 10.0 / 48.0).abs() < 1e-5, "{}", g[0]);
+    }
+
+    #[test]
+    fn mismatched_targets_name_the_tensor() {
+        let (pred, mut t) = example(6, 2, 4, &[1, 1]);
+        t.bev_semantic_map = Tensor::zeros((2, 4, 5), DType::U32, &Device::Cpu).unwrap();
+        let e = transfuser_loss(&pred, &t, &LossWeights::default()).unwrap_err().to_string();
+        assert!(e.contains("bev_semantic_map"), "{e}");
+        let (pred, mut t) = example(6, 2, 4, &[1, 1]);
+        t.bev_semantic_map = Tensor::full(7u32, (2, 4, 6), &Device::Cpu).unwrap();
+        let e = transfuser_loss(&pred, &t, &LossWeights::default()).unwrap_err().to_string();
+        assert!(e.contains("class 7"), "{e}");
+        let (pred, mut t) = example(6, 2, 4, &[1, 1]);
+        t.agent_states = Tensor::zeros((2, 3, 5), DType::F32, &Device::Cpu).unwrap();
+        let e = transfuser_loss(&pred, &t, &LossWeights::default()).unwrap_err().to_string();
+        assert!(e.contains("agent_states"), "{e}");
+    }
+}

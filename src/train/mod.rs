@@ -1,0 +1,12 @@
+//! Training DRAMA and its variants: the targets NAVSIM's TransFuser target builder makes, the loss
+//! with its Hungarian matching, and the optimiser.
+//!
+//! The layer sits beside the planners: it may use the network, the scorer and the planners (the
+//! expert is PDM-Closed), never the wire layer, the server or the command's glue.
+
+pub mod assignment;
+pub mod loss;
+pub mod targets;
+
+pub use loss::{LossTerms, LossWeights, transfuser_loss};
+pub use targets::Targets;
