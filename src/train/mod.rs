@@ -6,7 +6,8 @@
 
 pub mod assignment;
 pub mod loss;
+pub mod raster;
 pub mod targets;
 
 pub use loss::{LossTerms, LossWeights, transfuser_loss};
-pub use targets::Targets;
+pub use targets::{SceneTargets, TargetConfig, Targets, scene_targets};
