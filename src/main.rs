@@ -134,7 +134,10 @@ enum Command {
         #[arg(long)]
         full_size: bool,
     },
-    /// The network: `info`, `init`, `run`.
+    /// Train a network on sample files written by `drama synth --count` (TransFuser's loss, AdamW with the
+    /// cosine schedule), validating after each epoch; checkpoints, metrics and a plot go to the run directory.
+    Train(TrainCli),
+    /// The network: `info`, `init`, `run`, `loss`.
     Model {
         #[command(subcommand)]
         what: ModelCommand,
@@ -326,6 +329,56 @@ enum ModelCommand {
     },
 }
 
+/// `drama train`'s options.
+#[derive(clap::Args)]
+struct TrainCli {
+    /// Directory of training samples (`*.sample.safetensors`, with `*.request.json` beside them).
+    #[arg(long)]
+    data: PathBuf,
+    /// Directory of validation samples (loss and PDMS after each epoch).
+    #[arg(long)]
+    val: Option<PathBuf>,
+    /// The run directory (created; with --resume, the run to continue).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in --out after its last finished epoch (its config is kept; --epochs may raise it).
+    #[arg(long)]
+    resume: bool,
+    /// Variant (transfuser, t-mf, t-fsd, t-mt, drama, ...) at full size, unless --model-config is given.
+    #[arg(long, default_value = "drama")]
+    variant: String,
+    /// A model config JSON (as `drama model info` prints under `config`, or a run's model-config.json).
+    #[arg(long)]
+    model_config: Option<PathBuf>,
+    /// Epochs in all.
+    #[arg(long, default_value_t = 10)]
+    epochs: usize,
+    /// Samples per step.
+    #[arg(long, default_value_t = 8)]
+    batch_size: usize,
+    /// At most this many steps per epoch.
+    #[arg(long)]
+    steps_per_epoch: Option<usize>,
+    /// AdamW learning rate at epoch 0.
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
+    /// AdamW decoupled weight decay.
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    /// The cosine schedule's T_max, in epochs.
+    #[arg(long, default_value_t = 128)]
+    t_max: usize,
+    /// Seed of the initialisation, the sample order and the dropout / FSD masks.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Initial weights (official names) instead of the seeded initialisation.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// No progress line on stderr.
+    #[arg(long)]
+    quiet: bool,
+}
+
 /// Which network, with which weights.
 #[derive(clap::Args)]
 struct ModelSource {
@@ -405,6 +458,27 @@ enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "fp32,bf16")]
         precisions: Vec<drama::model::Precision>,
     },
+}
+
+fn train(t: TrainCli) -> anyhow::Result<ExitCode> {
+    use drama::cli::train as cli;
+    let model = cli::model_config(&t.variant, t.model_config.as_deref())?;
+    let mut config = drama::train::TrainConfig::new(model, t.epochs, t.batch_size, t.seed);
+    config.steps_per_epoch = t.steps_per_epoch;
+    config.optimizer.lr = t.lr;
+    config.optimizer.weight_decay = t.weight_decay;
+    config.t_max = t.t_max;
+    let args = cli::TrainArgs {
+        out: t.out,
+        resume: t.resume,
+        data: t.data,
+        val: t.val,
+        config,
+        init: t.init,
+        progress: !t.quiet,
+    };
+    out!("{}", serde_json::to_string_pretty(&cli::run(&args)?)?);
+    Ok(ExitCode::SUCCESS)
 }
 
 fn model(what: ModelCommand) -> anyhow::Result<ExitCode> {
@@ -717,6 +791,7 @@ fn main() -> ExitCode {
         }
         Command::Bench { what } => bench(what),
         Command::Model { what } => model(what),
+        Command::Train(t) => train(t),
         Command::Synth { out, case, planner, full_size } => {
             let opts = if full_size {
                 drama::cli::synth::SynthOptions::benchmark()

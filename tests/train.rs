@@ -33,8 +33,7 @@ fn batch(seed: u64, b: usize, valid: &[usize]) -> (ModelOutput, Targets) {
         for slot in 0..n {
             let src = order[slot];
             for k in 0..5 {
-                gt_states[(bi * n + slot) * 5 + k] =
-                    pred_states[(bi * n + src) * 5 + k] + (rng2.normal() * 1.5) as f32;
+                gt_states[(bi * n + slot) * 5 + k] = pred_states[(bi * n + src) * 5 + k] + (rng2.normal() * 1.5) as f32;
             }
             labels[bi * n + slot] = f32::from(u8::from(slot < valid[bi]));
         }

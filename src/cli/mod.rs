@@ -8,3 +8,4 @@ pub mod loadgen;
 pub mod model;
 pub mod render;
 pub mod synth;
+pub mod train;

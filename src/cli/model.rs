@@ -149,7 +149,8 @@ pub fn loss_with_config(
     let t = crate::train::Targets::load(targets, &Device::Cpu)?;
     let out = model.forward(&camera, &lidar, &status)?;
     let w = crate::train::LossWeights::default();
-    let terms = crate::train::transfuser_loss(&out, &t, &w).with_context(|| format!("targets {}", targets.display()))?;
+    let terms =
+        crate::train::transfuser_loss(&out, &t, &w).with_context(|| format!("targets {}", targets.display()))?;
     let [trajectory, agent_class, agent_box, bev_semantic, total] = terms.values()?;
     Ok(json!({
         "variant": cfg.variant,
@@ -225,10 +226,11 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let (c, l, s) = crate::cli::bench::model::random_inputs(&cfg, 2, 4, &Device::Cpu).unwrap();
         let inp = dir.join("in.safetensors");
-        let m: HashMap<String, Tensor> = [("camera_feature", c.clone()), ("lidar_feature", l.clone()), ("status_feature", s.clone())]
-            .into_iter()
-            .map(|(k, v)| (k.to_string(), v))
-            .collect();
+        let m: HashMap<String, Tensor> =
+            [("camera_feature", c.clone()), ("lidar_feature", l.clone()), ("status_feature", s.clone())]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect();
         weights::save(&m, &inp).unwrap();
         let (h, w) = cfg.bev_semantic_size();
         let dev = Device::Cpu;
@@ -248,13 +250,15 @@ mod tests {
         let raw = weights::init(&cfg, DEFAULT_SEED).unwrap();
         let net = weights::model_from_tensors(&cfg, &raw, BatchNormMode::Unfolded, &dev).unwrap();
         let out = net.forward_t(&c, &l, &s, false).unwrap();
-        let v = crate::train::transfuser_loss(&out, &t, &crate::train::LossWeights::default()).unwrap().values().unwrap();
+        let v =
+            crate::train::transfuser_loss(&out, &t, &crate::train::LossWeights::default()).unwrap().values().unwrap();
         for (k, want) in ["trajectory", "agent_class", "agent_box", "bev_semantic", "total"].iter().zip(v) {
             let got = j[*k].as_f64().unwrap();
             assert!((got - want).abs() <= 1e-4 * want.abs().max(1.0), "{k}: {got} vs {want}");
         }
         // A targets file for another map size is refused, naming the tensor.
-        let t2 = crate::train::Targets { bev_semantic_map: Tensor::zeros((2, h, w + 1), DType::U32, &dev).unwrap(), ..t };
+        let t2 =
+            crate::train::Targets { bev_semantic_map: Tensor::zeros((2, h, w + 1), DType::U32, &dev).unwrap(), ..t };
         t2.save(&tp).unwrap();
         let e = format!("{:#}", loss_with_config(&cfg, None, &inp, &tp, ConvBackend::Candle).unwrap_err());
         assert!(e.contains("bev_semantic_map"), "{e}");

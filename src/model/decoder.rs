@@ -148,8 +148,8 @@ impl Decoder {
         let Some(fsd) = (if train { self.fsd.as_ref() } else { None }) else {
             return Ok(None);
         };
-        let bev = Tensor::rand(0f32, 1f32, (b, t_bev), dev)?.lt(fsd.bev_dropout)?;
-        let st = Tensor::rand(0f32, 1f32, (b, 1), dev)?.lt(fsd.status_dropout)?;
+        let bev = crate::model::rng::uniform((b, t_bev), dev)?.lt(fsd.bev_dropout)?;
+        let st = crate::model::rng::uniform((b, 1), dev)?.lt(fsd.status_dropout)?;
         let masked = Tensor::cat(&[bev, st], 1)?; // u8, 1 = masked
         let ninf = Tensor::full(f32::NEG_INFINITY, (b, t_bev + 1), dev)?;
         let zero = Tensor::zeros((b, t_bev + 1), DType::F32, dev)?;

@@ -109,9 +109,10 @@ pub enum BatchNormMode {
     Folded,
 }
 
-/// `nn.BatchNorm2d` (eps 1e-5). In training mode it normalises with the batch statistics; the
-/// running statistics are not updated (they are buffers that inference reads; a trainer that
-/// needs them updated must do so itself).
+/// `nn.BatchNorm2d` (eps 1e-5, momentum 0.1). In training mode it normalises with the batch
+/// statistics and, when the running statistics are variables (a model built for training from a
+/// `VarMap`), updates them in place as torch does: `running = 0.9·running + 0.1·batch`, with the
+/// unbiased batch variance.
 #[derive(Clone, Debug)]
 pub struct BatchNorm2d {
     weight: Tensor,
@@ -148,7 +149,16 @@ impl BatchNorm2d {
             let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
             let xc = x.broadcast_sub(&mean)?;
             let var = xc.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
-            let xn = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+            let xn = xc.broadcast_div(&(&var + self.eps)?.sqrt()?)?;
+            if self.running_mean.is_variable() && self.running_var.is_variable() {
+                let n = (x.elem_count() / c) as f64;
+                let batch_mean = mean.detach().flatten_all()?;
+                let batch_var = (var.detach().flatten_all()? * (n / (n - 1.0).max(1.0)))?;
+                let m = (self.running_mean.affine(0.9, 0.0)? + batch_mean.affine(0.1, 0.0)?)?;
+                let v = (self.running_var.affine(0.9, 0.0)? + batch_var.affine(0.1, 0.0)?)?;
+                candle_core::Var::from_tensor(&self.running_mean)?.set(&m)?;
+                candle_core::Var::from_tensor(&self.running_var)?.set(&v)?;
+            }
             xn.broadcast_mul(&self.weight.reshape(shape)?)?.broadcast_add(&self.bias.reshape(shape)?)
         } else {
             let xn = x
@@ -376,7 +386,7 @@ pub(crate) fn attention(
     let mut att =
         if train { candle_nn::ops::softmax(&att, D::Minus1)? } else { candle_nn::ops::softmax_last_dim(&att)? };
     if train && dropout_p > 0.0 {
-        att = candle_nn::ops::dropout(&att, dropout_p)?;
+        att = crate::model::rng::dropout(&att, dropout_p)?;
     }
     let y = att.matmul(&v)?; // [B, H, Tq, hd]
     y.transpose(1, 2)?.reshape((b, tq, c))
@@ -384,7 +394,7 @@ pub(crate) fn attention(
 
 /// Dropout that is the identity outside training.
 pub(crate) fn dropout(x: &Tensor, p: f32, train: bool) -> Result<Tensor> {
-    if train && p > 0.0 { candle_nn::ops::dropout(x, p) } else { Ok(x.clone()) }
+    if train && p > 0.0 { crate::model::rng::dropout(x, p) } else { Ok(x.clone()) }
 }
 
 /// 3×3 / stride 2 / padding 1 max-pool on a non-negative input (it follows a ReLU, so zero

@@ -26,6 +26,7 @@ pub mod mamba2;
 pub mod msc;
 pub mod nhwc;
 pub mod resnet;
+pub mod rng;
 pub mod weights;
 
 use std::{sync::Arc, time::Instant};

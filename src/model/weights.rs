@@ -38,6 +38,11 @@ impl Prng {
         Self { state: seed, spare: None }
     }
 
+    /// The generator's position: `Prng::new(p.state())` continues p's uniform stream.
+    pub fn state(&self) -> u64 {
+        self.state
+    }
+
     /// Next 64 random bits.
     pub fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);

@@ -10,6 +10,7 @@
 //! what it planned and scored; the CLI what a request or case file holds).
 
 mod bev;
+pub mod chart;
 mod panel;
 pub mod text;
 

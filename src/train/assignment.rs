@@ -163,9 +163,7 @@ mod tests {
             let ints = trial % 3 == 0;
             let cost: Vec<Vec<f64>> = (0..rows)
                 .map(|_| {
-                    (0..cols)
-                        .map(|_| if ints { (rng.next_u64() % 4) as f64 } else { rng.normal() * 10.0 })
-                        .collect()
+                    (0..cols).map(|_| if ints { (rng.next_u64() % 4) as f64 } else { rng.normal() * 10.0 }).collect()
                 })
                 .collect();
             let pairs = linear_sum_assignment(&cost).unwrap();

@@ -70,7 +70,10 @@ fn check_shapes(pred: &ModelOutput, t: &Targets) -> Result<()> {
     }
     let (b, _, h, w) = pred.bev_semantic_map.dims4()?;
     if t.bev_semantic_map.dims() != [b, h, w] {
-        bail!("target bev_semantic_map has shape {:?}, the network predicts [{b}, {h}, {w}] pixels", t.bev_semantic_map.dims());
+        bail!(
+            "target bev_semantic_map has shape {:?}, the network predicts [{b}, {h}, {w}] pixels",
+            t.bev_semantic_map.dims()
+        );
     }
     Ok(())
 }
@@ -112,7 +115,8 @@ pub fn match_agents(pred: &ModelOutput, t: &Targets, w: &LossWeights) -> Result<
                     .collect()
             })
             .collect();
-        let pairs = linear_sum_assignment(&cost).map_err(|e| candle_core::Error::Msg(format!("agent matching: {e}")))?;
+        let pairs =
+            linear_sum_assignment(&cost).map_err(|e| candle_core::Error::Msg(format!("agent matching: {e}")))?;
         out.push(pairs.into_iter().map(|(_, g)| g).collect());
     }
     Ok(out)
@@ -123,9 +127,11 @@ fn agent_loss(pred: &ModelOutput, t: &Targets, matching: &[Vec<usize>]) -> Resul
     let dev = pred.agent_states.device();
     let (b, n, k) = pred.agent_states.dims3()?;
     // Gather the ground truth into the predicted slot order (constants: no gradient needed).
-    let flat: Vec<u32> = matching.iter().enumerate().flat_map(|(bi, m)| m.iter().map(move |&g| (bi * n + g) as u32)).collect();
+    let flat: Vec<u32> =
+        matching.iter().enumerate().flat_map(|(bi, m)| m.iter().map(move |&g| (bi * n + g) as u32)).collect();
     let idx = Tensor::from_vec(flat, b * n, dev)?;
-    let gt_states = t.agent_states.to_dtype(DType::F32)?.reshape((b * n, k))?.index_select(&idx, 0)?.reshape((b, n, k))?;
+    let gt_states =
+        t.agent_states.to_dtype(DType::F32)?.reshape((b * n, k))?.index_select(&idx, 0)?.reshape((b, n, k))?;
     let gt_valid = t.agent_labels.to_dtype(DType::F32)?.reshape(b * n)?.index_select(&idx, 0)?.reshape((b, n))?;
     let num_gt = t.agent_labels.to_dtype(DType::F32)?.sum_all()?.to_scalar::<f32>()?;
     let num_gt = if num_gt > 0.0 { num_gt } else { num_gt + 1.0 };
@@ -236,9 +242,8 @@ mod tests {
         let class = ce_sum / (b * n) as f64;
         let boxes = l1_sum / num_gt;
 
-        let logits: Vec<Vec<Vec<Vec<f32>>>> = (0..b)
-            .map(|bi| pred.bev_semantic_map.get(bi).unwrap().to_vec3().unwrap())
-            .collect();
+        let logits: Vec<Vec<Vec<Vec<f32>>>> =
+            (0..b).map(|bi| pred.bev_semantic_map.get(bi).unwrap().to_vec3().unwrap()).collect();
         let cls: Vec<Vec<Vec<u32>>> = t.bev_semantic_map.to_vec3().unwrap();
         let mut ce = 0.0;
         for bi in 0..b {
@@ -282,10 +287,11 @@ mod tests {
     #[test]
     fn gradients_reach_every_prediction() {
         let (pred, t) = example(5, 2, 4, &[3, 1]);
-        let vars: Vec<candle_core::Var> = [&pred.trajectory, &pred.agent_states, &pred.agent_labels, &pred.bev_semantic_map]
-            .iter()
-            .map(|x| candle_core::Var::from_tensor(x).unwrap())
-            .collect();
+        let vars: Vec<candle_core::Var> =
+            [&pred.trajectory, &pred.agent_states, &pred.agent_labels, &pred.bev_semantic_map]
+                .iter()
+                .map(|x| candle_core::Var::from_tensor(x).unwrap())
+                .collect();
         let p = ModelOutput {
             trajectory: vars[0].as_tensor().clone(),
             agent_states: vars[1].as_tensor().clone(),

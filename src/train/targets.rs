@@ -53,7 +53,13 @@ impl TargetConfig {
     /// The targets a network of this configuration is trained on.
     pub fn for_model(cfg: &ModelConfig) -> Self {
         let (h, w) = cfg.bev_semantic_size();
-        Self { bev_height: h, bev_width: w, pixel_size: 64.0 / w as f64, num_boxes: cfg.num_bounding_boxes, box_range: 32.0 }
+        Self {
+            bev_height: h,
+            bev_width: w,
+            pixel_size: 64.0 / w as f64,
+            num_boxes: cfg.num_bounding_boxes,
+            box_range: 32.0,
+        }
     }
 }
 
@@ -207,7 +213,10 @@ impl Targets {
         let mut labels = Vec::with_capacity(b * n);
         let mut map = Vec::with_capacity(b * cfg.bev_height * cfg.bev_width);
         for (i, t) in items.iter().enumerate() {
-            if t.trajectory.len() != 8 || t.agent_states.len() != n || t.bev_semantic_map.len() != cfg.bev_height * cfg.bev_width {
+            if t.trajectory.len() != 8
+                || t.agent_states.len() != n
+                || t.bev_semantic_map.len() != cfg.bev_height * cfg.bev_width
+            {
                 bail!("scene {i}: targets do not have the configured sizes");
             }
             traj.extend(t.trajectory.iter().flatten());
@@ -294,9 +303,18 @@ mod tests {
         let (tb, sb) = (f32b(&traj), f32b(&states));
         let views = vec![
             ("trajectory", safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1, 8, 3], &tb).unwrap()),
-            ("agent_states", safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1, 2, 5], &sb).unwrap()),
-            ("agent_labels", safetensors::tensor::TensorView::new(safetensors::Dtype::BOOL, vec![1, 2], &labels).unwrap()),
-            ("bev_semantic_map", safetensors::tensor::TensorView::new(safetensors::Dtype::I64, vec![1, 2, 2], &i64b).unwrap()),
+            (
+                "agent_states",
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1, 2, 5], &sb).unwrap(),
+            ),
+            (
+                "agent_labels",
+                safetensors::tensor::TensorView::new(safetensors::Dtype::BOOL, vec![1, 2], &labels).unwrap(),
+            ),
+            (
+                "bev_semantic_map",
+                safetensors::tensor::TensorView::new(safetensors::Dtype::I64, vec![1, 2, 2], &i64b).unwrap(),
+            ),
         ];
         safetensors::serialize_to_file(views, None, &p).unwrap();
         let t = Targets::load(&p, &Device::Cpu).unwrap();

@@ -1,0 +1,154 @@
+//! The training loop on a tiny configuration: the loss falls, checkpoints serve, a resumed run is the
+//! same run.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::model::weights::Prng;
+use crate::model::{BatchNormMode, ModelConfig, weights};
+use crate::train::data::{SAMPLE_SUFFIX, Sample, load_batch, sample_files, write_sample};
+use crate::train::targets::{TargetConfig, scene_targets};
+use crate::train::trainer::curves_png;
+use crate::train::{TrainConfig, Trainer};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("drama-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// `n` samples of the dense synthetic scene with random sensors, the expert driving straight at a
+/// per-sample speed that the status vector carries (so the network can learn it).
+fn samples(dir: &Path, cfg: &ModelConfig, n: usize) -> Vec<Sample> {
+    let (scene, _) = crate::pdm::synthetic::dense_scene();
+    let scene = Arc::new(scene);
+    let tc = TargetConfig::for_model(cfg);
+    let mut rng = Prng::new(9);
+    let dev = Device::Cpu;
+    (0..n)
+        .map(|i| {
+            let speed = 2.0 + i as f64;
+            let expert: Vec<[f64; 3]> = (1..=8).map(|k| [speed * 0.5 * k as f64, 0.0, 0.0]).collect();
+            let t = scene_targets(&scene, &expert, &tc);
+            let mut r = |len: usize| -> Vec<f32> { (0..len).map(|_| rng.uniform() as f32).collect() };
+            let cam = Tensor::from_vec(
+                r(3 * cfg.camera_height * cfg.camera_width),
+                (3, cfg.camera_height, cfg.camera_width),
+                &dev,
+            )
+            .unwrap();
+            let lid =
+                Tensor::from_vec(r(cfg.lidar_height * cfg.lidar_width), (1, cfg.lidar_height, cfg.lidar_width), &dev)
+                    .unwrap();
+            let status = Tensor::new(&[0f32, 1.0, 0.0, 0.0, speed as f32, 0.0, 0.0, 0.0], &dev).unwrap();
+            let path = dir.join(format!("s{i:03}{SAMPLE_SUFFIX}"));
+            write_sample(&path, &cam, &lid, &status, &t, cfg.bev_semantic_size()).unwrap();
+            Sample { path, scoring: Some(scene.clone()) }
+        })
+        .collect()
+}
+
+fn config(epochs: usize) -> TrainConfig {
+    let mut c = TrainConfig::new(ModelConfig::small("drama").unwrap(), epochs, 2, 5);
+    c.optimizer.lr = 1e-3;
+    c
+}
+
+#[test]
+fn sample_files_round_trip_and_are_loss_inputs() {
+    let d = tmp("samples");
+    let cfg = ModelConfig::small("drama").unwrap();
+    let s = samples(&d, &cfg, 3);
+    let files = sample_files(&d).unwrap();
+    assert_eq!(files, s.iter().map(|x| x.path.clone()).collect::<Vec<_>>());
+    let b = load_batch(&[files[0].as_path(), files[2].as_path()], &Device::Cpu).unwrap();
+    assert_eq!(b.camera.dims(), &[2, 3, 64, 256]);
+    assert_eq!(b.targets.bev_semantic_map.dims(), &[2, 32, 64]);
+    assert_eq!(b.targets.trajectory.to_vec3::<f32>().unwrap()[1][7][0], 16.0);
+    // The same file is a valid --input and --targets for `drama model loss`.
+    let t = crate::train::Targets::load(&files[0], &Device::Cpu).unwrap();
+    assert_eq!(t.agent_labels.dims(), &[1, 30]);
+    assert!(sample_files(&tmp("empty")).unwrap_err().to_string().contains("drama synth"));
+}
+
+#[test]
+fn loss_falls_checkpoints_serve_and_resume_is_the_same_run() {
+    let data = tmp("data");
+    let cfg = ModelConfig::small("drama").unwrap();
+    let set = samples(&data, &cfg, 4);
+
+    // Four epochs straight.
+    let a = tmp("run-a");
+    let mut ta = Trainer::create(config(4), &a, None).unwrap();
+    assert!(ta.parameter_count() > 0);
+    let mut reports = 0;
+    ta.run(&set, &set[..2], |_| reports += 1).unwrap();
+    assert_eq!(reports, 4 * 2);
+    let m = ta.metrics();
+    assert_eq!(m.len(), 4);
+    assert!(
+        m[3].train[4] < m[0].train[4],
+        "training loss falls: {:?}",
+        m.iter().map(|e| e.train[4]).collect::<Vec<_>>()
+    );
+    assert!(m[3].val.unwrap()[4] < m[0].val.unwrap()[4], "validation loss falls");
+    assert_eq!(m[0].val_scored, 2);
+    assert!(m[0].val_pdms.is_some_and(|p| (0.0..=1.0).contains(&p)));
+    assert!(m[1].lr < m[0].lr, "cosine schedule per epoch");
+    for f in [
+        "config.json",
+        "model.safetensors",
+        "model-config.json",
+        "optimizer.safetensors",
+        "state.json",
+        "metrics.csv",
+        "metrics.json",
+        "curves.png",
+    ] {
+        assert!(a.join(f).is_file(), "{f}");
+    }
+    assert_eq!(std::fs::read_to_string(a.join("metrics.csv")).unwrap().lines().count(), 5);
+
+    // The checkpoint serves: loaded for inference (BatchNorm folded from the updated running
+    // statistics), it gives what the trained network gives in inference mode.
+    let b = load_batch(&[set[0].path.as_path(), set[1].path.as_path()], &Device::Cpu).unwrap();
+    let live = ta.model().forward_t(&b.camera, &b.lidar, &b.status, false).unwrap();
+    let served = weights::load(&cfg, a.join("model.safetensors"), &Device::Cpu).unwrap().model;
+    let out = served.forward(&b.camera, &b.lidar, &b.status).unwrap();
+    let diff = crate::model::layers::max_abs_diff(&live.trajectory, &out.trajectory).unwrap();
+    assert!(diff < 1e-4, "{diff}");
+    // BatchNorm's running statistics moved away from their initial values.
+    let w = weights::read_tensors(a.join("model.safetensors")).unwrap();
+    let rm =
+        w["_backbone.image_encoder.bn1.running_mean"].abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(rm > 0.0);
+    let init = weights::init(&cfg, 5).unwrap();
+    let unfolded = weights::model_from_tensors(&cfg, &init, BatchNormMode::Unfolded, &Device::Cpu).unwrap();
+    let before = unfolded.forward_t(&b.camera, &b.lidar, &b.status, false).unwrap();
+    assert!(crate::model::layers::max_abs_diff(&before.trajectory, &out.trajectory).unwrap() > 1e-3, "weights changed");
+
+    // Two epochs, then a resume to four: the same weights and the same figures.
+    let r = tmp("run-b");
+    let mut tb = Trainer::create(config(2), &r, None).unwrap();
+    tb.run(&set, &set[..2], |_| {}).unwrap();
+    assert!(Trainer::create(config(2), &r, None).is_err(), "a run directory is not overwritten");
+    drop(tb);
+    let mut tc = Trainer::resume(&r, Some(4)).unwrap();
+    tc.run(&set, &set[..2], |_| {}).unwrap();
+    let wa = weights::read_tensors(a.join("model.safetensors")).unwrap();
+    let wb = weights::read_tensors(r.join("model.safetensors")).unwrap();
+    let mut worst = 0f32;
+    for (k, t) in &wa {
+        worst = worst.max(crate::model::layers::max_abs_diff(t, &wb[k]).unwrap());
+    }
+    assert!(worst <= 1e-6, "resumed run differs by {worst}");
+    for (x, y) in ta.metrics().iter().zip(tc.metrics()) {
+        assert!((x.train[4] - y.train[4]).abs() <= 1e-5 * x.train[4].abs().max(1.0), "{x:?} vs {y:?}");
+    }
+    let png = curves_png(tc.metrics()).unwrap();
+    assert!(tiny_skia::Pixmap::decode_png(&png).is_ok());
+    let _ = DType::F32;
+}

@@ -1,0 +1,380 @@
+//! The training loop: epochs of shuffled batches through the network in training mode (dropout, feature
+//! state dropout, BatchNorm batch statistics with the running ones updated), TransFuser's loss, AdamW with
+//! the cosine schedule per epoch; after each epoch the validation loss and PDMS, a checkpoint, the metrics
+//! and a plot in the run directory. A run resumes from its directory exactly where its last epoch ended.
+//!
+//! The run directory holds `config.json` (this run's [`TrainConfig`]), `model.safetensors` (the weights with
+//! the official names, servable as they are), `model-config.json`, `optimizer.safetensors`, `state.json`,
+//! `metrics.csv`, `metrics.json` and `curves.png`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use candle_core::{DType, Device, Var};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use crate::model::weights::{self, Prng};
+use crate::model::{DramaModel, ModelConfig, ModelOutput, rng};
+use crate::render::chart;
+use crate::scene::context::Trajectory;
+use crate::train::data::{Batch, Sample, load_batch};
+use crate::train::loss::{LossWeights, transfuser_loss};
+use crate::train::optim::{AdamW, AdamWConfig, cosine_lr};
+
+/// Everything that defines a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// The network.
+    pub model: ModelConfig,
+    /// Epochs in all (a resumed run may raise it).
+    pub epochs: usize,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// At most this many steps per epoch (`None`: the whole training set).
+    pub steps_per_epoch: Option<usize>,
+    /// AdamW.
+    pub optimizer: AdamWConfig,
+    /// The cosine schedule's `T_max` in epochs (DRAMA: 128).
+    pub t_max: usize,
+    /// Seeds the initialisation, the sample order and the dropout / FSD masks.
+    pub seed: u64,
+    /// Loss weights.
+    pub loss_weights: LossWeights,
+}
+
+impl TrainConfig {
+    /// DRAMA's recipe for `model`: AdamW 1e-4 / 0.01, cosine with `T_max` 128, the official loss weights.
+    pub fn new(model: ModelConfig, epochs: usize, batch_size: usize, seed: u64) -> Self {
+        Self {
+            model,
+            epochs,
+            batch_size,
+            steps_per_epoch: None,
+            optimizer: AdamWConfig::default(),
+            t_max: 128,
+            seed,
+            loss_weights: LossWeights::default(),
+        }
+    }
+}
+
+/// Mean loss terms over an epoch or a validation pass: trajectory, agent_class, agent_box, bev_semantic,
+/// total.
+pub type Terms = [f64; 5];
+
+/// One epoch's figures.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochMetrics {
+    /// Epoch index (0-based).
+    pub epoch: usize,
+    /// Optimiser steps after this epoch.
+    pub step: u64,
+    /// Learning rate used in this epoch.
+    pub lr: f64,
+    /// Mean training terms (training mode, as the steps saw them).
+    pub train: Terms,
+    /// Mean validation terms (inference mode); `None` without a validation set.
+    pub val: Option<Terms>,
+    /// Mean PDMS of the model's plans on the validation scenes that can be scored.
+    pub val_pdms: Option<f64>,
+    /// How many validation scenes were scored.
+    pub val_scored: usize,
+    /// Training samples per second in this epoch.
+    pub samples_per_s: f64,
+    /// Wall time of the epoch, validation included.
+    pub seconds: f64,
+}
+
+/// What a step reports to the progress display.
+#[derive(Debug, Clone, Copy)]
+pub struct StepReport {
+    /// Epoch (0-based) and the run's epochs.
+    pub epoch: usize,
+    /// Epochs in all.
+    pub epochs: usize,
+    /// Step within the epoch (1-based) and the epoch's steps.
+    pub step: usize,
+    /// Steps in this epoch.
+    pub steps: usize,
+    /// This step's weighted loss.
+    pub loss: f64,
+    /// Samples per second so far in this epoch.
+    pub samples_per_s: f64,
+}
+
+/// What is saved between epochs besides weights and optimiser.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct RunState {
+    epochs_done: usize,
+    step: u64,
+    mask_rng: u64,
+    metrics: Vec<EpochMetrics>,
+}
+
+/// A training run bound to its directory.
+pub struct Trainer {
+    cfg: TrainConfig,
+    dir: PathBuf,
+    varmap: VarMap,
+    model: DramaModel,
+    opt: AdamW,
+    state: RunState,
+}
+
+const TRAINABLE_EXCLUDED: [&str; 3] = ["running_mean", "running_var", "num_batches_tracked"];
+
+impl Trainer {
+    /// Starts a run in `dir` (created; refused if it already holds a run) from the seeded initialisation,
+    /// or from `init` (a weights file with the official names) when given.
+    pub fn create(cfg: TrainConfig, dir: &Path, init: Option<&Path>) -> Result<Self> {
+        cfg.model.validate()?;
+        if cfg.batch_size == 0 || cfg.epochs == 0 {
+            bail!("batch size and epochs must be at least 1");
+        }
+        if dir.join("state.json").exists() {
+            bail!("{} already holds a run: resume it, or pick another directory", dir.display());
+        }
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let tensors = match init {
+            Some(p) => {
+                let t = weights::read_tensors(p)?;
+                weights::check_tensors(&cfg.model, &t).with_context(|| format!("initial weights {}", p.display()))?;
+                t
+            }
+            None => weights::init(&cfg.model, cfg.seed)?,
+        };
+        let varmap = weights::to_varmap(&tensors, &Device::Cpu)?;
+        let model = DramaModel::new(&cfg.model, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+        let opt = AdamW::new(trainable(&varmap)?, cfg.optimizer)?;
+        let state = RunState { epochs_done: 0, step: 0, mask_rng: cfg.seed ^ 0x6d61_736b, metrics: Vec::new() };
+        let t = Self { cfg, dir: dir.to_path_buf(), varmap, model, opt, state };
+        std::fs::write(dir.join("config.json"), serde_json::to_vec_pretty(&t.cfg)?)?;
+        Ok(t)
+    }
+
+    /// Reopens the run in `dir` after its last finished epoch; `epochs` raises (or lowers) the total.
+    pub fn resume(dir: &Path, epochs: Option<usize>) -> Result<Self> {
+        let read = |name: &str| -> Result<Vec<u8>> {
+            std::fs::read(dir.join(name))
+                .with_context(|| format!("{} is not a run directory (no {name})", dir.display()))
+        };
+        let mut cfg: TrainConfig = serde_json::from_slice(&read("config.json")?)?;
+        let state: RunState = serde_json::from_slice(&read("state.json")?)?;
+        if let Some(e) = epochs {
+            cfg.epochs = e;
+        }
+        let mut varmap = weights::to_varmap(&weights::init(&cfg.model, cfg.seed)?, &Device::Cpu)?;
+        varmap.load(dir.join("model.safetensors")).context("restoring the weights")?;
+        let model = DramaModel::new(&cfg.model, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+        let mut opt = AdamW::new(trainable(&varmap)?, cfg.optimizer)?;
+        opt.load(&dir.join("optimizer.safetensors"))?;
+        if opt.step != state.step {
+            bail!("optimizer.safetensors is at step {}, state.json at {}", opt.step, state.step);
+        }
+        std::fs::write(dir.join("config.json"), serde_json::to_vec_pretty(&cfg)?)?;
+        Ok(Self { cfg, dir: dir.to_path_buf(), varmap, model, opt, state })
+    }
+
+    /// The network being trained (usable for inference with `forward_t(.., false)`).
+    pub fn model(&self) -> &DramaModel {
+        &self.model
+    }
+
+    /// The run's configuration.
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    /// The metrics of every finished epoch.
+    pub fn metrics(&self) -> &[EpochMetrics] {
+        &self.state.metrics
+    }
+
+    /// Number of trainable parameters (elements).
+    pub fn parameter_count(&self) -> usize {
+        self.opt.parameter_count()
+    }
+
+    /// Runs the remaining epochs over `train`, validating on `val` after each.
+    pub fn run(&mut self, train: &[Sample], val: &[Sample], mut progress: impl FnMut(&StepReport)) -> Result<()> {
+        if train.is_empty() {
+            bail!("the training set is empty");
+        }
+        let dev = Device::Cpu;
+        rng::seed(self.state.mask_rng);
+        while self.state.epochs_done < self.cfg.epochs {
+            let epoch = self.state.epochs_done;
+            let t0 = Instant::now();
+            let lr = cosine_lr(self.cfg.optimizer.lr, epoch, self.cfg.t_max);
+            self.opt.cfg.lr = lr;
+            let order = shuffled(train.len(), self.cfg.seed, epoch);
+            let mut batches: Vec<&[usize]> = order.chunks(self.cfg.batch_size).collect();
+            if let Some(n) = self.cfg.steps_per_epoch {
+                batches.truncate(n.max(1));
+            }
+            let steps = batches.len();
+            let (mut sums, mut seen) = ([0.0; 5], 0usize);
+            for (i, idx) in batches.iter().enumerate() {
+                let paths: Vec<&Path> = idx.iter().map(|&k| train[k].path.as_path()).collect();
+                let b = load_batch(&paths, &dev)?;
+                let out = self.model.forward_t(&b.camera, &b.lidar, &b.status, true)?;
+                let terms = transfuser_loss(&out, &b.targets, &self.cfg.loss_weights)?;
+                let grads = terms.total.backward()?;
+                self.opt.step(&grads)?;
+                let v = terms.values()?;
+                if !v[4].is_finite() {
+                    bail!("the loss is not finite at epoch {epoch}, step {} ({v:?})", i + 1);
+                }
+                for k in 0..5 {
+                    sums[k] += v[k] * idx.len() as f64;
+                }
+                seen += idx.len();
+                progress(&StepReport {
+                    epoch,
+                    epochs: self.cfg.epochs,
+                    step: i + 1,
+                    steps,
+                    loss: v[4],
+                    samples_per_s: seen as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+                });
+            }
+            let samples_per_s = seen as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+            let train_terms = sums.map(|s| s / seen.max(1) as f64);
+            let (val_terms, val_pdms, val_scored) = self.validate(val)?;
+            self.state.step = self.opt.step;
+            self.state.epochs_done += 1;
+            self.state.mask_rng = rng::state();
+            self.state.metrics.push(EpochMetrics {
+                epoch,
+                step: self.opt.step,
+                lr,
+                train: train_terms,
+                val: val_terms,
+                val_pdms,
+                val_scored,
+                samples_per_s,
+                seconds: t0.elapsed().as_secs_f64(),
+            });
+            self.save()?;
+        }
+        Ok(())
+    }
+
+    /// Validation loss (inference mode) and the mean PDMS of the planned trajectories.
+    fn validate(&self, val: &[Sample]) -> Result<(Option<Terms>, Option<f64>, usize)> {
+        if val.is_empty() {
+            return Ok((None, None, 0));
+        }
+        let (mut sums, mut pdms, mut scored) = ([0.0; 5], 0.0, 0usize);
+        for chunk in val.chunks(self.cfg.batch_size) {
+            let paths: Vec<&Path> = chunk.iter().map(|s| s.path.as_path()).collect();
+            let b: Batch = load_batch(&paths, &Device::Cpu)?;
+            let out: ModelOutput = self.model.forward_t(&b.camera, &b.lidar, &b.status, false)?;
+            let v = transfuser_loss(&out, &b.targets, &self.cfg.loss_weights)?.values()?;
+            for k in 0..5 {
+                sums[k] += v[k] * chunk.len() as f64;
+            }
+            let traj: Vec<Vec<Vec<f32>>> = out.trajectory.to_vec3()?;
+            for (s, poses) in chunk.iter().zip(traj) {
+                let Some(scene) = &s.scoring else { continue };
+                let plan = Trajectory {
+                    poses: poses.iter().map(|p| [f64::from(p[0]), f64::from(p[1]), f64::from(p[2])]).collect(),
+                };
+                if let Ok(r) = crate::pdm::score(scene, &plan) {
+                    pdms += r.score;
+                    scored += 1;
+                }
+            }
+        }
+        let mean = sums.map(|s| s / val.len() as f64);
+        Ok((Some(mean), (scored > 0).then(|| pdms / scored as f64), scored))
+    }
+
+    /// Writes the checkpoint, the state, the metrics and the plot.
+    fn save(&self) -> Result<()> {
+        let d = &self.dir;
+        // Write then rename, so that an interrupted save leaves the previous checkpoint whole.
+        let tmp = d.join("model.safetensors.tmp");
+        self.varmap.save(&tmp)?;
+        std::fs::rename(&tmp, d.join("model.safetensors"))?;
+        std::fs::write(d.join("model-config.json"), serde_json::to_vec_pretty(&self.cfg.model)?)?;
+        let tmp = d.join("optimizer.safetensors.tmp");
+        self.opt.save(&tmp)?;
+        std::fs::rename(&tmp, d.join("optimizer.safetensors"))?;
+        std::fs::write(d.join("state.json"), serde_json::to_vec_pretty(&self.state)?)?;
+        std::fs::write(d.join("metrics.json"), serde_json::to_vec_pretty(&self.state.metrics)?)?;
+        let mut csv = String::from(
+            "epoch,step,lr,train_trajectory,train_agent_class,train_agent_box,train_bev_semantic,train_total,\
+             val_trajectory,val_agent_class,val_agent_box,val_bev_semantic,val_total,val_pdms,val_scored,samples_per_s,seconds\n",
+        );
+        for m in &self.state.metrics {
+            let val = m.val.map_or_else(|| ",,,,".to_string(), |v| v.map(|x| format!("{x:.6}")).join(","));
+            let pdms = m.val_pdms.map_or_else(String::new, |p| format!("{p:.6}"));
+            csv.push_str(&format!(
+                "{},{},{:e},{},{val},{pdms},{},{:.3},{:.1}\n",
+                m.epoch,
+                m.step,
+                m.lr,
+                m.train.map(|x| format!("{x:.6}")).join(","),
+                m.val_scored,
+                m.samples_per_s,
+                m.seconds
+            ));
+        }
+        std::fs::write(d.join("metrics.csv"), csv)?;
+        std::fs::write(d.join("curves.png"), curves_png(&self.state.metrics).map_err(anyhow::Error::msg)?)?;
+        Ok(())
+    }
+}
+
+/// The variables AdamW updates: everything but BatchNorm's buffers.
+fn trainable(varmap: &VarMap) -> Result<Vec<(String, Var)>> {
+    let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("variable map poisoned"))?;
+    Ok(data
+        .iter()
+        .filter(|(k, _)| !TRAINABLE_EXCLUDED.iter().any(|x| k.ends_with(x)))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect())
+}
+
+/// The sample order of `epoch`: a Fisher–Yates shuffle seeded by the run's seed and the epoch.
+fn shuffled(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
+    let mut rng = Prng::new(seed.wrapping_mul(0x9E37_79B9).wrapping_add(epoch as u64 + 1));
+    let mut v: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        v.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+    }
+    v
+}
+
+/// The plot of a run: total loss (train and validation), each validation term, and the validation PDMS.
+pub fn curves_png(metrics: &[EpochMetrics]) -> Result<Vec<u8>, String> {
+    let pts = |f: &dyn Fn(&EpochMetrics) -> Option<f64>| -> Vec<(f64, f64)> {
+        metrics.iter().filter_map(|m| f(m).map(|y| (m.epoch as f64, y))).collect()
+    };
+    let names = ["trajectory", "agent_class", "agent_box", "bev_semantic"];
+    let colours = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [148, 103, 189]];
+    let total = chart::Panel {
+        title: "weighted loss".into(),
+        series: vec![
+            chart::Series { label: "train".into(), rgb: [214, 39, 40], points: pts(&|m| Some(m.train[4])) },
+            chart::Series { label: "validation".into(), rgb: [31, 119, 180], points: pts(&|m| m.val.map(|v| v[4])) },
+        ],
+        y_range: None,
+    };
+    let terms = chart::Panel {
+        title: "validation terms (unweighted)".into(),
+        series: (0..4)
+            .map(|k| chart::Series { label: names[k].into(), rgb: colours[k], points: pts(&|m| m.val.map(|v| v[k])) })
+            .collect(),
+        y_range: None,
+    };
+    let pdms = chart::Panel {
+        title: "validation PDMS".into(),
+        series: vec![chart::Series { label: "PDMS".into(), rgb: [44, 160, 44], points: pts(&|m| m.val_pdms) }],
+        y_range: Some((0.0, 1.0)),
+    };
+    chart::png(&[total, terms, pdms])
+}
