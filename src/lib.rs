@@ -16,5 +16,6 @@ pub mod planner;
 pub mod render;
 pub mod scene;
 pub mod serve;
+pub mod synth;
 pub mod telemetry;
 pub mod train;

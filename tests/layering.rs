@@ -15,6 +15,7 @@ const RULES: &[(&str, &[&str])] = &[
     ("render", &["planner", "api", "serve", "cli", "config", "model"]),
     ("planner", &["api", "serve", "cli"]),
     ("train", &["api", "serve", "cli", "config"]),
+    ("synth", &["planner", "api", "serve", "cli", "config", "model"]),
     ("api", &["serve", "cli"]),
     ("serve", &["cli"]),
 ];
