@@ -118,21 +118,54 @@ enum Command {
         #[arg(long)]
         lidar_ground_plane: bool,
     },
-    /// Write a synthetic, complete plan request (three 1920x1080 JPEGs, a LiDAR sweep, ego status and, from a
-    /// NAVSIM case file, the scoring part) as proto3 JSON: how examples/plan_request.json is made.
+    /// Synthetic scenes. With `--count N --seed S`: a data set of N procedural scenes (roads, curves,
+    /// junctions, traffic) with sensors rendered from the scene, written to the directory `--out` as requests,
+    /// training samples (features + targets) and index.json. With `--case FILE`: that NAVSIM case's scene with
+    /// rendered sensors, as one request. With `--texture`: the load-test request (street-like textures unrelated
+    /// to the scene), as examples/plan_request.json is made.
     Synth {
-        /// Where to write the request.
+        /// The request file, or with --count the directory.
         #[arg(long)]
         out: PathBuf,
+        /// Number of procedural scenes to write (a data set).
+        #[arg(long, conflicts_with_all = ["case", "texture"])]
+        count: Option<usize>,
+        /// The data set's split seed (scenes of different seeds never coincide).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
         /// NAVSIM case file supplying the ego state and the scoring part.
         #[arg(long)]
         case: Option<PathBuf>,
         /// Planner to put in options.planner (empty = the server's default).
         #[arg(long, default_value = "")]
         planner: String,
-        /// Realistic ~1 MB JPEGs and 100k points instead of the compact bundle.
+        /// Texture frames unrelated to the scene instead of rendered sensors (load tests).
+        #[arg(long)]
+        texture: bool,
+        /// With --texture: realistic ~1 MB JPEGs and 100k points instead of the compact bundle.
         #[arg(long)]
         full_size: bool,
+        /// JPEG quality of rendered cameras.
+        #[arg(long, default_value_t = 85)]
+        jpeg_quality: u8,
+    },
+    /// Plan every scene of a directory (`*.request.json`, as `drama synth --count` writes them) with one planner,
+    /// score each with NAVSIM's PDM Score, and print NAVSIM's table (mean NC, DAC, EP, TTC, C, PDMS).
+    Eval {
+        /// Planner (empty: the default, the model when one is loaded, as `drama serve` does).
+        #[arg(long, default_value = "")]
+        planner: String,
+        /// Directory of requests with a scoring part.
+        #[arg(long)]
+        data: PathBuf,
+        /// Print one JSON object (`scenes`, `nc`, `dac`, `ep`, `ttc`, `comfort`, `pdms`) instead of the table.
+        #[arg(long)]
+        json: bool,
+        /// Also write each scene's sub-scores to this JSON file.
+        #[arg(long)]
+        per_scene: Option<PathBuf>,
+        #[command(flatten)]
+        cfg: ServeConfig,
     },
     /// Train a network on sample files written by `drama synth --count` (TransFuser's loss, AdamW with the
     /// cosine schedule), validating after each epoch; checkpoints, metrics and a plot go to the run directory.
@@ -458,6 +491,51 @@ enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "fp32,bf16")]
         precisions: Vec<drama::model::Precision>,
     },
+}
+
+#[allow(clippy::too_many_arguments)]
+fn synth(
+    out: PathBuf,
+    count: Option<usize>,
+    seed: u64,
+    case: Option<PathBuf>,
+    planner: &str,
+    texture: bool,
+    full_size: bool,
+    jpeg_quality: u8,
+) -> anyhow::Result<ExitCode> {
+    use drama::cli::synth as cli;
+    if let Some(n) = count {
+        let opts = cli::DatasetOptions { count: n, seed, jpeg_quality };
+        out!("{}", serde_json::to_string_pretty(&cli::dataset(&opts, &out)?)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    let req = match (&case, texture) {
+        (Some(c), false) => cli::rendered_case_request(c, jpeg_quality, planner)?,
+        (None, false) => anyhow::bail!("pass --count N (a data set), --case FILE (a NAVSIM case) or --texture"),
+        (_, true) => {
+            let opts = if full_size { cli::SynthOptions::benchmark() } else { cli::SynthOptions::compact() };
+            cli::plan_request(&opts, case.as_deref(), planner)?
+        }
+    };
+    std::fs::write(&out, serde_json::to_string_pretty(&req)?)?;
+    eprintln!("wrote {} ({} bytes)", out.display(), std::fs::metadata(&out)?.len());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn eval(planner: &str, data: &std::path::Path, json: bool, per_scene: Option<PathBuf>, cfg: &ServeConfig) -> anyhow::Result<ExitCode> {
+    use drama::cli::eval as cli;
+    let (name, table, rows) = cli::evaluate(cfg, planner, data)?;
+    if let Some(p) = per_scene {
+        let v: Vec<serde_json::Value> = rows.iter().map(|(n, r)| serde_json::json!({"scene": n, "result": r})).collect();
+        std::fs::write(&p, serde_json::to_vec_pretty(&v)?)?;
+    }
+    if json {
+        out!("{}", serde_json::to_string(&table)?);
+    } else {
+        out!("{}", cli::format_table(&name, &table));
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn train(t: TrainCli) -> anyhow::Result<ExitCode> {
@@ -792,17 +870,9 @@ fn main() -> ExitCode {
         Command::Bench { what } => bench(what),
         Command::Model { what } => model(what),
         Command::Train(t) => train(t),
-        Command::Synth { out, case, planner, full_size } => {
-            let opts = if full_size {
-                drama::cli::synth::SynthOptions::benchmark()
-            } else {
-                drama::cli::synth::SynthOptions::compact()
-            };
-            drama::cli::synth::plan_request(&opts, case.as_deref(), &planner).and_then(|req| {
-                std::fs::write(&out, serde_json::to_string_pretty(&req)?)?;
-                eprintln!("wrote {} ({} bytes)", out.display(), std::fs::metadata(&out)?.len());
-                Ok(ExitCode::SUCCESS)
-            })
+        Command::Eval { planner, data, json, per_scene, cfg } => eval(&planner, &data, json, per_scene, &cfg),
+        Command::Synth { out, count, seed, case, planner, texture, full_size, jpeg_quality } => {
+            synth(out, count, seed, case, &planner, texture, full_size, jpeg_quality)
         }
     };
     match result {

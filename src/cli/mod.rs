@@ -3,6 +3,7 @@
 //! `model`, `pdm`, `planner`) reaches up into this module or the wire layer.
 
 pub mod bench;
+pub mod eval;
 pub mod fuzz;
 pub mod loadgen;
 pub mod model;

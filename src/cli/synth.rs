@@ -142,3 +142,137 @@ pub fn plan_request(opts: &SynthOptions, case: Option<&Path>, planner: &str) -> 
         options: Some(pb::PlanOptions { planner: planner.into(), score: scoring.is_some(), ..Default::default() }),
     })
 }
+
+/// How `drama synth --count` makes a data set.
+#[derive(Debug, Clone)]
+pub struct DatasetOptions {
+    /// Scenes to write.
+    pub count: usize,
+    /// Split seed: scene `k` of the set is generated from `seed · 1_000_000 + attempt`, so different seeds give
+    /// disjoint splits.
+    pub seed: u64,
+    /// JPEG quality of the rendered cameras.
+    pub jpeg_quality: u8,
+}
+
+/// One scene of a data set: its name and what it is, for the summary.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct DatasetEntry {
+    /// File stem (`s<seed>_<attempt>`).
+    pub name: String,
+    /// The generator's seed.
+    pub scene_seed: u64,
+    /// Layout (straight, curve, intersection-left, ...).
+    pub layout: &'static str,
+    /// The expert's (PDM-Closed's) PDMS on the scene.
+    pub expert_pdms: f64,
+}
+
+/// Makes one scene of a data set, or says why the seed was skipped: the world, PDM-Closed's plan as the
+/// expert (kept only when it neither collides nor leaves the drivable area), the rendered sensors, the
+/// features and targets (written as `<name>.sample.safetensors`) and the request (`<name>.request.json`).
+fn dataset_scene(scene_seed: u64, opts: &DatasetOptions, out: &Path) -> anyhow::Result<Option<DatasetEntry>> {
+    use crate::features::{FeatureBuilder, FeatureConfig};
+    use crate::synth::{sensors, world};
+    use crate::train::{TargetConfig, data, scene_targets};
+    let w = world::generate(scene_seed);
+    let Ok(plan) = crate::pdm::closed::plan(&w.scene) else { return Ok(None) };
+    let expert = crate::scene::context::Trajectory { poses: plan.poses.clone() };
+    let score = crate::pdm::score(&w.scene, &expert).map_err(|e| anyhow::anyhow!("scoring the expert: {e}"))?;
+    if score.no_at_fault_collisions < 1.0 || score.drivable_area_compliance < 1.0 {
+        return Ok(None);
+    }
+    let sensors = sensors::sensor_scene(&w, opts.jpeg_quality);
+    let feats = FeatureBuilder::new(FeatureConfig::default())
+        .build(&sensors)
+        .map_err(|v| anyhow::anyhow!("features of scene {scene_seed}: {v:?}"))?;
+    let full = crate::model::ModelConfig::transfuser();
+    let tc = TargetConfig::for_model(&full);
+    let targets = scene_targets(&w.scene, &plan.poses, &tc);
+    let dev = candle_core::Device::Cpu;
+    let cam = candle_core::Tensor::from_vec(feats.camera, (3, full.camera_height, full.camera_width), &dev)?;
+    let lid = candle_core::Tensor::from_vec(feats.lidar, (feats.lidar_channels, full.lidar_height, full.lidar_width), &dev)?;
+    let status = candle_core::Tensor::new(&feats.status, &dev)?;
+    let name = format!("s{}_{:07}", opts.seed, scene_seed % 1_000_000);
+    data::write_sample(&out.join(format!("{name}{}", data::SAMPLE_SUFFIX)), &cam, &lid, &status, &targets, (tc.bev_height, tc.bev_width))?;
+    let scoring = convert::scoring_to_pb(&w.scene);
+    let (ego, cameras, lidar) = convert::sensors_to_pb(&sensors);
+    let req = pb::PlanRequest {
+        request_id: name.clone(),
+        scene: Some(pb::SceneBundle { scene_id: name.clone(), ego: Some(ego), cameras, lidar, scoring: Some(scoring) }),
+        options: Some(pb::PlanOptions { score: true, ..Default::default() }),
+    };
+    std::fs::write(out.join(format!("{name}{}", crate::cli::train::REQUEST_SUFFIX)), serde_json::to_vec(&req)?)?;
+    Ok(Some(DatasetEntry { name, scene_seed, layout: w.layout, expert_pdms: score.score }))
+}
+
+/// `drama synth --count N --seed S --out DIR`: `N` scenes with rendered sensors, their features and targets
+/// for training and the requests for evaluation; also `DIR/index.json` listing them. Scenes whose expert
+/// collides or leaves the map are skipped (and counted).
+pub fn dataset(opts: &DatasetOptions, out: &Path) -> anyhow::Result<serde_json::Value> {
+    use rayon::prelude::*;
+    std::fs::create_dir_all(out)?;
+    let base = opts.seed.checked_mul(1_000_000).ok_or_else(|| anyhow::anyhow!("--seed is too large"))?;
+    let (mut entries, mut skipped, mut attempt) = (Vec::new(), 0usize, 0u64);
+    let t0 = std::time::Instant::now();
+    while entries.len() < opts.count {
+        if attempt >= 1_000_000 {
+            anyhow::bail!("a split holds at most 1,000,000 attempts");
+        }
+        // A wave of attempts in parallel; results are taken in attempt order, so the set is deterministic.
+        let wave = ((opts.count - entries.len()) * 5 / 4 + 1).min(1_000_000 - attempt as usize) as u64;
+        let results: Vec<anyhow::Result<Option<DatasetEntry>>> =
+            (attempt..attempt + wave).into_par_iter().map(|a| dataset_scene(base + a, opts, out)).collect();
+        for r in results {
+            match r? {
+                Some(e) if entries.len() < opts.count => entries.push(e),
+                Some(e) => {
+                    // Past the count: remove the extra files this wave wrote.
+                    for suffix in [crate::train::data::SAMPLE_SUFFIX, crate::cli::train::REQUEST_SUFFIX] {
+                        let _ = std::fs::remove_file(out.join(format!("{}{suffix}", e.name)));
+                    }
+                }
+                None => skipped += 1,
+            }
+        }
+        attempt += wave;
+        eprintln!("synth: {}/{} scenes ({skipped} skipped) in {:.0} s", entries.len(), opts.count, t0.elapsed().as_secs_f64());
+    }
+    let mut layouts: std::collections::BTreeMap<&str, usize> = Default::default();
+    for e in &entries {
+        *layouts.entry(e.layout).or_default() += 1;
+    }
+    let mean_expert = entries.iter().map(|e| e.expert_pdms).sum::<f64>() / entries.len().max(1) as f64;
+    let summary = serde_json::json!({
+        "out": out.display().to_string(),
+        "scenes": entries.len(),
+        "seed": opts.seed,
+        "skipped": skipped,
+        "layouts": layouts,
+        "expert_mean_pdms": mean_expert,
+        "seconds": t0.elapsed().as_secs_f64(),
+    });
+    std::fs::write(out.join("index.json"), serde_json::to_vec_pretty(&serde_json::json!({"summary": summary, "scenes": entries}))?)?;
+    Ok(summary)
+}
+
+/// `drama synth --case FILE --out F` with rendered sensors: the case's map, agents and ego drawn into the
+/// three cameras and the LiDAR sweep, with the case's scoring part; a complete request.
+pub fn rendered_case_request(case: &Path, jpeg_quality: u8, planner: &str) -> anyhow::Result<pb::PlanRequest> {
+    let c = crate::pdm::case::load_case(case).map_err(|e| anyhow::anyhow!("{}: {e}", case.display()))?;
+    let w = crate::synth::world_from_scene(&c.scene);
+    let sensors = crate::synth::sensors::sensor_scene(&w, jpeg_quality);
+    let (ego, cameras, lidar) = convert::sensors_to_pb(&sensors);
+    let name = case.file_stem().map_or("case".into(), |s| s.to_string_lossy().into_owned());
+    Ok(pb::PlanRequest {
+        request_id: name.clone(),
+        scene: Some(pb::SceneBundle {
+            scene_id: name,
+            ego: Some(ego),
+            cameras,
+            lidar,
+            scoring: Some(convert::scoring_to_pb(&c.scene)),
+        }),
+        options: Some(pb::PlanOptions { planner: planner.into(), score: true, ..Default::default() }),
+    })
+}
