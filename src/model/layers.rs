@@ -217,6 +217,10 @@ impl Module for Conv2d {
             let wm = self.weight.reshape((cout, c))?;
             let xf = x.reshape((b, c, h * w))?;
             wm.broadcast_left(b)?.matmul(&xf)?.reshape((b, cout, h, w))?
+        } else if self.weight.is_variable() && (self.stride == 1 || !x.track_op()) {
+            // A network being trained: the same convolution with a faster backward pass (candle's is quicker
+            // only for strided convolutions inside the network).
+            crate::model::conv_grad::conv2d(x, &self.weight, self.padding, self.stride)?
         } else {
             x.conv2d(&self.weight, self.padding, self.stride, 1, 1)?
         };

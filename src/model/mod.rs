@@ -17,6 +17,7 @@
 //!   (driving command one-hot 4, velocity 2, acceleration 2).
 
 pub mod config;
+pub mod conv_grad;
 pub mod decoder;
 pub mod flops;
 pub mod fusion;
@@ -317,6 +318,19 @@ impl DramaModel {
             candle_core::bail!("batch sizes differ: camera {b}, lidar {bl}, status {bs}")
         }
         Ok(())
+    }
+
+    /// [`forward_t`](Self::forward_t) with the time per part (for profiling training steps).
+    pub fn forward_t_timed(
+        &self,
+        camera: &Tensor,
+        lidar: &Tensor,
+        status: &Tensor,
+        train: bool,
+    ) -> Result<(ModelOutput, Vec<(&'static str, f64)>)> {
+        let mut t = Vec::new();
+        let out = self.forward_all(camera, lidar, status, train, Some(&mut t))?;
+        Ok((out, t))
     }
 
     fn forward_all(

@@ -153,3 +153,4 @@ fn loss_falls_checkpoints_serve_and_resume_is_the_same_run() {
     let _ = DType::F32;
 }
 
+
