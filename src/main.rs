@@ -417,6 +417,10 @@ struct TrainCli {
 struct ModelSource {
     #[arg(long, default_value = "drama")]
     variant: String,
+    /// A model config JSON (as `drama model info` prints under `config`, or a training run's model-config.json)
+    /// instead of the variant's full-size one.
+    #[arg(long)]
+    model_config: Option<PathBuf>,
     /// Safetensors or PyTorch/Lightning checkpoint; default: the seeded initialisation (seed 0).
     #[arg(long)]
     weights: Option<PathBuf>,
@@ -523,11 +527,18 @@ fn synth(
     Ok(ExitCode::SUCCESS)
 }
 
-fn eval(planner: &str, data: &std::path::Path, json: bool, per_scene: Option<PathBuf>, cfg: &ServeConfig) -> anyhow::Result<ExitCode> {
+fn eval(
+    planner: &str,
+    data: &std::path::Path,
+    json: bool,
+    per_scene: Option<PathBuf>,
+    cfg: &ServeConfig,
+) -> anyhow::Result<ExitCode> {
     use drama::cli::eval as cli;
     let (name, table, rows) = cli::evaluate(cfg, planner, data)?;
     if let Some(p) = per_scene {
-        let v: Vec<serde_json::Value> = rows.iter().map(|(n, r)| serde_json::json!({"scene": n, "result": r})).collect();
+        let v: Vec<serde_json::Value> =
+            rows.iter().map(|(n, r)| serde_json::json!({"scene": n, "result": r})).collect();
         std::fs::write(&p, serde_json::to_vec_pretty(&v)?)?;
     }
     if json {
@@ -565,11 +576,11 @@ fn model(what: ModelCommand) -> anyhow::Result<ExitCode> {
         ModelCommand::Info { variant } => cli::info(&variant)?,
         ModelCommand::Init { variant, out, seed } => cli::init(&variant, seed, &out)?,
         ModelCommand::Run { model, input, output, precision, conv_backend } => {
-            let cfg = drama::model::ModelConfig::variant(&model.variant)?;
+            let cfg = drama::cli::train::model_config(&model.variant, model.model_config.as_deref())?;
             cli::run_with_config(&cfg, model.weights.as_deref(), &input, &output, conv_backend, precision)?
         }
         ModelCommand::Loss { model, input, targets, conv_backend } => {
-            let cfg = drama::model::ModelConfig::variant(&model.variant)?;
+            let cfg = drama::cli::train::model_config(&model.variant, model.model_config.as_deref())?;
             cli::loss_with_config(&cfg, model.weights.as_deref(), &input, &targets, conv_backend)?
         }
     };

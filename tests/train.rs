@@ -98,3 +98,102 @@ fn loss_equals_the_numpy_scipy_port_of_navsims_code() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+const BIN: &str = env!("CARGO_BIN_EXE_drama");
+
+fn drama(args: &[&str]) -> serde_json::Value {
+    let out = std::process::Command::new(BIN).args(args).output().unwrap();
+    assert!(out.status.success(), "drama {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+/// The whole loop through the binary on a tiny configuration: a data set, training with validation, a
+/// resume, the loss of a sample, and the trained model evaluated next to the rule-based planners.
+#[test]
+fn synth_train_resume_loss_and_eval_through_the_binary() {
+    let dir = std::env::temp_dir().join(format!("drama-train-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = |name: &str| dir.join(name).display().to_string();
+    let s = drama(&["synth", "--count", "3", "--seed", "9", "--out", &p("data")]);
+    assert_eq!(s["scenes"], 3);
+    let index: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("data/index.json")).unwrap()).unwrap();
+    assert_eq!(index["scenes"].as_array().unwrap().len(), 3);
+    let first = index["scenes"][0]["name"].as_str().unwrap().to_string();
+    let sample = p(&format!("data/{first}.sample.safetensors"));
+    assert!(std::path::Path::new(&sample).is_file());
+    // The same seed makes the same scenes.
+    let again = drama(&["synth", "--count", "1", "--seed", "9", "--out", &p("again")]);
+    assert_eq!(again["scenes"], 1);
+    assert_eq!(
+        std::fs::read(dir.join(format!("again/{first}.request.json"))).unwrap(),
+        std::fs::read(dir.join(format!("data/{first}.request.json"))).unwrap()
+    );
+
+    let cfg = drama::planner::drama::small_serving_config("drama").unwrap();
+    std::fs::write(dir.join("small.json"), serde_json::to_vec(&cfg).unwrap()).unwrap();
+    let common =
+        ["--model-config", &p("small.json"), "--data", &p("data"), "--val", &p("data"), "--batch-size", "2", "--quiet"];
+    let run = p("run");
+    let mut args = vec!["train", "--out", &run, "--epochs", "2", "--steps-per-epoch", "1", "--lr", "1e-3"];
+    args.extend(common);
+    let t = drama(&args);
+    assert_eq!(t["epochs"], 2);
+    assert_eq!(t["steps"], 2);
+    assert!(t["last"]["val_pdms"].as_f64().is_some_and(|v| (0.0..=1.0).contains(&v)));
+    let mut resume = vec!["train", "--out", &run, "--resume", "--epochs", "3"];
+    resume.extend(common);
+    let r = drama(&resume);
+    assert_eq!(r["epochs"], 3);
+    assert_eq!(r["steps"], 3);
+    let csv = std::fs::read_to_string(dir.join("run/metrics.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 4, "{csv}");
+    assert!(tiny_skia::Pixmap::load_png(dir.join("run/curves.png")).is_ok());
+
+    // A sample file is a loss input and target; the trained weights load for it.
+    let l = drama(&[
+        "model",
+        "loss",
+        "--model-config",
+        &p("run/model-config.json"),
+        "--weights",
+        &p("run/model.safetensors"),
+        "--input",
+        &sample,
+        "--targets",
+        &sample,
+    ]);
+    let total = l["total"].as_f64().unwrap();
+    let sum = 10.0 * l["trajectory"].as_f64().unwrap()
+        + 10.0 * l["agent_class"].as_f64().unwrap()
+        + l["agent_box"].as_f64().unwrap()
+        + 10.0 * l["bev_semantic"].as_f64().unwrap();
+    assert!((total - sum).abs() < 1e-4 * total.max(1.0));
+
+    // Eval: the rule-based planners and the trained model, NAVSIM's keys.
+    for planner in ["constant-velocity", "pdm-closed"] {
+        let e = drama(&["eval", "--planner", planner, "--data", &p("data"), "--json", "--model-variant", "none"]);
+        assert_eq!(e["scenes"], 3);
+        for k in ["nc", "dac", "ep", "ttc", "comfort", "pdms"] {
+            assert!(e[k].as_f64().is_some_and(|v| (0.0..=1.0).contains(&v)), "{k}: {e}");
+        }
+        if planner == "pdm-closed" {
+            // The expert the scenes were kept for neither collides nor leaves the map.
+            assert_eq!(e["nc"], 1.0);
+            assert_eq!(e["dac"], 1.0);
+        }
+    }
+    let e = drama(&[
+        "eval",
+        "--data",
+        &p("data"),
+        "--json",
+        "--model-config",
+        &p("run/model-config.json"),
+        "--weights",
+        &p("run/model.safetensors"),
+    ]);
+    assert_eq!(e["scenes"], 3);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -54,7 +54,8 @@ pub fn evaluate(cfg: &ServeConfig, planner: &str, dir: &Path) -> Result<(String,
     let reg = planners.resolve(planner).map_err(anyhow::Error::msg)?;
     let needs = reg.info.needs;
     let files = request_files(dir)?;
-    let builder = FeatureBuilder::new(FeatureConfig { lidar_ground_plane: needs.lidar_ground_plane, ..Default::default() });
+    let builder =
+        FeatureBuilder::new(FeatureConfig { lidar_ground_plane: needs.lidar_ground_plane, ..Default::default() });
     let mut rows = Vec::with_capacity(files.len());
     // Batches of 8 so that a network planner runs as it does when served.
     for chunk in files.chunks(8) {
@@ -116,6 +117,21 @@ fn failed() -> PdmResult {
 pub fn format_table(planner: &str, t: &EvalTable) -> String {
     format!(
         "{:<20} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}\n{:<20} {:>6} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3}\n",
-        "planner", "scenes", "NC", "DAC", "EP", "TTC", "C", "PDMS", planner, t.scenes, t.nc, t.dac, t.ep, t.ttc, t.comfort, t.pdms
+        "planner",
+        "scenes",
+        "NC",
+        "DAC",
+        "EP",
+        "TTC",
+        "C",
+        "PDMS",
+        planner,
+        t.scenes,
+        t.nc,
+        t.dac,
+        t.ep,
+        t.ttc,
+        t.comfort,
+        t.pdms
     )
 }

@@ -191,10 +191,18 @@ fn dataset_scene(scene_seed: u64, opts: &DatasetOptions, out: &Path) -> anyhow::
     let targets = scene_targets(&w.scene, &plan.poses, &tc);
     let dev = candle_core::Device::Cpu;
     let cam = candle_core::Tensor::from_vec(feats.camera, (3, full.camera_height, full.camera_width), &dev)?;
-    let lid = candle_core::Tensor::from_vec(feats.lidar, (feats.lidar_channels, full.lidar_height, full.lidar_width), &dev)?;
+    let lid =
+        candle_core::Tensor::from_vec(feats.lidar, (feats.lidar_channels, full.lidar_height, full.lidar_width), &dev)?;
     let status = candle_core::Tensor::new(&feats.status, &dev)?;
     let name = format!("s{}_{:07}", opts.seed, scene_seed % 1_000_000);
-    data::write_sample(&out.join(format!("{name}{}", data::SAMPLE_SUFFIX)), &cam, &lid, &status, &targets, (tc.bev_height, tc.bev_width))?;
+    data::write_sample(
+        &out.join(format!("{name}{}", data::SAMPLE_SUFFIX)),
+        &cam,
+        &lid,
+        &status,
+        &targets,
+        (tc.bev_height, tc.bev_width),
+    )?;
     let scoring = convert::scoring_to_pb(&w.scene);
     let (ego, cameras, lidar) = convert::sensors_to_pb(&sensors);
     let req = pb::PlanRequest {
@@ -236,7 +244,12 @@ pub fn dataset(opts: &DatasetOptions, out: &Path) -> anyhow::Result<serde_json::
             }
         }
         attempt += wave;
-        eprintln!("synth: {}/{} scenes ({skipped} skipped) in {:.0} s", entries.len(), opts.count, t0.elapsed().as_secs_f64());
+        eprintln!(
+            "synth: {}/{} scenes ({skipped} skipped) in {:.0} s",
+            entries.len(),
+            opts.count,
+            t0.elapsed().as_secs_f64()
+        );
     }
     let mut layouts: std::collections::BTreeMap<&str, usize> = Default::default();
     for e in &entries {
@@ -252,7 +265,10 @@ pub fn dataset(opts: &DatasetOptions, out: &Path) -> anyhow::Result<serde_json::
         "expert_mean_pdms": mean_expert,
         "seconds": t0.elapsed().as_secs_f64(),
     });
-    std::fs::write(out.join("index.json"), serde_json::to_vec_pretty(&serde_json::json!({"summary": summary, "scenes": entries}))?)?;
+    std::fs::write(
+        out.join("index.json"),
+        serde_json::to_vec_pretty(&serde_json::json!({"summary": summary, "scenes": entries}))?,
+    )?;
     Ok(summary)
 }
 

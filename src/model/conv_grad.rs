@@ -169,7 +169,9 @@ mod tests {
             let theirs = x.as_tensor().conv2d(kv.as_tensor(), p, s, 1, 1).unwrap();
             assert_eq!(ours.dims(), theirs.dims());
             let wts = rand(&mut rng, ours.dims());
-            let d = |a: &Tensor, b: &Tensor| a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let d = |a: &Tensor, b: &Tensor| {
+                a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+            };
             assert!(d(&ours, &theirs) < 1e-4);
             let g1 = (ours * &wts).unwrap().sum_all().unwrap().backward().unwrap();
             let g2 = (theirs * &wts).unwrap().sum_all().unwrap().backward().unwrap();
@@ -180,10 +182,10 @@ mod tests {
             }
             // An input that is not trained gets no gradient; the kernel's is the same.
             let plain = x.as_tensor().detach();
-            let g3 = (conv2d(&plain, kv.as_tensor(), p, s).unwrap() * &wts).unwrap().sum_all().unwrap().backward().unwrap();
+            let g3 =
+                (conv2d(&plain, kv.as_tensor(), p, s).unwrap() * &wts).unwrap().sum_all().unwrap().backward().unwrap();
             assert!(g3.get(&plain).is_none());
             assert!(d(g3.get(kv.as_tensor()).unwrap(), g2.get(kv.as_tensor()).unwrap()) < 1e-3);
         }
     }
 }
-

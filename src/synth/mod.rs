@@ -92,7 +92,9 @@ pub fn world_from_scene(scene: &ScoringScene) -> World {
     if let Some(g) = &scene.lane_graph {
         rings.extend(g.lanes.iter().map(|l| (l.layer, l.polygon.iter().map(|&q| local(q)).collect())));
         rings.extend(g.roadblocks.iter().map(|b| (b.layer, b.polygon.iter().map(|&q| local(q)).collect())));
-        rings.extend(g.intersections.iter().map(|a| (MapLayer::Intersection, a.polygon.iter().map(|&q| local(q)).collect())));
+        rings.extend(
+            g.intersections.iter().map(|a| (MapLayer::Intersection, a.polygon.iter().map(|&q| local(q)).collect())),
+        );
     }
     for (layer, ring) in &rings {
         match layer {
@@ -121,7 +123,15 @@ pub fn world_from_scene(scene: &ScoringScene) -> World {
                 AgentType::TrafficCone => [240, 110, 20],
                 _ => [150, 150, 90],
             };
-            Some(Solid { x: p[0], y: p[1], heading: wrap(k.heading - e.heading), length: a.length, width: a.width, height: a.height.max(0.3), rgb })
+            Some(Solid {
+                x: p[0],
+                y: p[1],
+                heading: wrap(k.heading - e.heading),
+                length: a.length,
+                width: a.width,
+                height: a.height.max(0.3),
+                rgb,
+            })
         })
         .collect();
     let route: Vec<Pose> = scene

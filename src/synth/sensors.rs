@@ -133,7 +133,15 @@ struct Prepared {
 impl Prepared {
     fn new(s: &Solid) -> Self {
         let windows = s.height < 3.5 && s.length > 3.0;
-        Self { c: [s.x, s.y], cos: s.heading.cos(), sin: s.heading.sin(), half: [s.length / 2.0, s.width / 2.0], height: s.height, rgb: s.rgb, windows }
+        Self {
+            c: [s.x, s.y],
+            cos: s.heading.cos(),
+            sin: s.heading.sin(),
+            half: [s.length / 2.0, s.width / 2.0],
+            height: s.height,
+            rgb: s.rgb,
+            windows,
+        }
     }
 
     /// The ray parameter of the first hit in front of `o` along `d`, and the face normal (world frame).
@@ -344,7 +352,13 @@ pub fn cameras(world: &World, quality: u8) -> Vec<CameraImage> {
             if enc.encode(&rgb, 1920, 1080, jpeg_encoder::ColorType::Rgb).is_err() {
                 out.clear();
             }
-            CameraImage { camera: m.id, encoding: ImageEncoding::Jpeg, data: Bytes::from(out), width: 1920, height: 1080 }
+            CameraImage {
+                camera: m.id,
+                encoding: ImageEncoding::Jpeg,
+                data: Bytes::from(out),
+                width: 1920,
+                height: 1080,
+            }
         })
         .collect()
 }

@@ -63,7 +63,9 @@ fn front_camera_shows_sky_car_and_road_where_they_are() {
     let g = GroundMap::new(&w);
     let (wd, ht) = (480, 270);
     let img = camera_rgb(&w, &g, &MOUNTS[1], wd, ht);
-    let px = |u: usize, v: usize| -> [u8; 3] { [img[(v * wd + u) * 3], img[(v * wd + u) * 3 + 1], img[(v * wd + u) * 3 + 2]] };
+    let px = |u: usize, v: usize| -> [u8; 3] {
+        [img[(v * wd + u) * 3], img[(v * wd + u) * 3 + 1], img[(v * wd + u) * 3 + 2]]
+    };
     let top = px(240, 5);
     assert!(top[2] > top[0] + 40, "sky is blue: {top:?}");
     // The car's rear face at 10 m: 1.6 m tall from the ground, centred; the image centre row is the horizon
@@ -89,10 +91,12 @@ fn navsim_cases_render_and_their_command_follows_the_route() {
     }
     assert!(n > 0);
     // A route bending left by 90° within 40 m is a left command; a straight one is straight.
-    let left: Vec<Pose> = (0..60).map(|i| {
-        let a = (i as f64 / 59.0) * std::f64::consts::FRAC_PI_2;
-        [20.0 * a.sin(), 20.0 * (1.0 - a.cos()), a]
-    }).collect();
+    let left: Vec<Pose> = (0..60)
+        .map(|i| {
+            let a = (i as f64 / 59.0) * std::f64::consts::FRAC_PI_2;
+            [20.0 * a.sin(), 20.0 * (1.0 - a.cos()), a]
+        })
+        .collect();
     assert_eq!(command_from_route(&left), DrivingCommand::Left);
     let straight: Vec<Pose> = (0..60).map(|i| [i as f64, 0.0, 0.0]).collect();
     assert_eq!(command_from_route(&straight), DrivingCommand::Straight);
@@ -106,7 +110,12 @@ fn debug_render_seed() {
     let p = crate::pdm::closed::plan(&w.scene).unwrap();
     let r = crate::pdm::score(&w.scene, &crate::scene::context::Trajectory { poses: p.poses.clone() }).unwrap();
     eprintln!("{} {:?} v={:?} score {:?}", w.layout, w.command, w.ego_velocity, r);
-    let d = crate::render::Drawing { title: w.layout.into(), scene: Some(&w.scene), plan: Some(&p.poses), ..Default::default() };
+    let d = crate::render::Drawing {
+        title: w.layout.into(),
+        scene: Some(&w.scene),
+        plan: Some(&p.poses),
+        ..Default::default()
+    };
     std::fs::write("/tmp/seed.png", crate::render::png(&d).unwrap()).unwrap();
     let g = GroundMap::new(&w);
     for (i, m) in MOUNTS.iter().enumerate() {

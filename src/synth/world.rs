@@ -120,7 +120,10 @@ impl Path {
     /// A straight path from `a` along heading `h` for `len` metres.
     fn straight(a: [f64; 2], h: f64, len: f64) -> Self {
         let n = (len / STEP).round() as usize;
-        Self { poses: (0..=n).map(|i| [a[0] + i as f64 * STEP * h.cos(), a[1] + i as f64 * STEP * h.sin(), h]).collect(), s0: 0.0 }
+        Self {
+            poses: (0..=n).map(|i| [a[0] + i as f64 * STEP * h.cos(), a[1] + i as f64 * STEP * h.sin(), h]).collect(),
+            s0: 0.0,
+        }
     }
 
     fn len(&self) -> f64 {
@@ -247,8 +250,7 @@ impl MapBuilder {
         let (outer_r, outer_l) = (r.right_edge() - SHOULDER, r.left_edge() + if r.back > 0 { SHOULDER } else { 0.0 });
         self.surfaces.push((Surface::Road, r.path.strip(r.sa, r.sb, outer_r, outer_l)));
         if walkways {
-            for (d0, d1) in [(outer_r - WALKWAY_WIDTH, outer_r), (outer_l, outer_l + WALKWAY_WIDTH)]
-            {
+            for (d0, d1) in [(outer_r - WALKWAY_WIDTH, outer_r), (outer_l, outer_l + WALKWAY_WIDTH)] {
                 let ring = r.path.strip(r.sa, r.sb, d0, d1);
                 self.polygons.push(MapPolygon {
                     token: format!("{}_walk{}", r.name, self.polygons.len()),
@@ -265,10 +267,18 @@ impl MapBuilder {
             }
         }
         for i in 1..r.fwd {
-            self.markings.push(Marking { points: r.path.line(r.sa, r.sb, -(i as f64) * LANE_WIDTH), yellow: false, dashed: true });
+            self.markings.push(Marking {
+                points: r.path.line(r.sa, r.sb, -(i as f64) * LANE_WIDTH),
+                yellow: false,
+                dashed: true,
+            });
         }
         for i in 1..r.back {
-            self.markings.push(Marking { points: r.path.line(r.sa, r.sb, i as f64 * LANE_WIDTH), yellow: false, dashed: true });
+            self.markings.push(Marking {
+                points: r.path.line(r.sa, r.sb, i as f64 * LANE_WIDTH),
+                yellow: false,
+                dashed: true,
+            });
         }
         for d in [r.right_edge() + 0.2, r.left_edge() - 0.2] {
             self.markings.push(Marking { points: r.path.line(r.sa, r.sb, d), yellow: false, dashed: false });
@@ -293,8 +303,16 @@ struct Mover {
     rgb: [u8; 3],
 }
 
-const VEHICLE_COLOURS: [[u8; 3]; 8] =
-    [[200, 30, 30], [30, 60, 160], [230, 230, 230], [25, 25, 25], [120, 120, 125], [200, 170, 40], [40, 120, 60], [150, 80, 30]];
+const VEHICLE_COLOURS: [[u8; 3]; 8] = [
+    [200, 30, 30],
+    [30, 60, 160],
+    [230, 230, 230],
+    [25, 25, 25],
+    [120, 120, 125],
+    [200, 170, 40],
+    [40, 120, 60],
+    [150, 80, 30],
+];
 
 /// A generated scene from `seed`.
 pub fn generate(seed: u64) -> World {
@@ -325,7 +343,10 @@ pub fn generate(seed: u64) -> World {
         mb.road(&road, rng.uniform() < 0.8);
         paths.push(p);
         let ego_d = road.lane_offset(true, ego_lane);
-        route_path = Path { poses: (0..paths[0].poses.len()).map(|i| paths[0].at(paths[0].s0 + i as f64 * STEP, ego_d)).collect(), s0: paths[0].s0 };
+        route_path = Path {
+            poses: (0..paths[0].poses.len()).map(|i| paths[0].at(paths[0].s0 + i as f64 * STEP, ego_d)).collect(),
+            s0: paths[0].s0,
+        };
         route_lanes = mb.lane_tokens("main", true, ego_lane);
         layout = if curved { "curve" } else { "straight" };
         command = command_of(&route_path);
@@ -352,26 +373,40 @@ pub fn generate(seed: u64) -> World {
         let r_near = Road { name: "main".into(), fwd, back, sa: -40.0, sb: xc - half_x, path: main.clone() };
         let r_far = Road { name: "main_far".into(), fwd, back, sa: xc + half_x, sb: 160.0, path: main.clone() };
         // Along `cross` the arc length is y + 0 (s = y), so the crossing arms end at the main road's edges.
-        let c_lo = Road { name: "cross_s".into(), fwd: cross_fwd, back: cross_back, sa: -100.0, sb: y_lo, path: cross.clone() };
-        let c_hi = Road { name: "cross_n".into(), fwd: cross_fwd, back: cross_back, sa: y_hi, sb: 100.0, path: cross.clone() };
+        let c_lo = Road {
+            name: "cross_s".into(),
+            fwd: cross_fwd,
+            back: cross_back,
+            sa: -100.0,
+            sb: y_lo,
+            path: cross.clone(),
+        };
+        let c_hi =
+            Road { name: "cross_n".into(), fwd: cross_fwd, back: cross_back, sa: y_hi, sb: 100.0, path: cross.clone() };
         for r in [&r_near, &r_far, &c_lo, &c_hi] {
             mb.road(r, walk);
         }
         let square = vec![[xc - half_x, y_lo], [xc + half_x, y_lo], [xc + half_x, y_hi], [xc - half_x, y_hi]];
-        mb.polygons.push(MapPolygon { token: "junction".into(), layer: MapLayer::Intersection, exterior: square.clone() });
+        mb.polygons.push(MapPolygon {
+            token: "junction".into(),
+            layer: MapLayer::Intersection,
+            exterior: square.clone(),
+        });
         mb.surfaces.push((Surface::Road, square));
         paths.push(main.clone());
         paths.push(cross.clone());
         let entry = [xc - half_x, 0.0];
         let turn = rng.below(3); // 0 left, 1 straight, 2 right
-        let mut poses: Vec<Pose> = (0..=(((entry[0] + 40.0) / STEP) as usize)).map(|i| [-40.0 + i as f64 * STEP, 0.0, 0.0]).collect();
+        let mut poses: Vec<Pose> =
+            (0..=(((entry[0] + 40.0) / STEP) as usize)).map(|i| [-40.0 + i as f64 * STEP, 0.0, 0.0]).collect();
         let mut lanes = mb.lane_tokens("main", true, ego_lane);
         let (exit, exit_h, after): ([f64; 2], f64, Vec<Pose>);
         match turn {
             1 => {
                 exit = [xc + half_x, 0.0];
                 exit_h = 0.0;
-                after = (0..=((160.0 - exit[0]) / STEP) as usize).map(|i| [exit[0] + i as f64 * STEP, 0.0, 0.0]).collect();
+                after =
+                    (0..=((160.0 - exit[0]) / STEP) as usize).map(|i| [exit[0] + i as f64 * STEP, 0.0, 0.0]).collect();
                 lanes.extend(mb.lane_tokens("main_far", true, ego_lane));
             }
             0 => {
@@ -379,7 +414,8 @@ pub fn generate(seed: u64) -> World {
                 let x = xc + LANE_WIDTH / 2.0;
                 exit = [x, y_hi];
                 exit_h = FRAC_PI_2;
-                after = (0..=((100.0 - y_hi) / STEP) as usize).map(|i| [x, y_hi + i as f64 * STEP, FRAC_PI_2]).collect();
+                after =
+                    (0..=((100.0 - y_hi) / STEP) as usize).map(|i| [x, y_hi + i as f64 * STEP, FRAC_PI_2]).collect();
                 lanes.extend(mb.lane_tokens("cross_n", true, 0));
             }
             _ => {
@@ -387,12 +423,17 @@ pub fn generate(seed: u64) -> World {
                 let x = xc - (cross_back as f64 - 0.5) * LANE_WIDTH;
                 exit = [x, y_lo];
                 exit_h = -FRAC_PI_2;
-                after = (0..=((y_lo + 100.0) / STEP) as usize).map(|i| [x, y_lo - i as f64 * STEP, -FRAC_PI_2]).collect();
+                after =
+                    (0..=((y_lo + 100.0) / STEP) as usize).map(|i| [x, y_lo - i as f64 * STEP, -FRAC_PI_2]).collect();
                 lanes.extend(mb.lane_tokens("cross_s", false, cross_back - 1));
             }
         }
         let conn = hermite(entry, 0.0, exit, exit_h);
-        mb.polygons.push(MapPolygon { token: "connector".into(), layer: MapLayer::LaneConnector, exterior: tube(&conn, LANE_WIDTH / 2.0) });
+        mb.polygons.push(MapPolygon {
+            token: "connector".into(),
+            layer: MapLayer::LaneConnector,
+            exterior: tube(&conn, LANE_WIDTH / 2.0),
+        });
         lanes.push("connector".into());
         poses.extend(conn.iter().skip(1));
         poses.extend(after.iter().skip(1));
@@ -403,7 +444,11 @@ pub fn generate(seed: u64) -> World {
     }
 
     // The ego: standstill in one scene in ten, otherwise up to the limit.
-    let v_ego = if rng.uniform() < 0.1 { 0.0 } else { (limit * (0.3 + 0.8 * rng.uniform())).min(curve_speed.unwrap_or(f64::INFINITY)) };
+    let v_ego = if rng.uniform() < 0.1 {
+        0.0
+    } else {
+        (limit * (0.3 + 0.8 * rng.uniform())).min(curve_speed.unwrap_or(f64::INFINITY))
+    };
     let kappa0 = wrap(route_path.at(1.0, 0.0)[2] - route_path.at(-1.0, 0.0)[2]) / 2.0;
     let ego_velocity = [v_ego, 0.0];
     let ego_acceleration = [0.6 * (rng.uniform() - 0.5), v_ego * v_ego * kappa0];
@@ -425,7 +470,11 @@ pub fn generate(seed: u64) -> World {
                     // Keep the ego's own spot free.
                     if !(on_ego_lane && (-12.0..8.0).contains(&s)) && rng.uniform() < 0.55 {
                         let truck = rng.uniform() < 0.12;
-                        let size = if truck { [9.0, 2.5, 3.2] } else { [4.4 + 0.8 * rng.uniform(), 1.85 + 0.2 * rng.uniform(), 1.5 + 0.3 * rng.uniform()] };
+                        let size = if truck {
+                            [9.0, 2.5, 3.2]
+                        } else {
+                            [4.4 + 0.8 * rng.uniform(), 1.85 + 0.2 * rng.uniform(), 1.5 + 0.3 * rng.uniform()]
+                        };
                         let stopped = rng.uniform() < 0.2;
                         let v = if stopped { 0.0 } else { limit * (0.5 + 0.6 * rng.uniform()) };
                         movers.push(Mover {
@@ -482,7 +531,14 @@ pub fn generate(seed: u64) -> World {
                 Some(AgentKeyframe { x: p[0], y: p[1], heading: h, vx: v * h.cos(), vy: v * h.sin() })
             })
             .collect();
-        extra.push(Agent { token: "crossing".into(), agent_type: AgentType::Pedestrian, length: 0.6, width: 0.6, height: 1.7, keyframes: kfs });
+        extra.push(Agent {
+            token: "crossing".into(),
+            agent_type: AgentType::Pedestrian,
+            length: 0.6,
+            width: 0.6,
+            height: 1.7,
+            keyframes: kfs,
+        });
     }
     if rng.uniform() < 0.3 {
         // Cones along the right edge ahead.
@@ -493,7 +549,14 @@ pub fn generate(seed: u64) -> World {
             }
             let p = main.at(s0 + 3.0 * k as f64, edge_r + 0.25);
             let kf = Some(AgentKeyframe { x: p[0], y: p[1], heading: p[2], vx: 0.0, vy: 0.0 });
-            extra.push(Agent { token: format!("cone{k}"), agent_type: AgentType::TrafficCone, length: 0.4, width: 0.4, height: 0.7, keyframes: vec![kf; AGENT_KEYFRAMES] });
+            extra.push(Agent {
+                token: format!("cone{k}"),
+                agent_type: AgentType::TrafficCone,
+                length: 0.4,
+                width: 0.4,
+                height: 0.7,
+                keyframes: vec![kf; AGENT_KEYFRAMES],
+            });
         }
     }
     if rng.uniform() < 0.6 {
@@ -503,7 +566,14 @@ pub fn generate(seed: u64) -> World {
             if rng.uniform() < 0.5 && free(s - 2.5, 5.0) {
                 let p = main.at(s, edge_r - 1.05);
                 let kf = Some(AgentKeyframe { x: p[0], y: p[1], heading: p[2], vx: 0.0, vy: 0.0 });
-                extra.push(Agent { token: format!("parked{}", extra.len()), agent_type: AgentType::Vehicle, length: 4.6, width: 1.9, height: 1.6, keyframes: vec![kf; AGENT_KEYFRAMES] });
+                extra.push(Agent {
+                    token: format!("parked{}", extra.len()),
+                    agent_type: AgentType::Vehicle,
+                    length: 4.6,
+                    width: 1.9,
+                    height: 1.6,
+                    keyframes: vec![kf; AGENT_KEYFRAMES],
+                });
             }
             s += 7.0 + 6.0 * rng.uniform();
         }
@@ -522,7 +592,15 @@ pub fn generate(seed: u64) -> World {
                 }
                 let p = main.at(s + len / 2.0, d_edge + side * depth / 2.0);
                 let grey = 120 + (rng.below(100) as u8);
-                solids_extra.push(Solid { x: p[0], y: p[1], heading: p[2], length: len, width: depth, height: 4.0 + 12.0 * rng.uniform(), rgb: [grey, grey - 10, grey - 25] });
+                solids_extra.push(Solid {
+                    x: p[0],
+                    y: p[1],
+                    heading: p[2],
+                    length: len,
+                    width: depth,
+                    height: 4.0 + 12.0 * rng.uniform(),
+                    rgb: [grey, grey - 10, grey - 25],
+                });
                 s += len + 2.0 + 6.0 * rng.uniform();
             }
         }
@@ -533,7 +611,15 @@ pub fn generate(seed: u64) -> World {
         .iter()
         .filter_map(|(a, rgb)| {
             let k = a.keyframes.first().copied().flatten()?;
-            Some(Solid { x: k.x, y: k.y, heading: k.heading, length: a.length, width: a.width, height: a.height, rgb: *rgb })
+            Some(Solid {
+                x: k.x,
+                y: k.y,
+                heading: k.heading,
+                length: a.length,
+                width: a.width,
+                height: a.height,
+                rgb: *rgb,
+            })
         })
         .collect();
     solids.extend(solids_extra);
@@ -551,7 +637,11 @@ pub fn generate(seed: u64) -> World {
     let polygons = mb
         .polygons
         .iter()
-        .map(|p| MapPolygon { token: p.token.clone(), layer: p.layer, exterior: p.exterior.iter().map(|&q| to_g(q)).collect() })
+        .map(|p| MapPolygon {
+            token: p.token.clone(),
+            layer: p.layer,
+            exterior: p.exterior.iter().map(|&q| to_g(q)).collect(),
+        })
         .collect();
     let agents = agents_local
         .into_iter()
@@ -559,7 +649,8 @@ pub fn generate(seed: u64) -> World {
             for k in a.keyframes.iter_mut().flatten() {
                 let q = pose_g([k.x, k.y, k.heading]);
                 let (s, c) = g[2].sin_cos();
-                *k = AgentKeyframe { x: q[0], y: q[1], heading: q[2], vx: k.vx * c - k.vy * s, vy: k.vx * s + k.vy * c };
+                *k =
+                    AgentKeyframe { x: q[0], y: q[1], heading: q[2], vx: k.vx * c - k.vy * s, vy: k.vx * s + k.vy * c };
             }
             a
         })
@@ -644,7 +735,12 @@ fn simulate(movers: &[Mover], paths: &[Path], _n: usize, extra: Vec<Agent>) -> V
         let m = &movers[i];
         let leader = order.iter().copied().filter(|&j| j != i && tracks[j].is_some()).find(|&j| {
             let o = &movers[j];
-            o.kind == AgentType::Vehicle && m.kind == AgentType::Vehicle && o.path_idx == m.path_idx && (o.d - m.d).abs() < 0.5 && o.dir == m.dir && (o.s - m.s) * m.dir > 0.0
+            o.kind == AgentType::Vehicle
+                && m.kind == AgentType::Vehicle
+                && o.path_idx == m.path_idx
+                && (o.d - m.d).abs() < 0.5
+                && o.dir == m.dir
+                && (o.s - m.s) * m.dir > 0.0
         });
         let mut s = m.s;
         let mut v = m.v;
@@ -678,7 +774,14 @@ fn simulate(movers: &[Mover], paths: &[Path], _n: usize, extra: Vec<Agent>) -> V
             })
             .collect();
         out.push((
-            Agent { token: format!("agent{i}"), agent_type: m.kind, length: m.size[0], width: m.size[1], height: m.size[2], keyframes: kfs },
+            Agent {
+                token: format!("agent{i}"),
+                agent_type: m.kind,
+                length: m.size[0],
+                width: m.size[1],
+                height: m.size[2],
+                keyframes: kfs,
+            },
             m.rgb,
         ));
     }

@@ -152,5 +152,3 @@ fn loss_falls_checkpoints_serve_and_resume_is_the_same_run() {
     assert!(tiny_skia::Pixmap::decode_png(&png).is_ok());
     let _ = DType::F32;
 }
-
-
