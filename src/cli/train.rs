@@ -107,7 +107,7 @@ pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
             if r.step == r.steps {
                 eprintln!();
             }
-        } else if r.step == r.steps || r.step % (r.steps / 10).max(1) == 0 {
+        } else if r.step == r.steps || r.step.is_multiple_of((r.steps / 10).max(1)) {
             eprintln!("{line}");
         }
     };

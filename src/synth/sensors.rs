@@ -186,10 +186,11 @@ impl Prepared {
 fn first_hit(boxes: &[Prepared], o: [f64; 3], d: [f64; 3], t_max: f64) -> Option<(usize, f64, [f64; 3])> {
     let mut best: Option<(usize, f64, [f64; 3])> = None;
     for (i, b) in boxes.iter().enumerate() {
-        if let Some((t, n)) = b.hit(o, d) {
-            if t < t_max && best.is_none_or(|x| t < x.1) {
-                best = Some((i, t, n));
-            }
+        if let Some((t, n)) = b.hit(o, d)
+            && t < t_max
+            && best.is_none_or(|x| t < x.1)
+        {
+            best = Some((i, t, n));
         }
     }
     best

@@ -81,7 +81,7 @@ fn navsim_cases_render_and_their_command_follows_the_route() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/pdms/cases");
     let mut n = 0;
     for e in std::fs::read_dir(&dir).unwrap().flatten().take(3) {
-        let c = crate::pdm::case::load_case(&e.path()).unwrap();
+        let c = crate::pdm::case::load_case(e.path()).unwrap();
         let w = world_from_scene(&c.scene);
         assert!(!w.surfaces.is_empty());
         let s = sensors::sensor_scene(&w, 80);
@@ -100,30 +100,4 @@ fn navsim_cases_render_and_their_command_follows_the_route() {
     assert_eq!(command_from_route(&left), DrivingCommand::Left);
     let straight: Vec<Pose> = (0..60).map(|i| [i as f64, 0.0, 0.0]).collect();
     assert_eq!(command_from_route(&straight), DrivingCommand::Straight);
-}
-
-#[test]
-#[ignore]
-fn debug_render_seed() {
-    let seed: u64 = std::env::var("SEED").unwrap().parse().unwrap();
-    let w = generate(seed);
-    let p = crate::pdm::closed::plan(&w.scene).unwrap();
-    let r = crate::pdm::score(&w.scene, &crate::scene::context::Trajectory { poses: p.poses.clone() }).unwrap();
-    eprintln!("{} {:?} v={:?} score {:?}", w.layout, w.command, w.ego_velocity, r);
-    let d = crate::render::Drawing {
-        title: w.layout.into(),
-        scene: Some(&w.scene),
-        plan: Some(&p.poses),
-        ..Default::default()
-    };
-    std::fs::write("/tmp/seed.png", crate::render::png(&d).unwrap()).unwrap();
-    let g = GroundMap::new(&w);
-    for (i, m) in MOUNTS.iter().enumerate() {
-        let img = camera_rgb(&w, &g, m, 480, 270);
-        let mut pm = tiny_skia::Pixmap::new(480, 270).unwrap();
-        for (k, px) in pm.pixels_mut().iter_mut().enumerate() {
-            *px = tiny_skia::PremultipliedColorU8::from_rgba(img[k * 3], img[k * 3 + 1], img[k * 3 + 2], 255).unwrap();
-        }
-        pm.save_png(format!("/tmp/cam{i}.png")).unwrap();
-    }
 }
