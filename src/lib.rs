@@ -13,6 +13,7 @@ pub mod kernels;
 pub mod model;
 pub mod pdm;
 pub mod planner;
+pub mod prng;
 pub mod render;
 pub mod scene;
 pub mod serve;

@@ -22,54 +22,7 @@ use crate::model::{BatchNormMode, DramaModel};
 /// (and `_transfuser_model.` for a checkpoint saved from the agent).
 pub const CHECKPOINT_PREFIXES: &[&str] = &["agent._transfuser_model.", "_transfuser_model."];
 
-// ---------------------------------------------------------------------------------------------
-// Deterministic PRNG (SplitMix64 + Box-Muller): tiny, version-proof, same stream on every host.
-
-/// A small deterministic generator: SplitMix64 with Box-Muller normals.
-#[derive(Clone, Debug)]
-pub struct Prng {
-    state: u64,
-    spare: Option<f64>,
-}
-
-impl Prng {
-    /// New generator from a seed.
-    pub fn new(seed: u64) -> Self {
-        Self { state: seed, spare: None }
-    }
-
-    /// The generator's position: `Prng::new(p.state())` continues p's uniform stream.
-    pub fn state(&self) -> u64 {
-        self.state
-    }
-
-    /// Next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-
-    /// Standard normal.
-    pub fn normal(&mut self) -> f64 {
-        if let Some(s) = self.spare.take() {
-            return s;
-        }
-        let u1 = 1.0 - self.uniform(); // (0, 1]
-        let u2 = self.uniform();
-        let r = (-2.0 * u1.ln()).sqrt();
-        let t = 2.0 * std::f64::consts::PI * u2;
-        self.spare = Some(r * t.sin());
-        r * t.cos()
-    }
-}
+pub use crate::prng::Prng;
 
 fn fnv1a(s: &str) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;

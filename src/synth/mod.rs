@@ -11,39 +11,12 @@ use crate::scene::context::{AgentType, MapLayer, Pose, ScoringScene};
 use crate::scene::sensors::DrivingCommand;
 use world::{Marking, Solid, Surface, World};
 
-/// A small deterministic generator (SplitMix64), the same stream on every host.
-#[derive(Debug, Clone)]
-pub struct Rng(u64);
+/// The scenes' generator: the project's [`Prng`](crate::prng::Prng) with a seed of its own.
+pub type Rng = crate::prng::Prng;
 
-impl Rng {
-    /// From a seed.
-    pub fn new(seed: u64) -> Self {
-        Self(seed ^ 0x5eed_5eed_5eed_5eed)
-    }
-
-    /// Next 64 bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-
-    /// Uniform in 0..n (0 when n is 0).
-    pub fn below(&mut self, n: usize) -> usize {
-        if n == 0 { 0 } else { (self.next_u64() % n as u64) as usize }
-    }
-
-    /// One of `items` (which must not be empty).
-    pub fn pick<'a, T>(&mut self, items: &'a [T]) -> &'a T {
-        &items[self.below(items.len())]
-    }
+/// The generator of scene `seed`.
+fn scene_rng(seed: u64) -> Rng {
+    Rng::new(seed ^ 0x5eed_5eed_5eed_5eed)
 }
 
 fn wrap(a: f64) -> f64 {

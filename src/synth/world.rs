@@ -8,7 +8,7 @@
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
-use super::Rng;
+use super::scene_rng;
 use crate::scene::context::{
     AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, MapLayer, MapPolygon, Pose, Route, ScoringScene,
 };
@@ -316,7 +316,7 @@ const VEHICLE_COLOURS: [[u8; 3]; 8] = [
 
 /// A generated scene from `seed`.
 pub fn generate(seed: u64) -> World {
-    let mut rng = Rng::new(seed);
+    let mut rng = scene_rng(seed);
     let limit = *rng.pick(&[8.9, 11.2, 13.4, 15.6, 17.9]);
     let fwd = 1 + rng.below(3);
     let back = rng.below(3);
