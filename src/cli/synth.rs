@@ -195,14 +195,7 @@ fn dataset_scene(scene_seed: u64, opts: &DatasetOptions, out: &Path) -> anyhow::
         candle_core::Tensor::from_vec(feats.lidar, (feats.lidar_channels, full.lidar_height, full.lidar_width), &dev)?;
     let status = candle_core::Tensor::new(&feats.status, &dev)?;
     let name = format!("s{}_{:07}", opts.seed, scene_seed % 1_000_000);
-    data::write_sample(
-        &out.join(format!("{name}{}", data::SAMPLE_SUFFIX)),
-        &cam,
-        &lid,
-        &status,
-        &targets,
-        (tc.bev_height, tc.bev_width),
-    )?;
+    data::write_sample(&out.join(format!("{name}{}", data::SAMPLE_SUFFIX)), &cam, &lid, &status, &targets, &tc)?;
     let scoring = convert::scoring_to_pb(&w.scene);
     let (ego, cameras, lidar) = convert::sensors_to_pb(&sensors);
     let req = pb::PlanRequest {

@@ -44,6 +44,7 @@ use observation::occupancy::DrivableMap;
 use path::PdmPath;
 use scoring::ProposalScore;
 
+pub use util::principal_value;
 pub use validate::validate;
 
 /// The ego timestamp assumed for sampling (µs); see [`simulation::resample::CASE_START_TIME_US`].

@@ -5,8 +5,7 @@
 pub mod sensors;
 pub mod world;
 
-use std::f64::consts::PI;
-
+use crate::pdm::principal_value as wrap;
 use crate::scene::context::{AgentType, MapLayer, Pose, ScoringScene};
 use crate::scene::sensors::DrivingCommand;
 use world::{Marking, Solid, Surface, World};
@@ -17,10 +16,6 @@ pub type Rng = crate::prng::Prng;
 /// The generator of scene `seed`.
 fn scene_rng(seed: u64) -> Rng {
     Rng::new(seed ^ 0x5eed_5eed_5eed_5eed)
-}
-
-fn wrap(a: f64) -> f64 {
-    (a + PI).rem_euclid(2.0 * PI) - PI
 }
 
 /// The driving command a route implies: left or right when its heading turns by more than 30° within the

@@ -9,6 +9,7 @@
 use std::f64::consts::{FRAC_PI_2, PI};
 
 use super::scene_rng;
+use crate::pdm::principal_value as wrap;
 use crate::scene::context::{
     AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, MapLayer, MapPolygon, Pose, Route, ScoringScene,
 };
@@ -159,10 +160,6 @@ impl Path {
     fn end(&self) -> f64 {
         self.s0 + self.len()
     }
-}
-
-fn wrap(a: f64) -> f64 {
-    (a + PI).rem_euclid(2.0 * PI) - PI
 }
 
 /// One road: a divider path with `fwd` lanes on its right (driving along the path) and `back` lanes on its
@@ -455,7 +452,6 @@ pub fn generate(seed: u64) -> World {
 
     // Traffic on the main road's lanes (both directions) and, at junctions, on the crossing road.
     let mut movers: Vec<Mover> = Vec::new();
-    let n_paths = paths.len();
     for (pi, path) in paths.iter().enumerate() {
         let (nf, nb) = if pi == 0 { (fwd, back) } else { (2, 2) };
         for (forward, n) in [(true, nf), (false, nb)] {
@@ -606,7 +602,7 @@ pub fn generate(seed: u64) -> World {
         }
     }
 
-    let agents_local = simulate(&movers, &paths, n_paths, extra);
+    let agents_local = simulate(&movers, &paths, extra);
     let mut solids: Vec<Solid> = agents_local
         .iter()
         .filter_map(|(a, rgb)| {
@@ -725,7 +721,7 @@ fn tube(path: &[Pose], half: f64) -> Vec<[f64; 2]> {
 
 /// Keyframes for the movers: each follows its path at its speed, slowing behind the one ahead in its lane
 /// (a gap of at least 2 m plus one second), sampled at 2 Hz from a 10 Hz integration.
-fn simulate(movers: &[Mover], paths: &[Path], _n: usize, extra: Vec<Agent>) -> Vec<(Agent, [u8; 3])> {
+fn simulate(movers: &[Mover], paths: &[Path], extra: Vec<Agent>) -> Vec<(Agent, [u8; 3])> {
     let mut out = Vec::new();
     // Leaders first within a lane: sort by progress along the driving direction, descending.
     let mut order: Vec<usize> = (0..movers.len()).collect();

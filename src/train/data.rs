@@ -12,7 +12,7 @@ use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 
 use crate::scene::context::ScoringScene;
-use crate::train::targets::{SceneTargets, Targets, read_safetensors};
+use crate::train::targets::{SceneTargets, TargetConfig, Targets, read_safetensors};
 
 /// Suffix of a sample file.
 pub const SAMPLE_SUFFIX: &str = ".sample.safetensors";
@@ -41,23 +41,16 @@ pub fn sample_files(dir: &Path) -> Result<Vec<PathBuf>> {
 }
 
 /// Writes one sample: the three input tensors (`camera` `[C,H,W]`, `lidar` `[C,H,W]`, `status` `[8]`, f32)
-/// and the scene's targets.
+/// and the scene's targets, made with `cfg`.
 pub fn write_sample(
     path: &Path,
     camera: &Tensor,
     lidar: &Tensor,
     status: &Tensor,
     targets: &SceneTargets,
-    bev_size: (usize, usize),
+    cfg: &TargetConfig,
 ) -> Result<()> {
-    let cfg = crate::train::TargetConfig {
-        bev_height: bev_size.0,
-        bev_width: bev_size.1,
-        pixel_size: 0.0,
-        num_boxes: targets.agent_states.len(),
-        box_range: 0.0,
-    };
-    let t = Targets::stack(std::slice::from_ref(targets), &cfg, &Device::Cpu)?;
+    let t = Targets::stack(std::slice::from_ref(targets), cfg, &Device::Cpu)?;
     let mut m: HashMap<String, Tensor> = HashMap::new();
     m.insert("camera_feature".into(), camera.unsqueeze(0)?);
     m.insert("lidar_feature".into(), lidar.unsqueeze(0)?);

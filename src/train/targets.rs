@@ -9,6 +9,7 @@ use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 
 use crate::model::ModelConfig;
+use crate::pdm::closed::to_ego_frame;
 use crate::scene::context::{AgentType, MapLayer, Pose, ScoringScene};
 use crate::train::raster::Mask;
 
@@ -76,15 +77,6 @@ pub struct SceneTargets {
     pub bev_semantic_map: Vec<u8>,
 }
 
-/// `convert_absolute_to_relative_se2_array` of one pose.
-fn to_local(origin: Pose, p: Pose) -> Pose {
-    let (s, c) = (-origin[2]).sin_cos();
-    let (dx, dy) = (p[0] - origin[0], p[1] - origin[1]);
-    let mut h = p[2] - origin[2];
-    h = (h + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
-    [dx * c - dy * s, dx * s + dy * c, h]
-}
-
 /// Builds the targets of a scene whose expert drove `expert` (8 ego-frame poses).
 pub fn scene_targets(scene: &ScoringScene, expert: &[Pose], cfg: &TargetConfig) -> SceneTargets {
     let e = &scene.ego;
@@ -98,7 +90,7 @@ pub fn scene_targets(scene: &ScoringScene, expert: &[Pose], cfg: &TargetConfig) 
         .filter(|a| a.agent_type == AgentType::Vehicle)
         .filter_map(|a| {
             let k = a.keyframes.first().copied().flatten()?;
-            let l = to_local(origin, [k.x, k.y, k.heading]);
+            let l = to_ego_frame(origin, [k.x, k.y, k.heading]);
             let r = cfg.box_range;
             ((-r..=r).contains(&l[0]) && (-r..=r).contains(&l[1])).then_some([l[0], l[1], l[2], a.length, a.width])
         })
@@ -121,7 +113,7 @@ pub fn scene_targets(scene: &ScoringScene, expert: &[Pose], cfg: &TargetConfig) 
 fn bev_semantic_map(scene: &ScoringScene, origin: Pose, cfg: &TargetConfig) -> Vec<u8> {
     let (h, w) = (cfg.bev_height, cfg.bev_width);
     let pixel = |x: f64, y: f64| -> [i64; 2] {
-        let l = to_local(origin, [x, y, 0.0]);
+        let l = to_ego_frame(origin, [x, y, 0.0]);
         [(l[0] / cfg.pixel_size).trunc() as i64, (l[1] / cfg.pixel_size + w as f64 / 2.0).trunc() as i64]
     };
     let ring = |pts: &[[f64; 2]]| -> Vec<[i64; 2]> { pts.iter().map(|p| pixel(p[0], p[1])).collect() };

@@ -45,7 +45,7 @@ fn samples(dir: &Path, cfg: &ModelConfig, n: usize) -> Vec<Sample> {
                     .unwrap();
             let status = Tensor::new(&[0f32, 1.0, 0.0, 0.0, speed as f32, 0.0, 0.0, 0.0], &dev).unwrap();
             let path = dir.join(format!("s{i:03}{SAMPLE_SUFFIX}"));
-            write_sample(&path, &cam, &lid, &status, &t, cfg.bev_semantic_size()).unwrap();
+            write_sample(&path, &cam, &lid, &status, &t, &tc).unwrap();
             Sample { path, scoring: Some(scene.clone()) }
         })
         .collect()

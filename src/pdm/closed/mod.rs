@@ -165,8 +165,8 @@ fn parallel(path: &[Pose], offset: f64) -> Vec<Pose> {
         .collect()
 }
 
-/// `convert_absolute_to_relative_se2_array` of one pose.
-fn to_ego_frame(origin: Pose, p: Pose) -> Pose {
+/// `convert_absolute_to_relative_se2_array` of one pose: `p` in the frame of `origin`.
+pub fn to_ego_frame(origin: Pose, p: Pose) -> Pose {
     let theta = -origin[2];
     let (c, s) = (theta.cos(), theta.sin());
     let dx = p[0] - origin[0];
