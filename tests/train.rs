@@ -197,3 +197,101 @@ fn synth_train_resume_loss_and_eval_through_the_binary() {
     assert_eq!(e["scenes"], 3);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The target rasteriser equals OpenCV 4.9 (the version NAVSIM pins) pixel for pixel (`cv2.fillPoly` and
+/// `cv2.polylines` with thickness 2, as NAVSIM's target builder calls them), on random convex and non-convex
+/// polygons, closed rings with the repeated first vertex that shapely writes, small, degenerate and far-off
+/// shapes and random polylines, many partly outside a 64 × 48 mask.
+#[test]
+fn target_raster_equals_opencv() {
+    use drama::train::raster::Mask;
+    let py = common::python();
+    let has_cv2_4_9 = std::process::Command::new(&py)
+        .args(["-c", "import sys, numpy, cv2; sys.exit(0 if cv2.__version__.startswith('4.9.') else 1)"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    let ok = common::tools_present(
+        "DRAMA_REQUIRE_PYTHON_GRPC",
+        &[(has_cv2_4_9, "opencv-python-headless==4.9.0.80 (with numpy<2) for DRAMA_PYTHON")],
+    );
+    if !ok {
+        return;
+    }
+    let (w, h) = (64usize, 48usize);
+    let mut rng = Prng::new(11);
+    let mut coord = |lo: f64, hi: f64| (lo + (hi - lo) * rng.uniform()).floor() as i64;
+    let mut shapes: Vec<(&str, Vec<[i64; 2]>)> = Vec::new();
+    for i in 0..600 {
+        let n = 2 + i % 7;
+        let pts: Vec<[i64; 2]> = match i % 6 {
+            // Random vertices around and across the mask.
+            0..=2 => (0..n).map(|_| [coord(-20.0, 84.0), coord(-20.0, 68.0)]).collect(),
+            // Convex: a jittered regular polygon, as boxes and lane polygons mostly are.
+            3 => {
+                let (cx, cy, r) = (coord(-10.0, 74.0) as f64, coord(-10.0, 58.0) as f64, 2.0 + coord(0.0, 30.0) as f64);
+                (0..n.max(3))
+                    .map(|k| {
+                        let a = k as f64 / n.max(3) as f64 * std::f64::consts::TAU;
+                        [(cx + r * a.cos()).round() as i64, (cy + r * a.sin()).round() as i64]
+                    })
+                    .collect()
+            }
+            // Small shapes, where rounding decides every pixel.
+            4 => {
+                let (x, y) = (coord(0.0, 64.0), coord(0.0, 48.0));
+                (0..n).map(|_| [x + coord(-3.0, 4.0), y + coord(-3.0, 4.0)]).collect()
+            }
+            // Far off in one direction, crossing the mask.
+            _ => (0..n).map(|_| [coord(-3000.0, 3000.0), coord(-2000.0, 2000.0)]).collect(),
+        };
+        let mut ring = pts.clone();
+        if i % 2 == 0 {
+            ring.push(ring[0]);
+        }
+        shapes.push(("fill", ring));
+        shapes.push(("polyline", pts));
+    }
+    let job = serde_json::json!({
+        "width": w,
+        "height": h,
+        "shapes": shapes.iter().map(|(k, p)| serde_json::json!({"kind": k, "pts": p})).collect::<Vec<_>>(),
+    });
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tools/reference/opencv_raster.py");
+    let mut child = std::process::Command::new(&py)
+        .arg(script)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    use std::io::Write as _;
+    child.stdin.take().unwrap().write_all(&serde_json::to_vec(&job).unwrap()).unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let reply: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let masks = reply["masks"].as_array().unwrap();
+    let mut bad = Vec::new();
+    for ((kind, pts), want) in shapes.iter().zip(masks) {
+        let mut m = Mask::new(w, h);
+        if *kind == "fill" {
+            m.fill_poly(pts);
+        } else {
+            m.polyline2(pts);
+        }
+        let got: Vec<u64> = m.data.iter().enumerate().filter(|(_, v)| **v != 0).map(|(i, _)| i as u64).collect();
+        let want: Vec<u64> = want.as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+        if got != want {
+            let extra = got.iter().filter(|i| !want.contains(i)).count();
+            let missing = want.iter().filter(|i| !got.contains(i)).count();
+            bad.push(format!("{kind} {pts:?}: {extra} extra, {missing} missing of {}", want.len()));
+        }
+    }
+    assert!(
+        bad.is_empty(),
+        "OpenCV {} differs on {} of {} shapes:\n{}",
+        reply["opencv"],
+        bad.len(),
+        shapes.len(),
+        bad.join("\n")
+    );
+}
