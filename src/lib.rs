@@ -10,6 +10,7 @@ pub mod cli;
 pub mod config;
 pub mod features;
 pub mod kernels;
+pub mod malloc;
 pub mod model;
 pub mod pdm;
 pub mod planner;

@@ -844,6 +844,8 @@ fn loadgen(
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Before any worker thread starts: freed tensors stay in the process for the next pass.
+    drama::malloc::keep_freed_memory();
     let result = match cli.command {
         Command::Serve(cfg) => serve(cfg).map(|()| ExitCode::SUCCESS),
         Command::Plan { scene: SceneSource { request, navsim_case, planner }, cfg } => {
