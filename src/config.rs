@@ -20,16 +20,17 @@ pub struct ServeConfig {
     #[arg(long, env = "DRAMA_DEFAULT_PLANNER", default_value = "")]
     pub default_planner: String,
 
-    /// Model variant to serve (transfuser, t-msc, t-mf, t-fsd, t-mt, drama, drama-msc), or `none`.
-    #[arg(long, env = "DRAMA_MODEL_VARIANT", default_value = "drama")]
+    /// Model variant to serve: `drama-mini` (shipped: a small DRAMA trained on synthetic scenes, compiled into
+    /// the binary), or a full-size transfuser, t-msc, t-mf, t-fsd, t-mt, drama, drama-msc; or `none`.
+    #[arg(long, env = "DRAMA_MODEL_VARIANT", default_value = "drama-mini")]
     pub model_variant: String,
 
     /// A model config as JSON (see `drama model info`), instead of the variant's full-size config.
     #[arg(long, env = "DRAMA_MODEL_CONFIG")]
     pub model_config: Option<std::path::PathBuf>,
 
-    /// Weights: safetensors, or an official PyTorch / Lightning checkpoint. Without it the model starts from
-    /// the seeded initialisation (deterministic, untrained).
+    /// Weights: safetensors, or an official PyTorch / Lightning checkpoint. Without it a shipped variant runs its
+    /// trained weights and any other starts from the seeded initialisation (deterministic, untrained).
     #[arg(long, env = "DRAMA_WEIGHTS")]
     pub weights: Option<std::path::PathBuf>,
 

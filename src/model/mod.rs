@@ -28,6 +28,7 @@ pub mod msc;
 pub mod nhwc;
 pub mod resnet;
 pub mod rng;
+pub mod shipped;
 pub mod weights;
 
 use std::{sync::Arc, time::Instant};

@@ -3,13 +3,15 @@
 
 use std::{path::Path, sync::Arc};
 
+use anyhow::Context as _;
+
 use candle_core::{Device, Tensor};
 use sha2::{Digest, Sha256};
 
 use super::{ModelDescription, PlanError, PlanInput, Planner, PlannerInfo, PlannerNeeds};
 use crate::{
     features::{CAMERA_HEIGHT, CAMERA_WIDTH, LIDAR_SIZE, STATUS_LEN},
-    model::{BatchNormMode, ConvBackend, DramaModel, ModelConfig, Precision, weights},
+    model::{BatchNormMode, ConvBackend, DramaModel, ModelConfig, Precision, shipped::ShippedModel, weights},
     scene::{
         context::{PLAN_POSES, Trajectory},
         sensors::{DrivingCommand, EgoStatus},
@@ -37,19 +39,8 @@ impl ModelPlanner {
     /// checkpoint), or from the seeded initialisation when none is given. BatchNorm is folded for inference and the
     /// trunks are set up as `runtime` asks.
     pub fn load(cfg: ModelConfig, weights_path: Option<&Path>, seed: u64, runtime: Runtime) -> anyhow::Result<Self> {
-        anyhow::ensure!(
-            (cfg.camera_height, cfg.camera_width, cfg.lidar_height, cfg.lidar_width)
-                == (CAMERA_HEIGHT, CAMERA_WIDTH, LIDAR_SIZE, LIDAR_SIZE),
-            "the model config expects camera {}x{} and LiDAR {}x{}, but NAVSIM's features are {CAMERA_HEIGHT}x\
-             {CAMERA_WIDTH} and {LIDAR_SIZE}x{LIDAR_SIZE}",
-            cfg.camera_height,
-            cfg.camera_width,
-            cfg.lidar_height,
-            cfg.lidar_width
-        );
-        anyhow::ensure!(matches!(cfg.lidar_channels, 1 | 2), "lidar_channels must be 1, or 2 with the ground plane");
+        check_inputs(&cfg)?;
         let device = Device::Cpu;
-        let parameters = weights::parameter_count(&cfg)?;
         let (model, weights_source, weights_sha256) = match weights_path {
             Some(path) => {
                 let loaded = weights::load(&cfg, path, &device)?;
@@ -62,6 +53,38 @@ impl ModelPlanner {
                 (model, format!("seeded-init:{seed}"), sha)
             }
         };
+        Self::finish(cfg, model, weights_source, weights_sha256, String::new(), runtime)
+    }
+
+    /// Builds the planner for a model compiled into the binary (`models/`), with its trained weights; the
+    /// description carries its card's training note.
+    pub fn shipped(shipped: &'static ShippedModel, runtime: Runtime) -> anyhow::Result<Self> {
+        let cfg = shipped.config()?;
+        check_inputs(&cfg)?;
+        let card = shipped.card()?;
+        let sha = shipped.sha256();
+        anyhow::ensure!(
+            sha == card.sha256,
+            "the embedded models/{}.safetensors hashes to {sha}, but its card says {}",
+            shipped.name,
+            card.sha256
+        );
+        let device = Device::Cpu;
+        let tensors = shipped.tensors(&device)?;
+        let model = weights::model_from_tensors(&cfg, &tensors, BatchNormMode::Folded, &device)
+            .with_context(|| format!("loading the shipped model {}", shipped.name))?;
+        Self::finish(cfg, model, shipped.source(), sha, card.training, runtime)
+    }
+
+    fn finish(
+        cfg: ModelConfig,
+        model: DramaModel,
+        weights_source: String,
+        weights_sha256: String,
+        training: String,
+        runtime: Runtime,
+    ) -> anyhow::Result<Self> {
+        let parameters = weights::parameter_count(&cfg)?;
         let model = model.with_conv_backend(runtime.conv_backend, runtime.precision)?;
         let rt = model.trunk_runtime();
         tracing::info!(conv_backend = %rt.conv_backend, precision = %rt.precision, kernel = rt.isa, "model trunks");
@@ -74,8 +97,9 @@ impl ModelPlanner {
             precision: rt.precision.to_string(),
             conv_backend: rt.conv_backend.to_string(),
             kernel: rt.isa.to_string(),
+            training,
         };
-        Ok(Self { model: Arc::new(model), desc, device })
+        Ok(Self { model: Arc::new(model), desc, device: Device::Cpu })
     }
 
     /// The model configuration.
@@ -130,6 +154,22 @@ impl ModelPlanner {
             })
             .collect()
     }
+}
+
+/// The network must read NAVSIM's feature sizes, and a LiDAR raster of one or two channels.
+fn check_inputs(cfg: &ModelConfig) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        (cfg.camera_height, cfg.camera_width, cfg.lidar_height, cfg.lidar_width)
+            == (CAMERA_HEIGHT, CAMERA_WIDTH, LIDAR_SIZE, LIDAR_SIZE),
+        "the model config expects camera {}x{} and LiDAR {}x{}, but NAVSIM's features are {CAMERA_HEIGHT}x\
+         {CAMERA_WIDTH} and {LIDAR_SIZE}x{LIDAR_SIZE}",
+        cfg.camera_height,
+        cfg.camera_width,
+        cfg.lidar_height,
+        cfg.lidar_width
+    );
+    anyhow::ensure!(matches!(cfg.lidar_channels, 1 | 2), "lidar_channels must be 1, or 2 with the ground plane");
+    Ok(())
 }
 
 /// SHA-256 over the tensors sorted by name (name, shape, little-endian values), the checksum of weights

@@ -43,6 +43,8 @@ pub struct ModelDescription {
     pub conv_backend: String,
     /// Kernel instruction set of the trunks (`amx`, `avx512`, `portable`, `candle`).
     pub kernel: String,
+    /// How the weights were trained, for a shipped model (its card's note); empty otherwise.
+    pub training: String,
 }
 
 /// What a planner says about itself.
@@ -156,18 +158,26 @@ impl Planners {
         let mut planners = Self::builtin();
         let mut default = "constant-velocity".to_string();
         if cfg.model_variant != "none" {
-            let model_cfg = match &cfg.model_config {
-                Some(path) => {
-                    let text = std::fs::read_to_string(path)
-                        .map_err(|e| anyhow::anyhow!("--model-config {}: {e}", path.display()))?;
-                    serde_json::from_str(&text)
-                        .map_err(|e| anyhow::anyhow!("--model-config {}: {e}", path.display()))?
-                }
-                None => crate::model::ModelConfig::variant(&cfg.model_variant)?,
-            };
-            let started = std::time::Instant::now();
             let runtime = drama::Runtime { conv_backend: cfg.conv_backend, precision: cfg.precision };
-            let model = drama::ModelPlanner::load(model_cfg, cfg.weights.as_deref(), cfg.seed, runtime)?;
+            let started = std::time::Instant::now();
+            // A shipped variant (models/) brings its config, and its trained weights unless others are given.
+            let shipped = crate::model::shipped::find(&cfg.model_variant);
+            let model = match (&cfg.model_config, &cfg.weights, shipped) {
+                (None, None, Some(m)) => drama::ModelPlanner::shipped(m, runtime)?,
+                _ => {
+                    let model_cfg = match (&cfg.model_config, shipped) {
+                        (Some(path), _) => {
+                            let text = std::fs::read_to_string(path)
+                                .map_err(|e| anyhow::anyhow!("--model-config {}: {e}", path.display()))?;
+                            serde_json::from_str(&text)
+                                .map_err(|e| anyhow::anyhow!("--model-config {}: {e}", path.display()))?
+                        }
+                        (None, Some(m)) => m.config()?,
+                        (None, None) => crate::model::ModelConfig::variant(&cfg.model_variant)?,
+                    };
+                    drama::ModelPlanner::load(model_cfg, cfg.weights.as_deref(), cfg.seed, runtime)?
+                }
+            };
             let info = model.info();
             tracing::info!(
                 planner = %info.name,

@@ -289,6 +289,7 @@ impl Service {
             precision: model.precision,
             conv_backend: model.conv_backend,
             kernel: model.kernel,
+            training: model.training,
         }
     }
 
