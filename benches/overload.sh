@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Overload soak on loopback: a default server (the example request, default deadline and queue) is measured
+# Overload soak on loopback: a server with the default deadline and queue, serving the full-size DRAMA network
+# (MODEL_VARIANT=drama-mini for the shipped default model), with the example request, is measured
 # at capacity (closed loop, 2 clients), then offered FACTOR times that, open loop, for DURATION_S seconds,
 # over gRPC and REST at once, with one in INVALID_EVERY requests malformed (an ego velocity of 1e39, finite in
 # f64 but not in f32). Prints one JSON object: capacity, goodput and its ratio to capacity, answers by code
@@ -26,7 +27,7 @@ req["scene"]["ego"]["velocity"]["x"] = 1e39
 json.dump(req, open(sys.argv[1], "w"))
 EOF
 
-"$BIN" serve --precision "$PRECISION" --http-addr 127.0.0.1:18580 --grpc-addr 127.0.0.1:18551 --drain-grace-ms 0 \
+"$BIN" serve --model-variant "${MODEL_VARIANT:-drama}" --precision "$PRECISION" --http-addr 127.0.0.1:18580 --grpc-addr 127.0.0.1:18551 --drain-grace-ms 0 \
   >"$WORK/server.log" 2>&1 &
 pid=$!
 for _ in $(seq 1 600); do "$BIN" healthcheck --url http://127.0.0.1:18580/readyz 2>/dev/null && break; sleep 0.5; done
