@@ -6,13 +6,7 @@ mod common;
 
 use drama::api::pb;
 
-const BIN: &str = env!("CARGO_BIN_EXE_drama");
-
-fn drama(args: &[&str]) -> serde_json::Value {
-    let out = std::process::Command::new(BIN).args(args).output().unwrap();
-    assert!(out.status.success(), "drama {args:?}: {}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
-}
+use common::drama_json as drama;
 
 /// The defaults serve the shipped model, and GetModelInfo / `GET /v1/models` say what it is and how it was
 /// trained, with the checksum of the committed file.

@@ -167,3 +167,10 @@ pub fn grpc_fields(status: &tonic::Status) -> Vec<String> {
         .map(|b| b.field_violations.into_iter().map(|v| v.field).collect())
         .unwrap_or_default()
 }
+
+/// Runs the `drama` binary with `args`, asserts it succeeded and parses its standard output as JSON.
+pub fn drama_json(args: &[&str]) -> serde_json::Value {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_drama")).args(args).output().unwrap();
+    assert!(out.status.success(), "drama {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
+}
