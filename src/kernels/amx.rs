@@ -1,4 +1,5 @@
-//! AMX tile kernels (Sapphire Rapids and later): the bf16 block GEMM on `tdpbf16ps`.
+//! AMX tile kernels (Sapphire Rapids and later): the bf16 block GEMM on `tdpbf16ps`, and the
+//! f32 block on operands split into bf16 pairs (three tile products per pair of tiles).
 //!
 //! Safety argument, in one place:
 //! * The tile instructions are executed only when `super::caps().amx_bf16` is true: CPUID
@@ -11,7 +12,8 @@
 //!   switches and signals).
 //! * Memory: `BlockA::check` (in the caller) proved that each of the 16 rows × 64 bytes that a
 //!   tile load reads lies inside the input slice, and the caller checked that the panel holds
-//!   `taps·k·32` values. The tile store writes 4 tiles of 16 rows × 64 bytes into `acc`, which
+//!   `taps·k·32` values (`2·taps·k·32` for the split kernel, whose rows are `2·k` long: the
+//!   check covers both parts). The tile store writes 4 tiles of 16 rows × 64 bytes into `acc`, which
 //!   is exactly 32 × 32 f32. The tile registers are not known to the compiler, which never uses
 //!   them, so the `asm!` blocks need not declare them.
 
@@ -117,7 +119,79 @@ pub(super) fn bf16_block(a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut [f32; M
                 );
             }
         }
-        let c = acc.as_mut_ptr();
+        store_acc(acc);
+    }
+}
+
+/// One split block ([`super::split_block`]): tiles 0-3 accumulate as in [`bf16_block`]; per
+/// 32-long chunk of K, tiles 4-5 hold the high parts of the two A halves and 6-7 the high panel
+/// tiles (4 products), then 6-7 the low panel tiles (hi·lo), then 4-5 the low A parts and 6-7
+/// the high panel tiles again (lo·hi): 12 tile products on 10 tile loads.
+pub(super) fn split_block(a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut [f32; MB * NB]) {
+    ensure_configured();
+    let lda_bytes = a.lda * 2;
+    let kc_n = a.k / K_ALIGN;
+    let ap = a.a.as_ptr();
+    let bp = panel.as_ptr();
+    // SAFETY: see the module comment: feature and permission checked, tile configuration
+    // loaded on this thread, every address below bounds-checked by the caller (`a.k` past a
+    // row's start is its low part, inside the checked `2·k`).
+    unsafe {
+        asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
+        for (t, &off) in a.taps.iter().enumerate() {
+            let a0 = ap.add(a.base[0] + off);
+            let a1 = ap.add(a.base[1] + off);
+            for kc in 0..kc_n {
+                let b = bp.add((t * kc_n + kc) * 4 * 512);
+                asm!(
+                    "tileloadd tmm4, [{a0} + {lda}*1]",
+                    "tileloadd tmm5, [{a1} + {lda}*1]",
+                    "tileloadd tmm6, [{bh0} + {s64}*1]",
+                    "tileloadd tmm7, [{bh1} + {s64}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    "tileloadd tmm6, [{bl0} + {s64}*1]",
+                    "tileloadd tmm7, [{bl1} + {s64}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    "tileloadd tmm4, [{l0} + {lda}*1]",
+                    "tileloadd tmm5, [{l1} + {lda}*1]",
+                    "tileloadd tmm6, [{bh0} + {s64}*1]",
+                    "tileloadd tmm7, [{bh1} + {s64}*1]",
+                    "tdpbf16ps tmm0, tmm4, tmm6",
+                    "tdpbf16ps tmm1, tmm4, tmm7",
+                    "tdpbf16ps tmm2, tmm5, tmm6",
+                    "tdpbf16ps tmm3, tmm5, tmm7",
+                    a0 = in(reg) a0.add(kc * K_ALIGN),
+                    a1 = in(reg) a1.add(kc * K_ALIGN),
+                    l0 = in(reg) a0.add(a.k + kc * K_ALIGN),
+                    l1 = in(reg) a1.add(a.k + kc * K_ALIGN),
+                    lda = in(reg) lda_bytes,
+                    bh0 = in(reg) b,
+                    bh1 = in(reg) b.add(512),
+                    bl0 = in(reg) b.add(2 * 512),
+                    bl1 = in(reg) b.add(3 * 512),
+                    s64 = in(reg) 64usize,
+                    options(nostack, readonly),
+                );
+            }
+        }
+        store_acc(acc);
+    }
+}
+
+/// Stores tiles 0-3 into the 32 × 32 f32 block `acc`.
+///
+/// Safety: AMX usable with the tiles configured on this thread (module comment).
+unsafe fn store_acc(acc: &mut [f32; MB * NB]) {
+    let c = acc.as_mut_ptr();
+    // SAFETY: the four 16 × 16 f32 tiles land at rows 0/16 and columns 0/16 of the 32 × 32
+    // block, 128 bytes (NB f32) per row: all inside `acc`.
+    unsafe {
         asm!(
             "tilestored [{c0} + {s}*1], tmm0",
             "tilestored [{c1} + {s}*1], tmm1",

@@ -1,5 +1,5 @@
 //! AVX-512 kernels: the f32 block GEMM, the bf16 block GEMM on AVX-512 BF16, and the AVX-512
-//! builds of plain-Rust loops (epilogues, the SSM scan, SiLU).
+//! builds of plain-Rust loops (epilogues, the f32 → bf16-pair split, the SSM scan, SiLU).
 //!
 //! Safety: every function here is only reached through the safe entry points of `super`, which
 //! run it only when `caps()` reports the features it is compiled for (AVX-512F/BW/VL, and
@@ -155,6 +155,16 @@ fn epilogue_f32_avx512(acc: &[f32], bias: &[f32], res: Option<&[f32]>, relu: boo
 #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
 fn epilogue_bf16_avx512(acc: &[f32], bias: &[f32], res: Option<&[Bf16]>, relu: bool, out: &mut [Bf16]) {
     portable::epilogue_bf16_body(acc, bias, res, relu, out)
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn split_f32_avx512(src: &[f32], run: usize, dst: &mut [Bf16]) {
+    portable::split_f32_body(src, run, dst)
+}
+
+pub(super) fn split_f32(src: &[f32], run: usize, dst: &mut [Bf16]) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { split_f32_avx512(src, run, dst) }
 }
 
 pub(super) fn epilogue_f32(acc: &[f32], bias: &[f32], res: Option<&[f32]>, relu: bool, out: &mut [f32]) {

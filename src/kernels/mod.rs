@@ -10,6 +10,10 @@
 //! * [`Isa::Avx512Bf16`]: the same bf16 blocks on AVX-512 BF16 dot products (`vdpbf16ps`), for
 //!   CPUs with AVX-512 BF16 but no AMX (Cooper Lake, Zen 4), in [`avx512`].
 //! * [`Isa::Avx512`]: f32 with AVX-512 FMAs, in [`avx512`].
+//! * [`Isa::AmxBf16x3`]: f32 on AMX tiles, each operand split into two bf16 parts
+//!   (`x = hi + lo + O(2⁻¹⁸·x)`) and the three significant products `hi·hi + hi·lo + lo·hi`
+//!   accumulated in f32 (the 3xTF32 idea of GPU libraries), in [`amx`]: about 16 significant
+//!   bits per product, 3× the bf16 work, and still past the FMA peak on AMX.
 //! * [`Isa::Portable`]: plain Rust for both element types: the fallback on CPUs without
 //!   AVX-512 and the reference the other two are tested against.
 //!
@@ -52,6 +56,8 @@ pub enum Isa {
     Avx512Bf16,
     /// AMX tiles (`amx-tile` + `amx-bf16`) on bf16, accumulating in f32.
     Amx,
+    /// AMX tiles on f32 operands split into bf16 pairs ([`split_block`]).
+    AmxBf16x3,
 }
 
 impl Isa {
@@ -62,6 +68,7 @@ impl Isa {
             Isa::Avx512 => "avx512",
             Isa::Avx512Bf16 => "avx512-bf16",
             Isa::Amx => "amx",
+            Isa::AmxBf16x3 => "amx-bf16x3",
         }
     }
 }
@@ -98,9 +105,22 @@ pub fn caps() -> CpuCaps {
     })
 }
 
-/// The kernel the f32 path uses on this CPU.
+/// The kernel the f32 path uses on this CPU: the split-bf16 AMX kernel where AMX runs, else
+/// AVX-512 FMAs, else plain Rust. `DRAMA_FP32_KERNEL=avx512` keeps fp32 on the FMAs (to bisect,
+/// or where the split's ~16 significant bits per product are not enough).
 pub fn f32_isa() -> Isa {
-    if caps().avx512 { Isa::Avx512 } else { Isa::Portable }
+    static CHOICE: OnceLock<Isa> = OnceLock::new();
+    *CHOICE.get_or_init(|| {
+        let c = caps();
+        let fma_only = std::env::var("DRAMA_FP32_KERNEL").is_ok_and(|v| v == "avx512");
+        if c.amx_bf16 && !fma_only {
+            Isa::AmxBf16x3
+        } else if c.avx512 {
+            Isa::Avx512
+        } else {
+            Isa::Portable
+        }
+    })
 }
 
 /// The bf16 kernel to use on this CPU: AMX; else AVX-512 BF16 when it beats the f32 kernel here;
@@ -181,11 +201,12 @@ pub struct BlockA<'a, T> {
 impl<T> BlockA<'_, T> {
     /// Panics unless every element the block reads lies inside `a` (the kernels' safety
     /// precondition; a failure is a bug in the caller, never a property of client input).
-    fn check(&self, k_align: usize) {
+    /// Each row is `parts · k` long (two parts for the split kernel).
+    fn check(&self, k_align: usize, parts: usize) {
         assert!(self.k > 0 && self.k.is_multiple_of(k_align), "block k = {} is not a multiple of {k_align}", self.k);
         for &b in &self.base {
             for &t in self.taps {
-                let end = b + t + (HALF - 1) * self.lda + self.k;
+                let end = b + t + (HALF - 1) * self.lda + parts * self.k;
                 assert!(end <= self.a.len(), "block reads to {end}, past the input's {} elements", self.a.len());
             }
         }
@@ -241,11 +262,12 @@ pub fn pack_bf16(w: &[f32], taps: usize, k: usize, n: usize) -> Vec<Bf16> {
 
 /// `acc[i·32 + j] = Σ_t Σ_k A_t[i][k] · panel[t][k][j]` for one f32 block ([`pack_f32`] layout).
 pub fn f32_block(isa: Isa, a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; MB * NB]) {
-    a.check(1);
+    a.check(1, 1);
     assert!(panel.len() >= panel_len(a.taps.len(), a.k), "f32 panel too short");
     match isa {
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 if caps().avx512 => avx512::f32_block(a, panel, acc),
+        // A caller holding the split ISA but plain f32 operands still gets the FMA kernel.
+        Isa::Avx512 | Isa::AmxBf16x3 if caps().avx512 => avx512::f32_block(a, panel, acc),
         _ => portable::f32_block(a, panel, acc),
     }
 }
@@ -254,7 +276,7 @@ pub fn f32_block(isa: Isa, a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; M
 /// [`Isa::Avx512Bf16`] or [`Isa::Portable`] (the reference, which reads the same packed panels);
 /// an ISA the CPU lacks runs the reference.
 pub fn bf16_block(isa: Isa, a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut [f32; MB * NB]) {
-    a.check(K_ALIGN);
+    a.check(K_ALIGN, 1);
     assert!(panel.len() >= panel_len(a.taps.len(), a.k), "bf16 panel too short");
     match isa {
         #[cfg(target_arch = "x86_64")]
@@ -262,6 +284,76 @@ pub fn bf16_block(isa: Isa, a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut [f32
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512Bf16 if caps().avx512_bf16 => avx512::bf16_block(a, panel, acc),
         _ => portable::bf16_block(a, panel, acc),
+    }
+}
+
+/// Number of elements of one split panel ([`pack_split`]): two bf16 parts per weight.
+pub fn split_panel_len(taps: usize, k: usize) -> usize {
+    2 * panel_len(taps, k)
+}
+
+/// Packs f32 weights `w[t][k][n]` for [`split_block`]: each weight becomes `hi = bf16(w)` and
+/// `lo = bf16(w − hi)`; for each block of 32 output channels, each tap and each 32-long chunk of
+/// `k`, four VNNI tiles as [`pack_bf16`] lays them out: `hi` channels 0-15, `hi` 16-31, `lo` 0-15,
+/// `lo` 16-31.
+pub fn pack_split(w: &[f32], taps: usize, k: usize, n: usize) -> Vec<Bf16> {
+    assert!(n.is_multiple_of(NB) && k.is_multiple_of(K_ALIGN) && w.len() == taps * k * n, "pack_split: bad shape");
+    let mut out = Vec::with_capacity(2 * w.len());
+    for nb in 0..n / NB {
+        for t in 0..taps {
+            for kc in 0..k / K_ALIGN {
+                for part in 0..2 {
+                    for half in 0..2 {
+                        for r in 0..K_ALIGN / 2 {
+                            for c in 0..16 {
+                                for p in 0..2 {
+                                    let kk = kc * K_ALIGN + 2 * r + p;
+                                    let v = w[(t * k + kk) * n + nb * NB + half * 16 + c];
+                                    let (hi, lo) = split_one(v);
+                                    out.push(if part == 0 { hi } else { lo });
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// `(hi, lo)` with `hi = bf16(v)` and `lo = bf16(v − hi)` (both round to nearest even), so that
+/// `|v − hi − lo| ≤ 2⁻¹⁸·|v|` (`v − hi` is exact in f32).
+#[inline(always)]
+pub fn split_one(v: f32) -> (Bf16, Bf16) {
+    let hi = Bf16::from_f32(v);
+    (hi, Bf16::from_f32(v - hi.to_f32()))
+}
+
+/// Splits `src` run by run for [`split_block`]: each run of `run` values becomes its `run` high
+/// parts followed by its `run` low parts (`dst` is twice as long as `src`). The AVX-512 build of
+/// the same loop runs when the CPU has it.
+pub fn split_f32(src: &[f32], run: usize, dst: &mut [Bf16]) {
+    assert!(run > 0 && src.len().is_multiple_of(run) && dst.len() == 2 * src.len(), "split_f32: bad lengths");
+    #[cfg(target_arch = "x86_64")]
+    if caps().avx512 {
+        return avx512::split_f32(src, run, dst);
+    }
+    portable::split_f32(src, run, dst)
+}
+
+/// The f32 block on split operands: `acc[i·32 + j] = Σ_t Σ_k (hi·hi + hi·lo + lo·hi)` of
+/// `A_t[i][k]` and `panel[t][k][j]`, where every A row is its `k` high parts followed by its `k`
+/// low parts ([`split_f32`]) and the panel is [`pack_split`]'s. About 16 significant bits per
+/// product (the dropped `lo·lo` and the split's remainder are ≤ 2⁻¹⁶ of it). `isa` is
+/// [`Isa::AmxBf16x3`] or [`Isa::Portable`] (the reference on the same operands).
+pub fn split_block(isa: Isa, a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut [f32; MB * NB]) {
+    a.check(K_ALIGN, 2);
+    assert!(panel.len() >= split_panel_len(a.taps.len(), a.k), "split panel too short");
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::AmxBf16x3 if caps().amx_bf16 => amx::split_block(a, panel, acc),
+        _ => portable::split_block(a, panel, acc),
     }
 }
 

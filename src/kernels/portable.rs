@@ -46,6 +46,50 @@ pub(super) fn bf16_block(a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut [f32; M
     }
 }
 
+/// Reference split block ([`super::split_block`]): the three products of each pair of parts,
+/// in f32.
+pub(super) fn split_block(a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut [f32; MB * NB]) {
+    acc.fill(0.0);
+    let kc_n = a.k / K_ALIGN;
+    for (t, &off) in a.taps.iter().enumerate() {
+        for i in 0..MB {
+            let row = a.base[i / HALF] + off + (i % HALF) * a.lda;
+            for kc in 0..kc_n {
+                let tiles = &panel[(t * kc_n + kc) * 4 * 512..][..4 * 512];
+                for half in 0..2 {
+                    let (th, tl) = (&tiles[half * 512..][..512], &tiles[(2 + half) * 512..][..512]);
+                    for r in 0..K_ALIGN / 2 {
+                        let kk = row + kc * K_ALIGN + 2 * r;
+                        let (h0, h1) = (a.a[kk].to_f32(), a.a[kk + 1].to_f32());
+                        let (l0, l1) = (a.a[kk + a.k].to_f32(), a.a[kk + a.k + 1].to_f32());
+                        for c in 0..16 {
+                            let (wh0, wh1) = (th[(r * 16 + c) * 2].to_f32(), th[(r * 16 + c) * 2 + 1].to_f32());
+                            let (wl0, wl1) = (tl[(r * 16 + c) * 2].to_f32(), tl[(r * 16 + c) * 2 + 1].to_f32());
+                            acc[i * NB + half * 16 + c] +=
+                                (h0 * wh0 + h1 * wh1) + (h0 * wl0 + h1 * wl1) + (l0 * wh0 + l1 * wh1);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The split loop body (see [`super::split_f32`]), shared by the plain and the AVX-512 build.
+#[inline(always)]
+pub(super) fn split_f32_body(src: &[f32], run: usize, dst: &mut [Bf16]) {
+    for (s, d) in src.chunks_exact(run).zip(dst.chunks_exact_mut(2 * run)) {
+        let (hi, lo) = d.split_at_mut(run);
+        for ((&v, h), l) in s.iter().zip(hi).zip(lo) {
+            (*h, *l) = super::split_one(v);
+        }
+    }
+}
+
+pub(super) fn split_f32(src: &[f32], run: usize, dst: &mut [Bf16]) {
+    split_f32_body(src, run, dst)
+}
+
 /// The epilogue body, shared by the plain build and the AVX-512 build (`#[inline(always)]` so
 /// that it is compiled once per target-feature set it is inlined into).
 #[inline(always)]

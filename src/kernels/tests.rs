@@ -193,3 +193,56 @@ fn out_of_bounds_blocks_are_refused() {
     let mut acc = [0f32; MB * NB];
     f32_block(f32_isa(), &BlockA { a: &a, base: [0, 50], lda: 4, taps: &taps, k: 32 }, &panel, &mut acc);
 }
+
+#[test]
+#[should_panic(expected = "past the input")]
+fn split_blocks_check_the_low_parts_too() {
+    // 16 rows of 32 high parts fit (15·32 + 32 = 512 elements), their low parts do not.
+    let a = vec![Bf16::default(); 520];
+    let taps = [0usize];
+    let panel = vec![Bf16::default(); split_panel_len(1, 32)];
+    let mut acc = [0f32; MB * NB];
+    split_block(Isa::AmxBf16x3, &BlockA { a: &a, base: [0, 0], lda: 32, taps: &taps, k: 32 }, &panel, &mut acc);
+}
+
+#[test]
+fn split_kernel_keeps_fp32_accuracy() {
+    if !caps().amx_bf16 {
+        eprintln!("no AMX bf16 on this CPU or kernel: only the portable split kernel is exercised");
+    }
+    for (k, lda, taps) in cases() {
+        let n = 64;
+        // Pixels of `k` values, so that the split copy keeps each row's parts together.
+        let len = (taps.iter().max().unwrap() + 40 * lda + k + 64).div_ceil(k) * k;
+        let a = values(len, 11);
+        let w = values(taps.len() * k * n, 12);
+        let mut sa = vec![Bf16::default(); 2 * len];
+        split_f32(&a, k, &mut sa);
+        let mut plain = vec![Bf16::default(); 2 * len];
+        portable::split_f32(&a, k, &mut plain);
+        assert_eq!(sa, plain, "AVX-512 and plain splits differ");
+        let pf = pack_f32(&w, taps.len(), k, n);
+        let ps = pack_split(&w, taps.len(), k, n);
+        let base = [lda, 2 * lda + 16 * lda];
+        let blk = BlockA { a: &a, base, lda, taps: &taps, k };
+        let taps2: Vec<usize> = taps.iter().map(|t| 2 * t).collect();
+        let sblk = BlockA { a: &sa, base: [2 * base[0], 2 * base[1]], lda: 2 * lda, taps: &taps2, k };
+        for nb in 0..n / NB {
+            let mut want = [0f32; MB * NB];
+            let mut reference = [0f32; MB * NB];
+            let mut got = [0f32; MB * NB];
+            portable::f32_block(&blk, &pf[nb * panel_len(taps.len(), k)..], &mut want);
+            let panel = &ps[nb * split_panel_len(taps.len(), k)..];
+            portable::split_block(&sblk, panel, &mut reference);
+            split_block(Isa::AmxBf16x3, &sblk, panel, &mut got);
+            assert!(
+                max_rel(&got, &reference) < 1e-6,
+                "k={k} lda={lda}: AMX vs reference {}",
+                max_rel(&got, &reference)
+            );
+            // Against the f32 products: about 16 significant bits per product, far from bf16's 8.
+            let e = max_rel(&reference, &want);
+            assert!(e < 2e-5, "k={k} lda={lda}: split vs f32 {e}");
+        }
+    }
+}

@@ -240,36 +240,46 @@ pub fn trunks(
 pub fn kernels(iterations: usize) -> Result<serde_json::Value> {
     use crate::kernels::{self as k, Bf16, BlockA, Isa, MB, NB};
     let caps = k::caps();
-    let mut isas = vec![(Isa::Portable, false), (Isa::Portable, true)];
+    // (kernel, operand element): "f32", "bf16", or "split" (f32 as bf16 pairs, three products).
+    let mut isas = vec![(Isa::Portable, "f32"), (Isa::Portable, "bf16")];
     if caps.avx512 {
-        isas.push((Isa::Avx512, false));
+        isas.push((Isa::Avx512, "f32"));
     }
     if caps.avx512_bf16 {
-        isas.push((Isa::Avx512Bf16, true));
+        isas.push((Isa::Avx512Bf16, "bf16"));
     }
     if caps.amx_bf16 {
-        isas.push((Isa::Amx, true));
+        isas.push((Isa::Amx, "bf16"));
+        isas.push((Isa::AmxBf16x3, "split"));
     }
     let mut rows = Vec::new();
     for c in [64usize, 128, 256, 512] {
         let wp = 66;
         let taps: Vec<usize> = (0..9).map(|t| ((t / 3) * wp + t % 3) * c).collect();
+        let taps2: Vec<usize> = taps.iter().map(|t| 2 * t).collect();
         let len = taps[8] + 32 * c + c;
         let mut rng = Prng::new(c as u64);
         let af: Vec<f32> = (0..len).map(|_| rng.uniform() as f32 - 0.5).collect();
         let ab: Vec<Bf16> = af.iter().map(|&v| Bf16::from_f32(v)).collect();
+        let mut asplit = vec![Bf16::default(); 2 * len];
+        k::split_f32(&af, c, &mut asplit);
         let w: Vec<f32> = (0..9 * c * NB).map(|_| rng.uniform() as f32 - 0.5).collect();
-        let (pf, pb) = (k::pack_f32(&w, 9, c, NB), k::pack_bf16(&w, 9, c, NB));
+        let (pf, pb, ps) = (k::pack_f32(&w, 9, c, NB), k::pack_bf16(&w, 9, c, NB), k::pack_split(&w, 9, c, NB));
         let mut acc = [0f32; MB * NB];
-        for &(isa, bf16) in &isas {
+        for &(isa, element) in &isas {
             // The portable kernels are slow: fewer runs.
             let n = if isa == Isa::Portable { (iterations / 50).max(1) } else { iterations.max(1) };
-            let mut run = || {
-                if bf16 {
+            let mut run = || match element {
+                "bf16" => {
                     k::bf16_block(isa, &BlockA { a: &ab, base: [0, 16 * c], lda: c, taps: &taps, k: c }, &pb, &mut acc)
-                } else {
-                    k::f32_block(isa, &BlockA { a: &af, base: [0, 16 * c], lda: c, taps: &taps, k: c }, &pf, &mut acc)
                 }
+                "split" => k::split_block(
+                    isa,
+                    &BlockA { a: &asplit, base: [0, 32 * c], lda: 2 * c, taps: &taps2, k: c },
+                    &ps,
+                    &mut acc,
+                ),
+                _ => k::f32_block(isa, &BlockA { a: &af, base: [0, 16 * c], lda: c, taps: &taps, k: c }, &pf, &mut acc),
             };
             run();
             let t0 = Instant::now();
@@ -280,7 +290,7 @@ pub fn kernels(iterations: usize) -> Result<serde_json::Value> {
             let flops = (n * MB * NB * 9 * c * 2) as f64;
             rows.push(json!({
                 "isa": isa.name(),
-                "element": if bf16 { "bf16" } else { "f32" },
+                "element": element,
                 "in_channels": c,
                 "blocks": n,
                 "gflop_per_s": flops / s / 1e9,

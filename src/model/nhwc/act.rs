@@ -44,6 +44,13 @@ impl<T: Copy + Default> AlignedBuf<T> {
         Self { vec, off, len }
     }
 
+    /// An aligned copy of `v`.
+    pub fn from_slice(v: &[T]) -> Self {
+        let mut b = Self::zeroed(v.len());
+        b.as_mut_slice().copy_from_slice(v);
+        b
+    }
+
     /// The aligned elements.
     pub fn as_slice(&self) -> &[T] {
         &self.vec[self.off..self.off + self.len]

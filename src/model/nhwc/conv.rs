@@ -1,9 +1,30 @@
 //! A convolution with BatchNorm folded in and weights packed once, run as shifted-GEMM blocks.
 
+use std::cell::RefCell;
 use std::sync::Arc;
 
-use super::{Act, ActPool, AlignedBuf, Elem, padded_channels};
-use crate::kernels::{self, BlockA, HALF, Isa, K_ALIGN, MB, NB};
+use rayon::prelude::*;
+
+use super::{Act, ActPool, AlignedBuf, Elem, Precision, padded_channels};
+use crate::kernels::{self, Bf16, BlockA, HALF, Isa, K_ALIGN, MB, NB};
+
+/// Packed weights in the layout of the kernel they were packed for.
+#[derive(Debug)]
+enum Panels<T> {
+    /// `T` panels for [`Elem::block`].
+    Native(AlignedBuf<T>),
+    /// bf16 pairs for [`kernels::split_block`] (fp32 on [`Isa::AmxBf16x3`]).
+    Split(AlignedBuf<Bf16>),
+}
+
+thread_local! {
+    /// The split (bf16-pair) copy of the current layer's input, reused across layers and
+    /// requests by the thread that runs them.
+    static SPLIT_INPUT: RefCell<AlignedBuf<Bf16>> = RefCell::new(AlignedBuf::default());
+}
+
+/// Pixels per parallel chunk of the input split.
+const SPLIT_CHUNK_PIXELS: usize = 256;
 
 /// How the rows of the A operand are found.
 #[derive(Clone, Debug)]
@@ -28,14 +49,15 @@ pub struct PackedConv<T> {
     pad: usize,
     rows: Rows,
     taps: usize,
-    /// `cout_s / 32` panels, each `taps × kdim × 32` values in the kernel's layout.
-    panels: AlignedBuf<T>,
+    /// `cout_s / 32` panels, each `taps × kdim × 32` weights in the kernel's layout.
+    panels: Panels<T>,
     bias: Vec<f32>,
 }
 
 impl<T: Elem> PackedConv<T> {
     /// Packs `weight` (`[cout, cin, k, k]`, PyTorch layout) and `bias` (`[cout]`).
-    /// `gather` selects the gathered form (for inputs stored without channel padding).
+    /// `gather` selects the gathered form (for inputs stored without channel padding). `isa`
+    /// is the kernel the layer will run on: fp32 on [`Isa::AmxBf16x3`] packs split panels.
     pub fn new(
         weight: &[f32],
         bias: &[f32],
@@ -43,6 +65,7 @@ impl<T: Elem> PackedConv<T> {
         stride: usize,
         pad: usize,
         gather: bool,
+        isa: Isa,
     ) -> Self {
         assert_eq!(weight.len(), cout * cin * k * k, "conv weight size");
         assert_eq!(bias.len(), cout, "conv bias size");
@@ -70,9 +93,11 @@ impl<T: Elem> PackedConv<T> {
         }
         let mut b = vec![0f32; cout_s];
         b[..cout].copy_from_slice(bias);
-        let packed = T::pack(&w, taps, kdim, cout_s);
-        let mut panels = AlignedBuf::zeroed(packed.len());
-        panels.as_mut_slice().copy_from_slice(&packed);
+        let panels = if T::PRECISION == Precision::Fp32 && isa == Isa::AmxBf16x3 {
+            Panels::Split(AlignedBuf::from_slice(&kernels::pack_split(&w, taps, kdim, cout_s)))
+        } else {
+            Panels::Native(AlignedBuf::from_slice(&T::pack(&w, taps, kdim, cout_s)))
+        };
         Self { cin, cin_s, cout, cout_s, k, stride, pad, rows, taps, panels, bias: b }
     }
 
@@ -117,7 +142,6 @@ impl<T: Elem> PackedConv<T> {
             );
         }
         let kdim = self.kdim();
-        let plen = kernels::panel_len(self.taps, kdim);
         let (stride, cs_in, wp_in, plane_in) = (self.stride, x.cs(), x.wp(), x.plane());
         // Element offset of each tap relative to the input pixel of tap (0, 0); input pixel
         // (y·s + dy − pad) is padded pixel (y·s + dy − pad + 1).
@@ -130,59 +154,107 @@ impl<T: Elem> PackedConv<T> {
         let wp_out = wo + 2;
         let n_blocks = self.cout_s / NB;
         let gathered = matches!(self.rows, Rows::Gathered { .. });
+        // The split kernel reads a bf16-pair copy of the input (each pixel's `cs` high parts,
+        // then its `cs` low parts), so every element offset doubles. The stem splits its
+        // gathered rows instead.
+        let mut split_in = match (&self.panels, gathered) {
+            (Panels::Split(_), false) => Some(split_input(x)),
+            _ => None,
+        };
+        let emit = |pair: &[(usize, usize)], nb: usize, acc: &[f32; MB * NB], rows: &mut [T], y0: usize, bi: usize| {
+            for (h, &(y, x0)) in pair.iter().enumerate() {
+                for i in 0..HALF.min(wo - x0) {
+                    let x = x0 + i;
+                    let o = ((y - y0) * wp_out + x + 1) * self.cout_s + nb * NB;
+                    let res = residual.map(|r| {
+                        let p = r.pixel(bi, y, x) + nb * NB;
+                        &r.data()[p..p + NB]
+                    });
+                    T::epilogue(
+                        &acc[(h * HALF + i) * NB..][..NB],
+                        &self.bias[nb * NB..],
+                        res,
+                        relu,
+                        &mut rows[o..o + NB],
+                    );
+                }
+            }
+        };
+        // One block of output channels `nb` over the A operand `a`.
+        let run_block =
+            |a: &BlockA<'_, T>, sa: &BlockA<'_, Bf16>, nb: usize, acc: &mut [f32; MB * NB]| match &self.panels {
+                Panels::Native(p) => {
+                    let plen = kernels::panel_len(self.taps, kdim);
+                    T::block(isa, a, &p.as_slice()[nb * plen..(nb + 1) * plen], acc)
+                }
+                Panels::Split(p) => {
+                    let plen = kernels::split_panel_len(self.taps, kdim);
+                    kernels::split_block(isa, sa, &p.as_slice()[nb * plen..(nb + 1) * plen], acc)
+                }
+            };
+        let split_taps: Vec<usize> = taps.iter().map(|t| 2 * t).collect();
+        let split_data: &[Bf16] = split_in.as_ref().map_or(&[], |b| b.0.as_slice());
         out.par_row_chunks(|bi, y0, y1, rows| {
             // The half-blocks of this chunk: 16 consecutive output pixels of one output row.
             let halves: Vec<(usize, usize)> =
                 (y0..y1).flat_map(|y| (0..wo).step_by(HALF).map(move |x0| (y, x0))).collect();
             let mut acc = [0f32; MB * NB];
-            let mut scratch: Vec<T> = if gathered { vec![T::default(); MB * kdim + K_ALIGN] } else { Vec::new() };
-            let emit = |pair: &[(usize, usize)], nb: usize, acc: &[f32; MB * NB], rows: &mut [T]| {
-                for (h, &(y, x0)) in pair.iter().enumerate() {
-                    for i in 0..HALF.min(wo - x0) {
-                        let x = x0 + i;
-                        let o = ((y - y0) * wp_out + x + 1) * self.cout_s + nb * NB;
-                        let res = residual.map(|r| {
-                            let p = r.pixel(bi, y, x) + nb * NB;
-                            &r.data()[p..p + NB]
-                        });
-                        T::epilogue(
-                            &acc[(h * HALF + i) * NB..][..NB],
-                            &self.bias[nb * NB..],
-                            res,
-                            relu,
-                            &mut rows[o..o + NB],
-                        );
-                    }
-                }
-            };
             if gathered {
                 // Gather each block's rows once, then run every panel over it.
+                let mut scratch = vec![T::default(); MB * kdim + K_ALIGN];
+                let split = matches!(self.panels, Panels::Split(_));
+                let mut split_rows = vec![Bf16::default(); if split { 2 * MB * kdim } else { 0 }];
                 for pair in halves.chunks(2) {
                     for (h, &(y, x0)) in pair.iter().enumerate() {
                         self.gather_half(x, bi, y, x0, wo, kdim, &mut scratch[h * HALF * kdim..(h + 1) * HALF * kdim]);
                     }
-                    let base = [0, if pair.len() == 2 { HALF * kdim } else { 0 }];
-                    let a = BlockA { a: &scratch, base, lda: kdim, taps: &taps, k: kdim };
+                    let two = pair.len() == 2;
+                    let a = BlockA {
+                        a: &scratch,
+                        base: [0, if two { HALF * kdim } else { 0 }],
+                        lda: kdim,
+                        taps: &taps,
+                        k: kdim,
+                    };
+                    if split {
+                        T::split(&scratch[..MB * kdim], kdim, &mut split_rows);
+                    }
+                    let sa = BlockA {
+                        a: &split_rows,
+                        base: [0, if two { 2 * HALF * kdim } else { 0 }],
+                        lda: 2 * kdim,
+                        taps: &taps,
+                        k: kdim,
+                    };
                     for nb in 0..n_blocks {
-                        T::block(isa, &a, &self.panels.as_slice()[nb * plen..(nb + 1) * plen], &mut acc);
-                        emit(pair, nb, &acc, rows);
+                        run_block(&a, &sa, nb, &mut acc);
+                        emit(pair, nb, &acc, rows, y0, bi);
                     }
                 }
             } else {
                 // Panel-major: each panel stays in cache over all blocks of the chunk.
                 let base_of = |y: usize, x0: usize| bi * plane_in + (y * stride * wp_in + x0 * stride) * cs_in;
                 for nb in 0..n_blocks {
-                    let panel = &self.panels.as_slice()[nb * plen..(nb + 1) * plen];
                     for pair in halves.chunks(2) {
                         let b0 = base_of(pair[0].0, pair[0].1);
                         let b1 = pair.get(1).map_or(b0, |&(y, x0)| base_of(y, x0));
                         let a = BlockA { a: x.data(), base: [b0, b1], lda: stride * cs_in, taps: &taps, k: kdim };
-                        T::block(isa, &a, panel, &mut acc);
-                        emit(pair, nb, &acc, rows);
+                        let sa = BlockA {
+                            a: split_data,
+                            base: [2 * b0, 2 * b1],
+                            lda: 2 * stride * cs_in,
+                            taps: &split_taps,
+                            k: kdim,
+                        };
+                        run_block(&a, &sa, nb, &mut acc);
+                        emit(pair, nb, &acc, rows, y0, bi);
                     }
                 }
             }
         });
+        if let Some(SplitInput(buf)) = split_in.take() {
+            SPLIT_INPUT.with(|c| *c.borrow_mut() = buf);
+        }
         out
     }
 
@@ -207,4 +279,25 @@ impl<T: Elem> PackedConv<T> {
             row[self.k * run..].fill(T::default());
         }
     }
+}
+
+/// The bf16-pair copy of a layer input, held for the layer's duration.
+struct SplitInput(AlignedBuf<Bf16>);
+
+/// Splits all of `x` (borders and slack included: zeros stay zeros) into the first `2·len`
+/// elements of the thread's reused buffer (grown when too short), in parallel over chunks of
+/// pixels.
+fn split_input<T: Elem>(x: &Act<T>) -> SplitInput {
+    let src = x.data();
+    let need = 2 * src.len();
+    let mut buf = SPLIT_INPUT.with(|c| c.take());
+    if buf.as_slice().len() < need {
+        buf = AlignedBuf::zeroed(need);
+    }
+    let cs = x.cs();
+    buf.as_mut_slice()[..need]
+        .par_chunks_mut(2 * cs * SPLIT_CHUNK_PIXELS)
+        .zip(src.par_chunks(cs * SPLIT_CHUNK_PIXELS))
+        .for_each(|(d, s)| T::split(s, cs, d));
+    SplitInput(buf)
 }

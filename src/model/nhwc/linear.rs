@@ -14,6 +14,8 @@ pub struct PackedT<T> {
     np: usize,
     isa: Isa,
     panels: Vec<T>,
+    /// Split panels instead of `panels` when fp32 runs on [`Isa::AmxBf16x3`].
+    split: Vec<Bf16>,
     bias: Vec<f32>,
 }
 
@@ -31,7 +33,13 @@ impl<T: Elem> PackedT<T> {
         if let Some(bias) = bias {
             b[..n].copy_from_slice(bias);
         }
-        Self { k, kp, n, np, isa, panels: T::pack(&wt, 1, kp, np), bias: b }
+        let split = T::PRECISION == Precision::Fp32 && isa == Isa::AmxBf16x3;
+        let (panels, split) = if split {
+            (Vec::new(), kernels::pack_split(&wt, 1, kp, np))
+        } else {
+            (T::pack(&wt, 1, kp, np), Vec::new())
+        };
+        Self { k, kp, n, np, isa, panels, split, bias: b }
     }
 
     fn forward(&self, x: &[f32], m: usize) -> Vec<f32> {
@@ -45,15 +53,26 @@ impl<T: Elem> PackedT<T> {
                 *d = T::from_f32(*s);
             }
         });
-        let plen = kernels::panel_len(1, kp);
+        // The split kernel's rows: each row's `kp` high parts, then its `kp` low parts.
+        let mut sa = vec![Bf16::default(); if self.split.is_empty() { 0 } else { 2 * mp * kp }];
+        if !sa.is_empty() {
+            sa.par_chunks_mut(2 * kp * MB).zip(a.par_chunks(kp * MB)).for_each(|(d, s)| T::split(s, kp, d));
+        }
         let mut y = vec![0f32; m * n];
         y.par_chunks_mut(MB * n).enumerate().for_each(|(blk, out)| {
             let mut acc = [0f32; MB * NB];
             let base = blk * MB * kp;
             let blk_a = BlockA { a: &a, base: [base, base + HALF * kp], lda: kp, taps: &[0], k: kp };
+            let blk_s = BlockA { a: &sa, base: [2 * base, 2 * (base + HALF * kp)], lda: 2 * kp, taps: &[0], k: kp };
             let rows = out.len() / n;
             for nb in 0..self.np / NB {
-                T::block(self.isa, &blk_a, &self.panels[nb * plen..(nb + 1) * plen], &mut acc);
+                if self.split.is_empty() {
+                    let plen = kernels::panel_len(1, kp);
+                    T::block(self.isa, &blk_a, &self.panels[nb * plen..(nb + 1) * plen], &mut acc);
+                } else {
+                    let plen = kernels::split_panel_len(1, kp);
+                    kernels::split_block(self.isa, &blk_s, &self.split[nb * plen..(nb + 1) * plen], &mut acc);
+                }
                 let cols = NB.min(n - nb * NB);
                 for r in 0..rows {
                     let dst = &mut out[r * n + nb * NB..r * n + nb * NB + cols];
@@ -70,7 +89,7 @@ impl<T: Elem> PackedT<T> {
 /// A dense layer packed for the block kernels at one precision.
 #[derive(Debug)]
 pub enum PackedLinear {
-    /// f32 (AVX-512 or portable).
+    /// f32 (AMX on split pairs, AVX-512 or portable).
     F32(Box<PackedT<f32>>),
     /// bf16 on AMX tiles.
     Bf16(Box<PackedT<Bf16>>),

@@ -10,7 +10,8 @@
 //! changes are the network's inputs (NCHW → NHWC) and the final LiDAR feature (NHWC → NCHW,
 //! 8 × 8 pixels).
 //!
-//! Two precisions ([`Precision`]): `fp32` (AVX-512, equal to the candle path to rounding) and
+//! Two precisions ([`Precision`]): `fp32` (AMX on split bf16 pairs, or AVX-512 FMAs; equal to
+//! the candle path to rounding) and
 //! `bf16` (bf16 weights and activations, f32 accumulation on AMX tiles). The candle path
 //! ([`ConvBackend::Candle`]) remains for training and for bisecting.
 
@@ -126,6 +127,16 @@ pub trait Elem: Copy + Default + PartialEq + Send + Sync + fmt::Debug + 'static 
     fn block(isa: Isa, a: &BlockA<'_, Self>, panel: &[Self], acc: &mut [f32; MB * NB]);
     /// Bias + residual + optional ReLU for one output row of a block.
     fn epilogue(acc: &[f32], bias: &[f32], res: Option<&[Self]>, relu: bool, out: &mut [Self]);
+    /// Splits runs of `run` values into bf16 pairs for [`kernels::split_block`]
+    /// (see [`kernels::split_f32`]; a bf16 value splits into itself and zero).
+    fn split(src: &[Self], run: usize, dst: &mut [Bf16]) {
+        for (s, d) in src.chunks_exact(run).zip(dst.chunks_exact_mut(2 * run)) {
+            let (hi, lo) = d.split_at_mut(run);
+            for ((v, h), l) in s.iter().zip(hi).zip(lo) {
+                (*h, *l) = kernels::split_one(v.to_f32());
+            }
+        }
+    }
 }
 
 impl Elem for f32 {
@@ -146,6 +157,9 @@ impl Elem for f32 {
     }
     fn epilogue(acc: &[f32], bias: &[f32], res: Option<&[Self]>, relu: bool, out: &mut [Self]) {
         kernels::epilogue_f32(acc, bias, res, relu, out)
+    }
+    fn split(src: &[Self], run: usize, dst: &mut [Bf16]) {
+        kernels::split_f32(src, run, dst)
     }
 }
 

@@ -25,8 +25,8 @@ pub struct FastMsc<T> {
 }
 
 impl<T: Elem> FastMsc<T> {
-    /// Packs `m`.
-    pub fn from_msc(m: &Msc) -> Result<Self> {
+    /// Packs `m` for kernel `isa`.
+    pub fn from_msc(m: &Msc, isa: Isa) -> Result<Self> {
         let (kernel, bias, k, (mlp1, mlp2)) = m.parts();
         let (c, _, _) = kernel.dims3()?;
         let cs = padded_channels(c);
@@ -46,7 +46,7 @@ impl<T: Elem> FastMsc<T> {
                 Some(b) => b.to_vec1::<f32>()?,
                 None => vec![0.0; cout],
             };
-            Ok(PackedConv::new(&w.flatten_all()?.to_vec1::<f32>()?, &bias, (cout, cin, kk), 1, 0, false))
+            Ok(PackedConv::new(&w.flatten_all()?.to_vec1::<f32>()?, &bias, (cout, cin, kk), 1, 0, false, isa))
         };
         Ok(Self { k, c, cs, taps, bias: b, mlp1: pack(mlp1)?, mlp2: pack(mlp2)? })
     }

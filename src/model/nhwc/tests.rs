@@ -55,7 +55,7 @@ fn check_conv<T: Elem>(isa: Isa, dims: (usize, usize, usize, usize), cout: usize
     let want = (y + rt).unwrap().relu().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
 
     let pool = Arc::new(ActPool::new());
-    let packed = PackedConv::<T>::new(&wt, &bias, (cout, cin, k), stride, pad, gather);
+    let packed = PackedConv::<T>::new(&wt, &bias, (cout, cin, k), stride, pad, gather, isa);
     let cs_in = if gather { cin } else { padded_channels(cin) };
     let xa = Act::<T>::from_nchw(Some(&pool), &x, dims, cs_in, if gather { pad } else { 1 });
     let ra = Act::<T>::from_nchw(Some(&pool), &res, (b, cout, ho, wo), padded_channels(cout), 1);
@@ -97,9 +97,20 @@ fn conv_shapes() -> Vec<ConvShape> {
     ]
 }
 
+/// The fp32 kernels this CPU runs, the portable reference first.
+fn f32_isas() -> Vec<Isa> {
+    let mut isas = vec![Isa::Portable];
+    if kernels::caps().avx512 {
+        isas.push(Isa::Avx512);
+    }
+    // Without AMX the split panels run on the portable split kernel: still the split path.
+    isas.push(Isa::AmxBf16x3);
+    isas
+}
+
 #[test]
 fn fp32_convolutions_match_candle() {
-    for isa in [Isa::Portable, kernels::f32_isa()] {
+    for isa in f32_isas() {
         for (dims, cout, k, s, p) in conv_shapes() {
             check_conv::<f32>(isa, dims, cout, k, s, p);
         }
@@ -168,7 +179,7 @@ fn check_conv_with_pool(pool: &Arc<ActPool<f32>>, round: u64) {
     let x = uniform(b * cin * h * w, 20 + round, -1.0, 1.0);
     let wt = uniform(cout * cin * 9, 30, -0.3, 0.3);
     let bias = vec![0.1; cout];
-    let packed = PackedConv::<f32>::new(&wt, &bias, (cout, cin, 3), 1, 1, false);
+    let packed = PackedConv::<f32>::new(&wt, &bias, (cout, cin, 3), 1, 1, false, Isa::Portable);
     let xa = Act::from_nchw(Some(pool), &x, (b, cin, h, w), cin, 1);
     let y1 = packed.forward(Isa::Portable, &xa, None, true, Some(pool));
     let y2 = packed.forward(Isa::Portable, &y1, None, true, Some(pool));
@@ -229,6 +240,21 @@ fn fp32_model_equals_candle_path_every_variant() {
         }
         let traj = fast.forward_trajectory(&c, &l, &s).unwrap();
         assert_eq!(flat(&traj), flat(&b.trajectory), "{v}: trajectory-only pass");
+        // Every fp32 kernel, not only the one this CPU picks by default.
+        for isa in f32_isas() {
+            let mut m = fast.clone();
+            let msc = m.image_msc.as_ref().zip(m.lidar_msc.as_ref());
+            m.fast = Some(Arc::new(
+                FastTrunks::build_for(&m.image_encoder, &m.lidar_encoder, msc, Precision::Fp32, isa).unwrap(),
+            ));
+            let out = m.forward(&c, &l, &s).unwrap();
+            for (name, x, y) in
+                [("trajectory", &out.trajectory, &a.trajectory), ("bev", &out.bev_semantic_map, &a.bev_semantic_map)]
+            {
+                let e = rel_err(&flat(x), &flat(y));
+                assert!(e <= 1e-4, "{v} {isa:?} {name}: rel err {e}");
+            }
+        }
     }
 }
 

@@ -28,19 +28,19 @@ pub struct FastResNet<T> {
     pool: Arc<ActPool<T>>,
 }
 
-fn pack<T: Elem>(c: &ConvBn, gather: bool) -> Result<PackedConv<T>> {
+fn pack<T: Elem>(c: &ConvBn, gather: bool, isa: Isa) -> Result<PackedConv<T>> {
     let (w, b, stride, pad) = c.folded()?;
     let (cout, cin, k, _) = w.dims4()?;
     let w = w.flatten_all()?.to_vec1::<f32>()?;
     let b = b.to_vec1::<f32>()?;
-    Ok(PackedConv::new(&w, &b, (cout, cin, k), stride, pad, gather))
+    Ok(PackedConv::new(&w, &b, (cout, cin, k), stride, pad, gather, isa))
 }
 
 impl<T: Elem> FastResNet<T> {
     /// Packs `trunk` (BatchNorm folded on the way if it is not already) for kernel `isa`.
     pub fn from_resnet(trunk: &ResNet, isa: Isa) -> Result<Self> {
         let (_, _, _, stem_pad) = trunk.stem_conv().folded()?;
-        let stem = pack(trunk.stem_conv(), true)?;
+        let stem = pack(trunk.stem_conv(), true, isa)?;
         let layers = trunk
             .blocks()
             .iter()
@@ -50,9 +50,9 @@ impl<T: Elem> FastResNet<T> {
                     .map(|b| {
                         let (c1, c2, ds) = b.convs();
                         Ok(FastBlock {
-                            conv1: pack(c1, false)?,
-                            conv2: pack(c2, false)?,
-                            downsample: ds.map(|d| pack(d, false)).transpose()?,
+                            conv1: pack(c1, false, isa)?,
+                            conv2: pack(c2, false, isa)?,
+                            downsample: ds.map(|d| pack(d, false, isa)).transpose()?,
                         })
                     })
                     .collect::<Result<Vec<_>>>()
@@ -114,7 +114,7 @@ impl<T: Elem> TrunkPair<T> {
             image: FastResNet::from_resnet(image, isa)?,
             lidar: FastResNet::from_resnet(lidar, isa)?,
             msc: msc
-                .map(|(i, l)| Ok::<_, candle_core::Error>((FastMsc::from_msc(i)?, FastMsc::from_msc(l)?)))
+                .map(|(i, l)| Ok::<_, candle_core::Error>((FastMsc::from_msc(i, isa)?, FastMsc::from_msc(l, isa)?)))
                 .transpose()?,
         })
     }
@@ -161,7 +161,9 @@ impl FastTrunks {
             (Precision::Bf16, Isa::Amx | Isa::Avx512Bf16 | Isa::Portable) => {
                 Ok(Self::Bf16(TrunkPair::new(image, lidar, msc, isa)?))
             }
-            (Precision::Fp32, Isa::Avx512 | Isa::Portable) => Ok(Self::F32(TrunkPair::new(image, lidar, msc, isa)?)),
+            (Precision::Fp32, Isa::Avx512 | Isa::AmxBf16x3 | Isa::Portable) => {
+                Ok(Self::F32(TrunkPair::new(image, lidar, msc, isa)?))
+            }
             _ => candle_core::bail!("kernel {} does not run {precision}", isa.name()),
         }
     }
