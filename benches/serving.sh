@@ -16,7 +16,7 @@ PRECISION=${3:-fp32}
 CONCURRENCIES=${4:-1 4 16 64}
 REQ=$(mktemp --suffix .json)
 trap 'rm -f "$REQ"' EXIT
-"$BIN" synth --out "$REQ" --planner "$VARIANT" 2>/dev/null
+"$BIN" synth --texture --out "$REQ" --planner "$VARIANT"
 
 start() { # batch_size delay_ms
   "$BIN" serve --model-variant "$VARIANT" --precision "$PRECISION" --http-addr 127.0.0.1:18480 --grpc-addr 127.0.0.1:18451 \

@@ -38,10 +38,15 @@ pub struct ServeConfig {
     #[arg(long, env = "DRAMA_SEED", default_value_t = 0)]
     pub seed: u64,
 
-    /// Precision of the network's trunks: `fp32` (AVX-512, equal to the plain path to rounding) or `bf16`
-    /// (AMX tiles; falls back to fp32, with a warning, where the CPU or kernel has none).
+    /// Precision of the network's trunks: `fp32` (equal to the plain path to rounding) or `bf16` (AMX tiles;
+    /// falls back to fp32, with a warning, where the CPU or kernel has none).
     #[arg(long, env = "DRAMA_PRECISION", default_value = "fp32")]
     pub precision: crate::model::Precision,
+
+    /// Kernel of the fp32 path: `auto` (the split AMX kernel where the CPU has AMX, else AVX-512 FMAs),
+    /// `avx512` (FMAs: full f32 products) or `amx-bf16x3`. One choice per process.
+    #[arg(long, env = "DRAMA_FP32_KERNEL", default_value = "auto")]
+    pub fp32_kernel: crate::kernels::Fp32Kernel,
 
     /// Implementation of the trunk convolutions: `nhwc` (the fast path) or `candle` (the plain path, kept to
     /// bisect regressions).

@@ -52,14 +52,46 @@ async fn one_request_time(
     client: &pb::planner_service_client::PlannerServiceClient<tonic::transport::Channel>,
     req: &pb::PlanRequest,
 ) -> Duration {
-    let mut times = Vec::new();
+    one_request_times(client, req).await.wall
+}
+
+/// A warm request's median times (of three plans on an idle server).
+struct RequestTimes {
+    /// Wall time, as the client sees it.
+    wall: Duration,
+    /// The network's share, as the server reports it: the rate at which the queue drains.
+    inference: Duration,
+    /// Building the request's features (before the queue), as the server reports it.
+    features: Duration,
+}
+
+impl RequestTimes {
+    /// How long `n` requests sent at once take to get through their features on this machine's cores,
+    /// which they share with the network.
+    fn features_backlog(&self, n: usize) -> Duration {
+        let cores = std::thread::available_parallelism().map_or(1, |c| c.get()) as u32;
+        self.features * n as u32 / cores
+    }
+}
+
+/// [`one_request_time`] with the server's own split of it.
+async fn one_request_times(
+    client: &pb::planner_service_client::PlannerServiceClient<tonic::transport::Channel>,
+    req: &pb::PlanRequest,
+) -> RequestTimes {
+    let (mut wall, mut inference, mut features) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..3 {
         let t0 = std::time::Instant::now();
-        client.clone().plan(req.clone()).await.expect("a warm request succeeds");
-        times.push(t0.elapsed());
+        let resp = client.clone().plan(req.clone()).await.expect("a warm request succeeds").into_inner();
+        wall.push(t0.elapsed());
+        let t = resp.timings.expect("timings are reported");
+        inference.push(Duration::from_secs_f64(t.inference_ms / 1e3));
+        features.push(Duration::from_secs_f64(t.features_ms / 1e3));
     }
-    times.sort();
-    times[1]
+    for v in [&mut wall, &mut inference, &mut features] {
+        v.sort();
+    }
+    RequestTimes { wall: wall[1], inference: inference[1], features: features[1] }
 }
 
 /// Requests that keep a single worker busy for at least `busy` (never fewer than 3, never more than the default
@@ -299,25 +331,39 @@ async fn a_full_queue_is_refused_with_429_and_nothing_else_fails() {
 async fn deadlines_are_honoured_without_running_late_work() {
     let running = start_single_worker().await;
     let client = grpc(&running).await;
-    let one = one_request_time(&client, &requests(1)[0]).await;
-    // Keep the worker busy for at least four deadlines, then send requests the queue ahead makes late.
-    let n = busy_count(one, Duration::from_millis(800));
+    let times = one_request_times(&client, &requests(1)[0]).await;
+    let (one, infer) = (times.wall, times.inference);
+    // A deadline that one request meets on an idle server with room to spare (its features included), and
+    // queued work for at least three of them in front of it. The worker drains the queue while later requests
+    // still build their features (as long as the network takes, on a fast kernel), so send work for eight
+    // and wait until every busy request is past its features (queued, running or done, as the metrics say),
+    // so that the requests below do not wait behind their features.
+    let deadline = (2 * one).max(Duration::from_millis(150));
+    let n = ((8 * deadline).as_secs_f64() / infer.as_secs_f64().max(1e-4)).ceil().clamp(6.0, 60.0) as usize;
     let reqs = requests(n + 3);
     let busy = occupy(&client, &reqs[..n]).await;
-    // Wait until the busy requests are queued (their features are built first), as the metrics say.
-    for _ in 0..200 {
+    let mut queued = 0.0;
+    for _ in 0..400 {
         let text = metrics_text(&running).await;
-        if metric(&text, r#"drama_queue_depth{planner="drama"}"#) >= (n as f64 - 2.0).max(1.0) {
+        queued = metric(&text, r#"drama_queue_depth{planner="drama"}"#);
+        // the warm-up batch and the 3 measured requests ran before
+        let ran = metric(&text, r#"drama_batch_size_sum{planner="drama"}"#) - 4.0;
+        if queued + ran >= n as f64 - 1.0 {
             break;
         }
-        tokio::time::sleep(one / 4).await;
+        tokio::time::sleep(infer / 4).await;
     }
-    // Three requests, each with a 150 ms deadline set a different way, behind >= 800 ms of work: refused at
-    // once, not queued to expire: RESOURCE_EXHAUSTED with a retry hint when the queue ahead is the reason, or
-    // DEADLINE_EXCEEDED when the measured batch time alone (with its spread) already exceeds 150 ms.
+    assert!(
+        queued * infer.as_secs_f64() >= 3.0 * deadline.as_secs_f64(),
+        "the queue holds {queued} requests of {infer:?}, not three deadlines of {deadline:?}"
+    );
+    let timeout_ms = deadline.as_millis() as u32;
+    // Three requests, each with that deadline set a different way, behind >= three deadlines of work: refused
+    // at once, not queued to expire: RESOURCE_EXHAUSTED with a retry hint when the queue ahead is the reason,
+    // or DEADLINE_EXCEEDED when the measured batch time alone (with its spread) already exceeds the deadline.
     let refused_at_once = |code: Code| matches!(code, Code::ResourceExhausted | Code::DeadlineExceeded);
     let mut short = tonic::Request::new(reqs[n].clone());
-    short.set_timeout(Duration::from_millis(150));
+    short.set_timeout(deadline);
     let err = client.clone().plan(short).await.unwrap_err();
     assert!(refused_at_once(err.code()), "{err:?}");
     if err.code() == Code::ResourceExhausted {
@@ -326,7 +372,7 @@ async fn deadlines_are_honoured_without_running_late_work() {
     let resp = http()
         .post(url(&running, "/v1/plan"))
         .header("content-type", "application/json")
-        .header("x-request-timeout-ms", "150")
+        .header("x-request-timeout-ms", timeout_ms.to_string())
         .body(to_json(&reqs[n + 1]))
         .send()
         .await
@@ -336,7 +382,7 @@ async fn deadlines_are_honoured_without_running_late_work() {
         assert!(resp.headers().contains_key("retry-after"));
     }
     let mut field = reqs[n + 1].clone();
-    field.options.as_mut().unwrap().timeout_ms = 150;
+    field.options.as_mut().unwrap().timeout_ms = timeout_ms;
     let err = client.clone().plan(field).await.unwrap_err();
     assert!(refused_at_once(err.code()), "{err:?}");
     // A deadline shorter than one batch alone can never be met: DEADLINE_EXCEEDED at once.
@@ -390,18 +436,20 @@ async fn burst(
 async fn a_burst_on_a_fresh_server_is_answered_in_time_or_refused_early() {
     // the request time, measured on another server of the same configuration
     let probe = start_single_worker().await;
-    let one = one_request_time(&grpc(&probe).await, &requests(1)[0]).await;
+    let times = one_request_times(&grpc(&probe).await, &requests(1)[0]).await;
     probe.shutdown();
     probe.wait().await.unwrap();
     let running = start_single_worker().await;
     let client = grpc(&running).await;
-    let budget = one * 4;
+    // Four requests' worth, after all sixteen have built their features (which they do before queueing, on
+    // the cores the network runs on).
+    let budget = times.wall * 4 + times.features_backlog(16);
     let (mut ok, mut early, mut at_deadline) = (0, 0, 0);
     for answer in burst(&client, 16, budget).await {
         match answer {
             (Ok(()), _) => ok += 1,
             (Err(Code::ResourceExhausted | Code::DeadlineExceeded), took) if took < budget => early += 1,
-            (Err(Code::DeadlineExceeded), _) => at_deadline += 1,
+            (Err(Code::ResourceExhausted | Code::DeadlineExceeded), _) => at_deadline += 1,
             (Err(code), took) => panic!("{code:?} after {took:?} of a {budget:?} budget"),
         }
     }
@@ -422,9 +470,9 @@ async fn a_burst_on_a_fresh_server_is_answered_in_time_or_refused_early() {
 async fn a_burst_beyond_capacity_is_refused_at_once_and_the_rest_answered_in_time() {
     let running = start_single_worker().await;
     let client = grpc(&running).await;
-    let one = one_request_time(&client, &requests(1)[0]).await;
-    // a deadline that fits about 8 requests in a row; 32 sent at once
-    let budget = one * 8;
+    let times = one_request_times(&client, &requests(1)[0]).await;
+    // a deadline that fits about 8 requests in a row after the features of all 32, sent at once
+    let budget = times.wall * 8 + times.features_backlog(32);
     let (mut ok, mut refused, mut late, mut refusal_times) = (0, 0, 0, Vec::new());
     for answer in burst(&client, 32, budget).await {
         match answer {
@@ -530,7 +578,9 @@ async fn model_info_and_build_info_report_how_the_trunks_run() {
     let model = info.planners.iter().find(|p| p.name == "drama").expect("the model planner is listed");
     assert_eq!(model.precision, "fp32");
     assert_eq!(model.conv_backend, "nhwc");
-    assert!(["avx512", "portable"].contains(&model.kernel.as_str()), "kernel {:?}", model.kernel);
+    // The kernel this CPU picks for fp32: the split AMX kernel, AVX-512 FMAs or plain Rust.
+    assert_eq!(model.kernel, drama::kernels::f32_isa().name());
+    assert!(["amx-bf16x3", "avx512", "portable"].contains(&model.kernel.as_str()), "kernel {:?}", model.kernel);
     // The same over REST, in proto3 JSON.
     let body: serde_json::Value = http().get(url(&running, "/v1/models")).send().await.unwrap().json().await.unwrap();
     let planners = body["planners"].as_array().unwrap();

@@ -213,13 +213,13 @@ unsafe fn epilogue_bf16_row32(acc: &[f32], bias: &[f32], res: Option<&[Bf16]>, r
 }
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-fn scan_head_avx512(h: &super::scan::ScanHead<'_>, l: usize, state: &mut [f32], out: &mut [f32]) {
-    super::scan::scan_head_body(h, l, state, out)
+fn scan_block_avx512(h: &super::scan::ScanBlock<'_>, l: usize, state: &mut [f32], out: &mut [f32]) {
+    super::scan::scan_block_body(h, l, state, out)
 }
 
-pub(super) fn scan_head(h: &super::scan::ScanHead<'_>, l: usize, state: &mut [f32], out: &mut [f32]) {
+pub(super) fn scan_block(h: &super::scan::ScanBlock<'_>, l: usize, state: &mut [f32], out: &mut [f32]) {
     // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
-    unsafe { scan_head_avx512(h, l, state, out) }
+    unsafe { scan_block_avx512(h, l, state, out) }
 }
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vl")]

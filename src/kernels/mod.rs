@@ -105,22 +105,76 @@ pub fn caps() -> CpuCaps {
     })
 }
 
-/// The kernel the f32 path uses on this CPU: the split-bf16 AMX kernel where AMX runs, else
-/// AVX-512 FMAs, else plain Rust. `DRAMA_FP32_KERNEL=avx512` keeps fp32 on the FMAs (to bisect,
-/// or where the split's ~16 significant bits per product are not enough).
-pub fn f32_isa() -> Isa {
-    static CHOICE: OnceLock<Isa> = OnceLock::new();
-    *CHOICE.get_or_init(|| {
-        let c = caps();
-        let fma_only = std::env::var("DRAMA_FP32_KERNEL").is_ok_and(|v| v == "avx512");
-        if c.amx_bf16 && !fma_only {
-            Isa::AmxBf16x3
-        } else if c.avx512 {
-            Isa::Avx512
-        } else {
-            Isa::Portable
+/// Which kernel runs fp32 (`--fp32-kernel`, `DRAMA_FP32_KERNEL`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Fp32Kernel {
+    /// The fastest this CPU has: [`Isa::AmxBf16x3`] with AMX, else [`Isa::Avx512`], else plain Rust.
+    #[default]
+    Auto,
+    /// AVX-512 FMAs (full f32 products; plain Rust without AVX-512).
+    Avx512,
+    /// The split AMX kernel (AVX-512 FMAs without AMX).
+    AmxBf16x3,
+}
+
+impl std::str::FromStr for Fp32Kernel {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "avx512" => Ok(Self::Avx512),
+            "amx-bf16x3" => Ok(Self::AmxBf16x3),
+            _ => Err(format!("unknown fp32 kernel {s:?} (expected auto, avx512 or amx-bf16x3)")),
         }
-    })
+    }
+}
+
+impl std::fmt::Display for Fp32Kernel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Auto => "auto",
+            Self::Avx512 => "avx512",
+            Self::AmxBf16x3 => "amx-bf16x3",
+        })
+    }
+}
+
+static F32_CHOICE: OnceLock<Isa> = OnceLock::new();
+
+/// Fixes the kernel of the f32 path for this process (models built afterwards pack their weights for it)
+/// and returns it. The first call decides: later calls return that choice and log a warning when they asked
+/// for another.
+pub fn select_f32_kernel(want: Fp32Kernel) -> Isa {
+    let c = caps();
+    let resolve = |k: Fp32Kernel| match k {
+        Fp32Kernel::Auto | Fp32Kernel::AmxBf16x3 if c.amx_bf16 => Isa::AmxBf16x3,
+        _ if c.avx512 => Isa::Avx512,
+        _ => Isa::Portable,
+    };
+    let chosen = *F32_CHOICE.get_or_init(|| {
+        if want == Fp32Kernel::AmxBf16x3 && !c.amx_bf16 {
+            tracing::warn!(
+                "fp32 kernel amx-bf16x3 requested but this CPU or kernel has no AMX: using {}",
+                resolve(want).name()
+            );
+        }
+        resolve(want)
+    });
+    if want != Fp32Kernel::Auto && chosen != resolve(want) {
+        tracing::warn!(chosen = chosen.name(), requested = %want, "the fp32 kernel was already chosen for this process");
+    }
+    chosen
+}
+
+/// The kernel the f32 path uses: the one [`select_f32_kernel`] fixed, else the one that
+/// `DRAMA_FP32_KERNEL` names, else the fastest this CPU has ([`Fp32Kernel::Auto`]).
+pub fn f32_isa() -> Isa {
+    if let Some(&isa) = F32_CHOICE.get() {
+        return isa;
+    }
+    let want = std::env::var("DRAMA_FP32_KERNEL").ok().and_then(|v| v.parse().ok()).unwrap_or_default();
+    select_f32_kernel(want)
 }
 
 /// The bf16 kernel to use on this CPU: AMX; else AVX-512 BF16 when it beats the f32 kernel here;

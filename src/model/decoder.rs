@@ -9,12 +9,24 @@
 //! the same mask in every layer), as a `memory_key_padding_mask`, i.e. an additive −∞ on the
 //! cross-attention logits. At inference it is a no-op.
 
+use std::sync::Arc;
+
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::model::config::{DecoderKind, FsdConfig, ModelConfig};
 use crate::model::layers::{LayerNorm, Linear, attention, layer_norm};
 use crate::model::mamba2::Mamba2;
+use crate::model::nhwc::{PackedLinear, Precision};
+
+/// An attention's projections packed for the block kernels (inference only).
+#[derive(Debug)]
+struct PackedMha {
+    q: PackedLinear,
+    kv: PackedLinear,
+    qkv: PackedLinear,
+    out: PackedLinear,
+}
 
 /// torch `nn.MultiheadAttention` (batch_first, bias, no dropout at the configured rate 0).
 #[derive(Clone, Debug)]
@@ -27,6 +39,7 @@ pub struct MultiheadAttention {
     b_qkv: Tensor,
     out_proj: Linear,
     n_head: usize,
+    packed: Option<Arc<PackedMha>>,
 }
 
 impl MultiheadAttention {
@@ -46,7 +59,34 @@ impl MultiheadAttention {
             b_qkv: b,
             out_proj,
             n_head,
+            packed: None,
         })
+    }
+
+    /// Packs the projections for the block kernels at `precision` (`None`: candle's matmul).
+    fn pack(&mut self, precision: Option<Precision>) -> Result<()> {
+        self.packed = match precision {
+            None => None,
+            Some(p) => {
+                let lin = |w: &Tensor, b: &Tensor| -> Result<PackedLinear> {
+                    let (n, k) = w.dims2()?;
+                    let wv = w.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+                    Ok(PackedLinear::new(&wv, (n, k), Some(&b.to_vec1::<f32>()?), p))
+                };
+                Some(Arc::new(PackedMha {
+                    q: lin(&self.w_q, &self.b_q)?,
+                    kv: lin(&self.w_kv, &self.b_kv)?,
+                    qkv: lin(&self.w_qkv, &self.b_qkv)?,
+                    out: PackedLinear::from_linear(&self.out_proj, p)?,
+                }))
+            }
+        };
+        Ok(())
+    }
+
+    /// The packed projections, at inference only.
+    fn packed(&self, train: bool) -> Option<&PackedMha> {
+        if train { None } else { self.packed.as_deref() }
     }
 
     fn proj(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
@@ -57,20 +97,33 @@ impl MultiheadAttention {
     /// Self-attention (one packed projection).
     pub fn forward_self(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let d = x.dim(2)?;
-        let qkv = Self::proj(x, &self.w_qkv, &self.b_qkv)?;
+        let packed = self.packed(train);
+        let qkv = match packed {
+            Some(p) => p.qkv.forward_tensor(x)?,
+            None => Self::proj(x, &self.w_qkv, &self.b_qkv)?,
+        };
         let (q, k, v) = (qkv.narrow(2, 0, d)?, qkv.narrow(2, d, d)?, qkv.narrow(2, 2 * d, d)?);
         let y = attention(&q, &k, &v, self.n_head, None, 0.0, train)?;
-        self.out_proj.forward(&y)
+        match packed {
+            Some(p) => p.out.forward_tensor(&y),
+            None => self.out_proj.forward(&y),
+        }
     }
 
     /// Cross-attention of `x` on `mem`, with an optional additive key mask `[B, 1, 1, Tk]`.
     pub fn forward_cross(&self, x: &Tensor, mem: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
         let d = x.dim(2)?;
-        let q = Self::proj(x, &self.w_q, &self.b_q)?;
-        let kv = Self::proj(mem, &self.w_kv, &self.b_kv)?;
+        let packed = self.packed(train);
+        let (q, kv) = match packed {
+            Some(p) => (p.q.forward_tensor(x)?, p.kv.forward_tensor(mem)?),
+            None => (Self::proj(x, &self.w_q, &self.b_q)?, Self::proj(mem, &self.w_kv, &self.b_kv)?),
+        };
         let (k, v) = (kv.narrow(2, 0, d)?, kv.narrow(2, d, d)?);
         let y = attention(&q, &k, &v, self.n_head, mask, 0.0, train)?;
-        self.out_proj.forward(&y)
+        match packed {
+            Some(p) => p.out.forward_tensor(&y),
+            None => self.out_proj.forward(&y),
+        }
     }
 }
 
@@ -91,6 +144,8 @@ pub struct DecoderLayer {
     norm1: LayerNorm,
     norm2: LayerNorm,
     norm3: LayerNorm,
+    /// `linear1` and `linear2` packed for the block kernels (inference only).
+    packed_ffn: Option<Arc<(PackedLinear, PackedLinear)>>,
 }
 
 impl DecoderLayer {
@@ -112,7 +167,24 @@ impl DecoderLayer {
             norm1: layer_norm(d, 1e-5, vb.pp("norm1"))?,
             norm2: layer_norm(d, 1e-5, vb.pp("norm2"))?,
             norm3: layer_norm(d, 1e-5, vb.pp("norm3"))?,
+            packed_ffn: None,
         })
+    }
+
+    fn pack(&mut self, precision: Option<Precision>) -> Result<()> {
+        match &mut self.mixer {
+            SelfMixer::Attn(a) => a.pack(precision)?,
+            SelfMixer::Mamba(m) => m.pack_projections(precision)?,
+        }
+        self.cross.pack(precision)?;
+        self.packed_ffn = match precision {
+            None => None,
+            Some(p) => Some(Arc::new((
+                PackedLinear::from_linear(&self.linear1, p)?,
+                PackedLinear::from_linear(&self.linear2, p)?,
+            ))),
+        };
+        Ok(())
     }
 
     fn forward(&self, x: &Tensor, mem: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
@@ -122,7 +194,10 @@ impl DecoderLayer {
         };
         let x = self.norm1.forward_t(&(x + m)?, train)?;
         let x = self.norm2.forward_t(&(&x + self.cross.forward_cross(&x, mem, mask, train)?)?, train)?;
-        let f = self.linear2.forward(&self.linear1.forward(&x)?.relu()?)?;
+        let f = match (&self.packed_ffn, train) {
+            (Some(p), false) => p.1.forward_tensor(&p.0.forward_tensor(&x)?.relu()?)?,
+            _ => self.linear2.forward(&self.linear1.forward(&x)?.relu()?)?,
+        };
         self.norm3.forward_t(&(x + f)?, train)
     }
 }
@@ -140,6 +215,12 @@ impl Decoder {
         let layers =
             (0..cfg.tf_num_layers).map(|i| DecoderLayer::new(cfg, vb.pp("layers").pp(i))).collect::<Result<_>>()?;
         Ok(Self { layers, fsd: cfg.fsd.clone() })
+    }
+
+    /// Packs every layer's projections for the block kernels at `precision` (`None`: candle's
+    /// matmul). Training always runs the candle layers.
+    pub fn pack(&mut self, precision: Option<Precision>) -> Result<()> {
+        self.layers.iter_mut().try_for_each(|l| l.pack(precision))
     }
 
     /// The FSD key mask `[B, 1, 1, T]` (0 or −∞) for `t_bev` BEV tokens plus the status token,

@@ -11,6 +11,7 @@ use candle_nn::{Init, VarBuilder};
 
 use std::sync::Arc;
 
+use crate::kernels::scan::LANES;
 use crate::model::config::MambaConfig;
 use crate::model::layers::{Linear, rms_norm_t, softplus};
 use crate::model::nhwc::{PackedLinear, Precision};
@@ -148,7 +149,7 @@ impl Mamba2 {
         self.forward_impl(u, false, false)
     }
 
-    /// Inference with the recurrence on the host in f32, parallel over heads: the projections
+    /// Inference with the recurrence on the host in f32, parallel over blocks of 16 channels: the projections
     /// run on the block kernels once packed (candle's matmul before), everything between them
     /// is one pass over plain slices.
     pub fn forward_scan(&self, u: &Tensor) -> Result<Tensor> {
@@ -164,7 +165,6 @@ impl Mamba2 {
         let (conv_w, conv_b, dt_bias) = (vec(&self.conv_w)?, vec(&self.conv_b)?, vec(&self.dt_bias)?);
         let a: Vec<f32> = vec(&self.a_log)?.iter().map(|v| -v.exp()).collect();
         let (dskip, norm_w) = (vec(&self.d)?, vec(&self.norm_w)?);
-        let hg = nheads / ngroups;
         let mut y = vec![0f32; b * l * d_inner];
         for bi in 0..b {
             let rows = &zxbcdt[bi * l * in_dim..(bi + 1) * l * in_dim];
@@ -188,33 +188,43 @@ impl Mamba2 {
                     softplus_f32(rows[(i / nheads) * in_dim + d_inner + conv_dim + i % nheads] + dt_bias[i % nheads])
                 })
                 .collect();
-            // The recurrence, one head per task: yh[h][t][p].
-            let mut yh = vec![0f32; nheads * l * headdim];
-            yh.par_chunks_mut(l * headdim).enumerate().for_each(|(h, out)| {
-                let g = h / hg;
-                let head = crate::kernels::scan::ScanHead {
+            // The recurrence on blocks of 16 channels within one group (see `kernels::scan`):
+            // yb[block][t][lane].
+            let gsize = d_inner / ngroups;
+            let per_group = gsize.div_ceil(LANES);
+            let mut yb = vec![0f32; ngroups * per_group * l * LANES];
+            yb.par_chunks_mut(l * LANES).enumerate().for_each(|(blk, out)| {
+                let (g, j) = (blk / per_group, blk % per_group);
+                let c0 = g * gsize + j * LANES;
+                let mut block = crate::kernels::scan::ScanBlock {
                     xbc: &xbc,
                     stride: conv_dim,
-                    x_off: h * headdim,
+                    x_off: c0,
+                    width: LANES.min(gsize - j * LANES),
                     b_off: d_inner + g * d_state,
                     c_off: d_inner + ngroups * d_state + g * d_state,
                     dt: &dt,
                     dt_stride: nheads,
-                    dt_off: h,
-                    a: a[h],
-                    d: dskip[h],
-                    p: headdim,
+                    dt_cols: [0; LANES],
+                    a: [0.0; LANES],
+                    d: [0.0; LANES],
                     n: d_state,
                 };
-                let mut state = vec![0f32; headdim * d_state];
-                crate::kernels::scan::scan_head(&head, l, &mut state, out);
+                for lane in 0..block.width {
+                    let h = (c0 + lane) / headdim;
+                    (block.dt_cols[lane], block.a[lane], block.d[lane]) = (h, a[h], dskip[h]);
+                }
+                let mut state = vec![0f32; d_state * LANES];
+                crate::kernels::scan::scan_block(&block, l, &mut state, out);
             });
             // Gate with SiLU(z), then RMSNorm per group of d_inner / G, times the norm weight.
-            let gsize = d_inner / ngroups;
             y[bi * l * d_inner..(bi + 1) * l * d_inner].par_chunks_mut(d_inner).enumerate().for_each(|(t, out)| {
                 let z = &rows[t * in_dim..t * in_dim + d_inner];
-                for (h, o) in out.chunks_exact_mut(headdim).enumerate() {
-                    o.copy_from_slice(&yh[(h * l + t) * headdim..(h * l + t + 1) * headdim]);
+                for (g, og) in out.chunks_exact_mut(gsize).enumerate() {
+                    for (j, o) in og.chunks_mut(LANES).enumerate() {
+                        let blk = g * per_group + j;
+                        o.copy_from_slice(&yb[(blk * l + t) * LANES..][..o.len()]);
+                    }
                 }
                 crate::kernels::math::mul_silu(out, z);
                 for (grp, w) in out.chunks_mut(gsize).zip(norm_w.chunks(gsize)) {

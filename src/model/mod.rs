@@ -211,6 +211,9 @@ impl DramaModel {
         for stage in &mut self.fusion {
             stage.pack_mixer(mixer_precision)?;
         }
+        // The decoder's projections too, but in fp32 whatever the trunks run: they are a small
+        // share of the work and their outputs are the plan.
+        self.decoder.pack(self.fast.as_ref().map(|_| Precision::Fp32))?;
         Ok(())
     }
 

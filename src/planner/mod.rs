@@ -157,6 +157,7 @@ impl Planners {
     pub fn from_config(cfg: &crate::config::ServeConfig) -> anyhow::Result<Self> {
         let mut planners = Self::builtin();
         let mut default = "constant-velocity".to_string();
+        crate::kernels::select_f32_kernel(cfg.fp32_kernel);
         if cfg.model_variant != "none" {
             let runtime = drama::Runtime { conv_backend: cfg.conv_backend, precision: cfg.precision };
             let started = std::time::Instant::now();

@@ -1,4 +1,5 @@
-//! Dense layers on the block kernels, for the projections of the Mamba-2 blocks at inference.
+//! Dense layers on the block kernels, for the projections of the fusion (Mamba-2 or GPT) and of
+//! the decoder at inference.
 
 use rayon::prelude::*;
 
@@ -58,27 +59,31 @@ impl<T: Elem> PackedT<T> {
         if !sa.is_empty() {
             sa.par_chunks_mut(2 * kp * MB).zip(a.par_chunks(kp * MB)).for_each(|(d, s)| T::split(s, kp, d));
         }
-        let mut y = vec![0f32; m * n];
-        y.par_chunks_mut(MB * n).enumerate().for_each(|(blk, out)| {
-            let mut acc = [0f32; MB * NB];
+        // One task per 32 × 32 output block (rows × columns), so that a short input (the
+        // decoder's 31 queries: one row block) still spreads over every thread.
+        let nbs = self.np / NB;
+        let mut tiles = vec![0f32; mp / MB * nbs * MB * NB];
+        tiles.par_chunks_mut(MB * NB).enumerate().for_each(|(i, tile)| {
+            let (blk, nb) = (i / nbs, i % nbs);
+            let acc: &mut [f32; MB * NB] = tile.try_into().expect("tiles are MB × NB");
             let base = blk * MB * kp;
-            let blk_a = BlockA { a: &a, base: [base, base + HALF * kp], lda: kp, taps: &[0], k: kp };
-            let blk_s = BlockA { a: &sa, base: [2 * base, 2 * (base + HALF * kp)], lda: 2 * kp, taps: &[0], k: kp };
-            let rows = out.len() / n;
-            for nb in 0..self.np / NB {
-                if self.split.is_empty() {
-                    let plen = kernels::panel_len(1, kp);
-                    T::block(self.isa, &blk_a, &self.panels[nb * plen..(nb + 1) * plen], &mut acc);
-                } else {
-                    let plen = kernels::split_panel_len(1, kp);
-                    kernels::split_block(self.isa, &blk_s, &self.split[nb * plen..(nb + 1) * plen], &mut acc);
-                }
-                let cols = NB.min(n - nb * NB);
-                for r in 0..rows {
-                    let dst = &mut out[r * n + nb * NB..r * n + nb * NB + cols];
-                    for (j, d) in dst.iter_mut().enumerate() {
-                        *d = acc[r * NB + j] + self.bias[nb * NB + j];
-                    }
+            if self.split.is_empty() {
+                let a = BlockA { a: &a, base: [base, base + HALF * kp], lda: kp, taps: &[0], k: kp };
+                let plen = kernels::panel_len(1, kp);
+                T::block(self.isa, &a, &self.panels[nb * plen..(nb + 1) * plen], acc);
+            } else {
+                let a = BlockA { a: &sa, base: [2 * base, 2 * (base + HALF * kp)], lda: 2 * kp, taps: &[0], k: kp };
+                let plen = kernels::split_panel_len(1, kp);
+                kernels::split_block(self.isa, &a, &self.split[nb * plen..(nb + 1) * plen], acc);
+            }
+        });
+        let mut y = vec![0f32; m * n];
+        y.par_chunks_mut(n).enumerate().for_each(|(r, row)| {
+            let (blk, i) = (r / MB, r % MB);
+            for (nb, dst) in row.chunks_mut(NB).enumerate() {
+                let tile = &tiles[((blk * nbs + nb) * MB + i) * NB..][..dst.len()];
+                for ((d, &v), &b) in dst.iter_mut().zip(tile).zip(&self.bias[nb * NB..]) {
+                    *d = v + b;
                 }
             }
         });
