@@ -18,7 +18,7 @@
 //!   AVX-512 and the reference the other two are tested against.
 //!
 //! All `unsafe` of the path lives in the two ISA modules, behind the safe, bounds-checking
-//! entry points [`f32_block`] and [`bf16_block`]; the callers never see a pointer.
+//! entry points [`f32_block`], [`bf16_block`] and [`split_block`]; the callers never see a pointer.
 
 pub mod bf16;
 pub mod math;

@@ -180,7 +180,8 @@ impl<T: Elem> PackedConv<T> {
                 }
             }
         };
-        // One block of output channels `nb` over the A operand `a`.
+        // One block of output channels `nb`: over `a` with native panels, over its split copy `sa`
+        // with split ones.
         let run_block =
             |a: &BlockA<'_, T>, sa: &BlockA<'_, Bf16>, nb: usize, acc: &mut [f32; MB * NB]| match &self.panels {
                 Panels::Native(p) => {
