@@ -47,18 +47,23 @@ impl<T: Elem> PackedT<T> {
         let (k, kp, n) = (self.k, self.kp, self.n);
         assert_eq!(x.len(), m * k, "linear input size");
         // The rows, rounded to the kernel's element type, padded to whole blocks and to `kp`.
+        // Only the operand the panels read is built: the split kernel's rows are each row's `kp` high parts,
+        // then its `kp` low parts, split straight from the f32 input.
         let mp = m.div_ceil(MB) * MB;
-        let mut a = vec![T::default(); mp * kp];
+        let split = !self.split.is_empty();
+        let mut a = vec![T::default(); if split { 0 } else { mp * kp }];
         a.par_chunks_mut(kp).zip(x.par_chunks(k)).for_each(|(dst, src)| {
             for (d, s) in dst.iter_mut().zip(src) {
                 *d = T::from_f32(*s);
             }
         });
-        // The split kernel's rows: each row's `kp` high parts, then its `kp` low parts.
-        let mut sa = vec![Bf16::default(); if self.split.is_empty() { 0 } else { 2 * mp * kp }];
-        if !sa.is_empty() {
-            sa.par_chunks_mut(2 * kp * MB).zip(a.par_chunks(kp * MB)).for_each(|(d, s)| T::split(s, kp, d));
-        }
+        let mut sa = vec![Bf16::default(); if split { 2 * mp * kp } else { 0 }];
+        sa.par_chunks_mut(2 * kp).zip(x.par_chunks(k)).for_each(|(dst, src)| {
+            let (hi, lo) = dst.split_at_mut(kp);
+            for ((h, l), &v) in hi.iter_mut().zip(lo.iter_mut()).zip(src) {
+                (*h, *l) = kernels::split_one(v);
+            }
+        });
         // One task per 32 × 32 output block (rows × columns), so that a short input (the
         // decoder's 31 queries: one row block) still spreads over every thread.
         let nbs = self.np / NB;
@@ -67,7 +72,7 @@ impl<T: Elem> PackedT<T> {
             let (blk, nb) = (i / nbs, i % nbs);
             let acc: &mut [f32; MB * NB] = tile.try_into().expect("tiles are MB × NB");
             let base = blk * MB * kp;
-            if self.split.is_empty() {
+            if !split {
                 let a = BlockA { a: &a, base: [base, base + HALF * kp], lda: kp, taps: &[0], k: kp };
                 let plen = kernels::panel_len(1, kp);
                 T::block(self.isa, &a, &self.panels[nb * plen..(nb + 1) * plen], acc);
