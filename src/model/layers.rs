@@ -143,29 +143,33 @@ impl BatchNorm2d {
 
     /// Applies the layer to `[B, C, H, W]`.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let c = x.dim(1)?;
-        let shape = (1, c, 1, 1);
         if train {
-            let mean = x.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
-            let xc = x.broadcast_sub(&mean)?;
-            let var = xc.sqr()?.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
-            let xn = xc.broadcast_div(&(&var + self.eps)?.sqrt()?)?;
-            if self.running_mean.is_variable() && self.running_var.is_variable() {
-                let n = (x.elem_count() / c) as f64;
-                let batch_mean = mean.detach().flatten_all()?;
-                let batch_var = (var.detach().flatten_all()? * (n / (n - 1.0).max(1.0)))?;
-                let m = (self.running_mean.affine(0.9, 0.0)? + batch_mean.affine(0.1, 0.0)?)?;
-                let v = (self.running_var.affine(0.9, 0.0)? + batch_var.affine(0.1, 0.0)?)?;
-                candle_core::Var::from_tensor(&self.running_mean)?.set(&m)?;
-                candle_core::Var::from_tensor(&self.running_var)?.set(&v)?;
-            }
-            xn.broadcast_mul(&self.weight.reshape(shape)?)?.broadcast_add(&self.bias.reshape(shape)?)
-        } else {
-            let xn = x
-                .broadcast_sub(&self.running_mean.reshape(shape)?)?
-                .broadcast_div(&(self.running_var.reshape(shape)? + self.eps)?.sqrt()?)?;
-            xn.broadcast_mul(&self.weight.reshape(shape)?)?.broadcast_add(&self.bias.reshape(shape)?)
+            return self.forward_train(x, None, false);
         }
+        let shape = (1, x.dim(1)?, 1, 1);
+        let xn = x
+            .broadcast_sub(&self.running_mean.reshape(shape)?)?
+            .broadcast_div(&(self.running_var.reshape(shape)? + self.eps)?.sqrt()?)?;
+        xn.broadcast_mul(&self.weight.reshape(shape)?)?.broadcast_add(&self.bias.reshape(shape)?)
+    }
+
+    /// Training mode, then `+ residual` when given and ReLU when `relu`, as one op
+    /// ([`crate::model::bn_grad`]); the running statistics are updated when they are variables.
+    pub fn forward_train(&self, x: &Tensor, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
+        let (y, stats) =
+            crate::model::bn_grad::batch_norm_train(x, &self.weight, &self.bias, self.eps, residual, relu)?;
+        if self.running_mean.is_variable() && self.running_var.is_variable() {
+            let n = stats.count as f64;
+            let unbiased = n / (n - 1.0).max(1.0);
+            let dev = x.device();
+            let batch_mean = Tensor::from_vec(stats.mean, self.running_mean.dims(), dev)?;
+            let batch_var = (Tensor::from_vec(stats.var, self.running_var.dims(), dev)? * unbiased)?;
+            let m = (self.running_mean.affine(0.9, 0.0)? + batch_mean.affine(0.1, 0.0)?)?;
+            let v = (self.running_var.affine(0.9, 0.0)? + batch_var.affine(0.1, 0.0)?)?;
+            candle_core::Var::from_tensor(&self.running_mean)?.set(&m)?;
+            candle_core::Var::from_tensor(&self.running_var)?.set(&v)?;
+        }
+        Ok(y)
     }
 }
 
@@ -290,6 +294,19 @@ impl ConvBn {
         }
     }
 
+    /// Applies conv + BN, then `+ residual` when given and ReLU when `relu`; in training mode the three
+    /// after the convolution run as one op.
+    pub fn forward_act(&self, x: &Tensor, train: bool, residual: Option<&Tensor>, relu: bool) -> Result<Tensor> {
+        if let (true, Self::Unfolded(c, bn)) = (train, self) {
+            return bn.forward_train(&c.forward(x)?, residual, relu);
+        }
+        let mut y = self.forward_t(x, train)?;
+        if let Some(r) = residual {
+            y = (y + r)?;
+        }
+        if relu { y.relu() } else { Ok(y) }
+    }
+
     /// Applies conv + BN.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         match self {
@@ -402,31 +419,15 @@ pub(crate) fn dropout(x: &Tensor, p: f32, train: bool) -> Result<Tensor> {
 }
 
 /// 3×3 / stride 2 / padding 1 max-pool on a non-negative input (it follows a ReLU, so zero
-/// padding is exact). Inference uses candle's pool; training uses the max of 9 shifted strided
-/// views, because candle's pool has no backward for kernel ≠ stride.
+/// padding is exact). Inference uses candle's pool; training uses [`crate::model::pool_grad`],
+/// because candle's pool has no backward for kernel ≠ stride.
 pub(crate) fn maxpool_3x3_s2(x: &Tensor, train: bool) -> Result<Tensor> {
-    let (b, c, h, w) = x.dims4()?;
-    let xp = x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
-    if !train {
-        return xp.max_pool2d_with_stride(3, 2);
+    if train {
+        // Differentiable, and padding never wins (as in torch).
+        return crate::model::pool_grad::max_pool_3x3_s2(x);
     }
-    let (ho, wo) = ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1);
-    // Pad to an even size so that strided selection is a reshape + narrow.
-    let hp = 2 * ho + 2;
-    let wp = 2 * wo + 2;
-    let xp = xp.pad_with_zeros(2, 0, hp - (h + 2))?.pad_with_zeros(3, 0, wp - (w + 2))?;
-    let mut out: Option<Tensor> = None;
-    for dy in 0..3 {
-        for dx in 0..3 {
-            let s = xp.narrow(2, dy, 2 * ho)?.narrow(3, dx, 2 * wo)?;
-            let s = s.reshape((b, c, ho, 2, wo, 2))?.narrow(3, 0, 1)?.narrow(5, 0, 1)?.reshape((b, c, ho, wo))?;
-            out = Some(match out {
-                None => s,
-                Some(o) => o.maximum(&s)?,
-            });
-        }
-    }
-    Ok(out.unwrap())
+    // Zero padding equals torch's −∞ padding here: the input is a ReLU's output.
+    x.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?.max_pool2d_with_stride(3, 2)
 }
 
 /// The largest absolute difference between two tensors of the same shape, in f32.

@@ -274,6 +274,9 @@ impl Mamba2 {
         let y = if reference {
             let (y, _) = ssd_sequential(&x, &dt, &a, &bm, &cm)?;
             y.to_dtype(u.dtype())?
+        } else if train && xbc.dtype() == DType::F32 {
+            // Training: the recurrence with its own backward pass (see `ssd_grad`).
+            crate::model::ssd_grad::ssd_scan(&xbc, &dt, &a, headdim, ngroups)?
         } else {
             ssd_chunked(&x, &dt, &a, &bm, &cm, self.dims.chunk_size)?.0
         };

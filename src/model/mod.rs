@@ -16,6 +16,7 @@
 //!   normalisation, as NAVSIM feeds it), `lidar` `[B, 1, 256, 256]`, `status` `[B, 8]`
 //!   (driving command one-hot 4, velocity 2, acceleration 2).
 
+pub mod bn_grad;
 pub mod config;
 pub mod conv_grad;
 pub mod decoder;
@@ -26,9 +27,11 @@ pub mod layers;
 pub mod mamba2;
 pub mod msc;
 pub mod nhwc;
+pub mod pool_grad;
 pub mod resnet;
 pub mod rng;
 pub mod shipped;
+pub mod ssd_grad;
 pub mod weights;
 
 use std::{sync::Arc, time::Instant};

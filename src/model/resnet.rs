@@ -35,13 +35,12 @@ impl BasicBlock {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.conv1.forward_t(x, train)?.relu()?;
-        let y = self.conv2.forward_t(&y, train)?;
+        let y = self.conv1.forward_act(x, train, None, true)?;
         let sc = match &self.downsample {
             Some(d) => d.forward_t(x, train)?,
             None => x.clone(),
         };
-        (y + sc)?.relu()
+        self.conv2.forward_act(&y, train, Some(&sc), true)
     }
 }
 
@@ -92,7 +91,7 @@ impl ResNet {
 
     /// Stem: conv 7×7/2 → BN → ReLU (timm's `act1` return layer, reduction 2).
     pub fn stem(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.stem.forward_t(x, train)?.relu()
+        self.stem.forward_act(x, train, None, true)
     }
 
     /// Stage `i` (0-based): stage 0 is maxpool 3×3/2 then layer1, stages 1..3 are layer2..4.

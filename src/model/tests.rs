@@ -394,7 +394,9 @@ fn varmap_from_init_builds_model() {
     let (c, l, s) = inputs(&cfg, 1, 2);
     let a = m.forward(&c, &l, &s).unwrap();
     let b = build(&cfg, &t, BatchNormMode::Unfolded).forward(&c, &l, &s).unwrap();
-    outputs_close(&a, &b, 0.0);
+    // Variables take the training path's convolution (its own summation order), constants candle's:
+    // equal to rounding, where a misnamed or missing tensor would differ by far more.
+    outputs_close(&a, &b, 1e-5);
 }
 
 #[test]

@@ -141,16 +141,90 @@ fn agent_loss(pred: &ModelOutput, t: &Targets, matching: &[Vec<usize>]) -> Resul
     Ok((class_loss, box_loss))
 }
 
-/// Mean cross-entropy of `[B, C, H, W]` logits against `[B, H, W]` classes.
+/// Mean cross-entropy of `[B, C, H, W]` logits against `[B, H, W]` classes, as one op over the logits in
+/// their own layout (candle's `cross_entropy` wants `[pixels, classes]`: a transposed copy, and a
+/// log-softmax whose backward pass is a strided sum per seven-value row).
 fn bev_cross_entropy(logits: &Tensor, classes: &Tensor) -> Result<Tensor> {
     let (b, c, h, w) = logits.dims4()?;
-    let flat = logits.permute((0, 2, 3, 1))?.reshape((b * h * w, c))?;
-    let target = classes.to_dtype(DType::U32)?.reshape(b * h * w)?;
-    let max = target.max_all()?.to_scalar::<u32>()?;
-    if max as usize >= c {
+    let target: Vec<u32> = classes.to_dtype(DType::U32)?.flatten_all()?.to_vec1()?;
+    if let Some(&max) = target.iter().max()
+        && max as usize >= c
+    {
         bail!("target bev_semantic_map holds class {max}, the network has {c} classes");
     }
-    candle_nn::loss::cross_entropy(&flat, &target)
+    if target.len() != b * h * w {
+        bail!("target bev_semantic_map has {} pixels, the network predicts {}", target.len(), b * h * w);
+    }
+    logits.to_dtype(DType::F32)?.contiguous()?.apply_op1(BevCrossEntropy { target, c, hw: h * w })
+}
+
+/// The op: per pixel `logsumexp(x) − x[class]`, averaged (in f64) over the pixels; its gradient is
+/// `(softmax(x) − onehot(class)) / pixels`.
+struct BevCrossEntropy {
+    target: Vec<u32>,
+    c: usize,
+    hw: usize,
+}
+
+impl BevCrossEntropy {
+    /// Σ over the pixels of one image's `[C, HW]` logits: the loss, and (when `grad` is given) the
+    /// gradient scaled by `scale` written into it.
+    fn image(&self, x: &[f32], t: &[u32], mut grad: Option<(&mut [f32], f32)>) -> f64 {
+        let (c, hw) = (self.c, self.hw);
+        let mut total = 0f64;
+        for p in 0..hw {
+            let mut m = f32::NEG_INFINITY;
+            for k in 0..c {
+                m = m.max(x[k * hw + p]);
+            }
+            let mut z = 0f32;
+            for k in 0..c {
+                z += (x[k * hw + p] - m).exp();
+            }
+            let cls = t[p] as usize;
+            total += f64::from(m + z.ln() - x[cls * hw + p]);
+            if let Some((g, scale)) = grad.as_mut() {
+                for k in 0..c {
+                    let sm = (x[k * hw + p] - m).exp() / z;
+                    g[k * hw + p] = (sm - if k == cls { 1.0 } else { 0.0 }) * *scale;
+                }
+            }
+        }
+        total
+    }
+}
+
+impl candle_core::CustomOp1 for BevCrossEntropy {
+    fn name(&self) -> &'static str {
+        "bev-cross-entropy"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let candle_core::CpuStorage::F32(v) = s else { bail!("bev cross-entropy: f32 logits only") };
+        let Some((a, e)) = l.contiguous_offsets() else { bail!("bev cross-entropy: contiguous logits only") };
+        let per = self.c * self.hw;
+        let total: f64 =
+            v[a..e].par_chunks(per).zip(self.target.par_chunks(self.hw)).map(|(x, t)| self.image(x, t, None)).sum();
+        let mean = total / self.target.len().max(1) as f64;
+        Ok((candle_core::CpuStorage::F32(vec![mean as f32]), candle_core::Shape::from(())))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        use rayon::prelude::*;
+        let scale = grad.to_dtype(DType::F32)?.to_scalar::<f32>()? / self.target.len().max(1) as f32;
+        let xv: Vec<f32> = x.flatten_all()?.to_vec1()?;
+        let mut g = vec![0f32; xv.len()];
+        let per = self.c * self.hw;
+        g.par_chunks_mut(per).zip(xv.par_chunks(per)).zip(self.target.par_chunks(self.hw)).for_each(|((g, x), t)| {
+            self.image(x, t, Some((g, scale)));
+        });
+        Ok(Some(Tensor::from_vec(g, x.dims(), x.device())?))
+    }
 }
 
 /// The full loss of one batch: the matching, then the four terms and their weighted sum.
@@ -307,6 +381,27 @@ mod tests {
         // The analytic gradient of one trajectory element: d total / d x = 10 · sign(x − t) / 48.
         let g = grads.get(vars[0].as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert!((g[0].abs() - 10.0 / 48.0).abs() < 1e-5, "{}", g[0]);
+    }
+
+    /// The BEV op's value and gradient equal candle's `cross_entropy` on the transposed logits.
+    #[test]
+    fn bev_cross_entropy_and_its_gradient_equal_candles() {
+        let (b, c, h, w) = (3, 7, 5, 9);
+        let mut rng = crate::model::weights::Prng::new(21);
+        let v: Vec<f32> = (0..b * c * h * w).map(|_| (rng.normal() * 3.0) as f32).collect();
+        let cls: Vec<u32> = (0..b * h * w).map(|_| (rng.next_u64() % c as u64) as u32).collect();
+        let x = candle_core::Var::from_tensor(&Tensor::from_vec(v, (b, c, h, w), &Device::Cpu).unwrap()).unwrap();
+        let t = Tensor::from_vec(cls, (b, h, w), &Device::Cpu).unwrap();
+        let ours = bev_cross_entropy(x.as_tensor(), &t).unwrap();
+        let flat = x.as_tensor().permute((0, 2, 3, 1)).unwrap().reshape((b * h * w, c)).unwrap();
+        let theirs = candle_nn::loss::cross_entropy(&flat, &t.flatten_all().unwrap()).unwrap();
+        let (a, e) = (ours.to_scalar::<f32>().unwrap(), theirs.to_scalar::<f32>().unwrap());
+        assert!((a - e).abs() < 1e-5 * e.abs().max(1.0), "{a} vs {e}");
+        let (ga, ge) =
+            (ours.affine(3.0, 0.0).unwrap().backward().unwrap(), theirs.affine(3.0, 0.0).unwrap().backward().unwrap());
+        let (ga, ge) = (ga.get(x.as_tensor()).unwrap(), ge.get(x.as_tensor()).unwrap());
+        let d = (ga - ge).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-6, "{d}");
     }
 
     #[test]
