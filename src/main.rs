@@ -479,9 +479,13 @@ enum BenchCommand {
     },
     /// The network's forward pass per variant and batch size: ms per sample and achieved GFLOP/s.
     Model {
-        /// Variants, comma-separated.
-        #[arg(long, value_delimiter = ',', default_value = "drama,transfuser")]
+        /// Variants, comma-separated (default `drama,transfuser` unless `--model-config` is given).
+        #[arg(long, value_delimiter = ',')]
         variants: Vec<String>,
+        /// Model configuration files (as `models/drama-mini.json`), comma-separated, benchmarked after the
+        /// variants under their file names.
+        #[arg(long, value_delimiter = ',')]
+        model_config: Vec<PathBuf>,
         /// Batch sizes, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "1,8")]
         batch_sizes: Vec<usize>,
@@ -639,9 +643,20 @@ fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
             let weights = model.weights.as_deref();
             drama::cli::bench::model::trunks(&model.variant, weights, &input, output.as_deref(), iterations, &settings)?
         }
-        BenchCommand::Model { variants, batch_sizes, iterations, conv_backends, precisions } => {
+        BenchCommand::Model { mut variants, model_config, batch_sizes, iterations, conv_backends, precisions } => {
             let settings = drama::cli::bench::model::settings(&conv_backends, &precisions);
-            drama::cli::bench::model::run(&variants, &batch_sizes, iterations, &settings)?
+            if variants.is_empty() && model_config.is_empty() {
+                variants = vec!["drama".into(), "transfuser".into()];
+            }
+            let mut configs = Vec::new();
+            for v in &variants {
+                configs.push((v.clone(), drama::model::ModelConfig::variant(v)?));
+            }
+            for f in &model_config {
+                let name = f.file_stem().map_or_else(|| f.display().to_string(), |s| s.to_string_lossy().into_owned());
+                configs.push((name, drama::cli::train::model_config("", Some(f))?));
+            }
+            drama::cli::bench::model::run(&configs, &batch_sizes, iterations, &settings)?
         }
     };
     out!("{}", serde_json::to_string_pretty(&report)?);

@@ -291,6 +291,32 @@ fn render_command_draws_a_request_and_a_case_and_benches() {
     assert_eq!(report["scene"]["lidar_points"], 100_000);
 }
 
+/// `bench model --model-config` times a configuration file (the mini Table 1's inference column) under
+/// the file's name, beside a named variant's absence; a file that is not a configuration is refused by name.
+#[test]
+fn bench_model_takes_configuration_files() {
+    let mini = concat!(env!("CARGO_MANIFEST_DIR"), "/models/table1/t-mf-mini.json");
+    let out = Command::new(BIN)
+        .args(["bench", "model", "--model-config", mini, "--batch-sizes", "1", "--iterations", "1"])
+        .args(["--conv-backends", "nhwc", "--precisions", "fp32"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let results = report["results"].as_array().unwrap();
+    assert_eq!(results.len(), 1, "{report}");
+    assert_eq!(results[0]["variant"], "t-mf-mini");
+    assert!(results[0]["ms_per_sample"].as_f64().unwrap() > 0.0);
+    let example = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/plan_request.json");
+    let out = Command::new(BIN).args(["bench", "model", "--model-config", example]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("plan_request.json"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 #[test]
 fn a_closed_output_pipe_ends_a_command_quietly() {
     // as `drama score --debug ... | head -1` does: the reader is gone before the command writes

@@ -78,14 +78,14 @@ pub fn settings(backends: &[ConvBackend], precisions: &[Precision]) -> Vec<Trunk
     out
 }
 
-/// Runs each variant at each batch size and trunk setting: one warm-up, then `iterations`
+/// Runs each named configuration at each batch size and trunk setting: one warm-up, then `iterations`
 /// timed forwards of all outputs (eval, BN folded, seeded init) and as many of the
 /// trajectory-only pass that serving runs. Reports ms per sample (median), achieved GFLOP/s
 /// from [`flops_per_sample`], a per-part breakdown of one extra forward, the peak RSS so far,
 /// and each output's largest difference from the first setting's (the candle path when it is
 /// included).
 pub fn run(
-    variants: &[String],
+    configs: &[(String, ModelConfig)],
     batch_sizes: &[usize],
     iterations: usize,
     settings: &[TrunkSetting],
@@ -93,8 +93,8 @@ pub fn run(
     let dev = Device::Cpu;
     let iterations = iterations.max(1);
     let mut results = Vec::new();
-    for v in variants {
-        let cfg = ModelConfig::variant(v)?;
+    for (v, cfg) in configs {
+        let cfg = cfg.clone();
         let t = weights::init(&cfg, 0)?;
         let base = weights::model_from_tensors(&cfg, &t, BatchNormMode::Folded, &dev)?;
         drop(t);
