@@ -285,16 +285,11 @@ impl CustomOp3 for BnOp {
 
 #[cfg(test)]
 mod tests {
-    use candle_core::{D, Device, Var};
+    use candle_core::{Device, Var};
 
     use super::*;
+    use crate::model::tests::{max_rel, normal_tensor};
     use crate::model::weights::Prng;
-
-    fn rand(rng: &mut Prng, dims: &[usize], scale: f64, offset: f64) -> Tensor {
-        let n: usize = dims.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| (rng.normal() * scale + offset) as f32).collect();
-        Tensor::from_vec(v, dims, &Device::Cpu).unwrap()
-    }
 
     /// BatchNorm in training mode from candle's ops: the definition the fused op must equal.
     fn composed(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64, r: Option<&Tensor>, relu: bool) -> Tensor {
@@ -314,12 +309,6 @@ mod tests {
         if relu { y.relu().unwrap() } else { y }
     }
 
-    fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
-        let d = a.sub(b).unwrap().abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap();
-        let s = b.abs().unwrap().flatten_all().unwrap().max(D::Minus1).unwrap();
-        d.to_scalar::<f32>().unwrap() / s.to_scalar::<f32>().unwrap().max(1e-6)
-    }
-
     /// Values, statistics and the gradients of input, weight, bias and residual equal the composed layer,
     /// with and without the residual and the ReLU, on odd sizes and on inputs with a large mean.
     #[test]
@@ -327,10 +316,10 @@ mod tests {
         let mut rng = Prng::new(11);
         for &(b, c, h, w, offset) in &[(2, 3, 5, 7, 0.0), (3, 4, 1, 9, 3.0), (1, 5, 6, 6, -2.0), (4, 2, 3, 1, 0.5)] {
             for (residual, relu) in [(false, false), (false, true), (true, true), (true, false)] {
-                let x = Var::from_tensor(&rand(&mut rng, &[b, c, h, w], 1.5, offset)).unwrap();
-                let wt = Var::from_tensor(&rand(&mut rng, &[c], 0.5, 1.0)).unwrap();
-                let bs = Var::from_tensor(&rand(&mut rng, &[c], 0.5, 0.0)).unwrap();
-                let r = Var::from_tensor(&rand(&mut rng, &[b, c, h, w], 1.0, 0.0)).unwrap();
+                let x = Var::from_tensor(&normal_tensor(&mut rng, &[b, c, h, w], 1.5, offset)).unwrap();
+                let wt = Var::from_tensor(&normal_tensor(&mut rng, &[c], 0.5, 1.0)).unwrap();
+                let bs = Var::from_tensor(&normal_tensor(&mut rng, &[c], 0.5, 0.0)).unwrap();
+                let r = Var::from_tensor(&normal_tensor(&mut rng, &[b, c, h, w], 1.0, 0.0)).unwrap();
                 let rr = residual.then(|| r.as_tensor());
                 let (ours, stats) =
                     batch_norm_train(x.as_tensor(), wt.as_tensor(), bs.as_tensor(), 1e-5, rr, relu).unwrap();
@@ -353,7 +342,7 @@ mod tests {
                     assert!((a - e).abs() < 1e-5, "{case:?}: mean {a} vs {e}");
                 }
                 assert_eq!(stats.count, b * h * w);
-                let wts = rand(&mut rng, ours.dims(), 1.0, 0.0);
+                let wts = normal_tensor(&mut rng, ours.dims(), 1.0, 0.0);
                 let g1 = (ours * &wts).unwrap().sum_all().unwrap().backward().unwrap();
                 let g2 = (theirs * &wts).unwrap().sum_all().unwrap().backward().unwrap();
                 let mut vars = vec![&x, &wt, &bs];

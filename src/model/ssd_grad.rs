@@ -238,25 +238,12 @@ impl CustomOp3 for Scan {
 
 #[cfg(test)]
 mod tests {
-    use candle_core::{DType, Device, Var};
+    use candle_core::Var;
 
     use super::*;
     use crate::model::mamba2::ssd_chunked;
+    use crate::model::tests::{max_rel, normal_tensor};
     use crate::model::weights::Prng;
-
-    fn rand(rng: &mut Prng, dims: &[usize], scale: f64, offset: f64) -> Tensor {
-        let n: usize = dims.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| (rng.normal() * scale + offset) as f32).collect();
-        Tensor::from_vec(v, dims, &Device::Cpu).unwrap()
-    }
-
-    fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
-        let a = a.to_dtype(DType::F32).unwrap();
-        let b = b.to_dtype(DType::F32).unwrap();
-        let d = (&a - &b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-        let s = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-        d / s.max(1e-6)
-    }
 
     /// Output and the gradients of x, B, C (through the packed input), dt and A equal the chunked SSD's
     /// under candle's backward, for one and two groups and sequences shorter and longer than a chunk.
@@ -265,10 +252,10 @@ mod tests {
         let mut rng = Prng::new(17);
         for &(b, l, h, p, g, n, q) in &[(2, 7, 4, 3, 1, 5, 4), (1, 19, 6, 2, 2, 4, 8), (2, 5, 2, 4, 1, 3, 16)] {
             let row = h * p + 2 * g * n;
-            let xbc = Var::from_tensor(&rand(&mut rng, &[b, l, row], 0.8, 0.0)).unwrap();
+            let xbc = Var::from_tensor(&normal_tensor(&mut rng, &[b, l, row], 0.8, 0.0)).unwrap();
             // dt > 0 and A < 0, as softplus and −exp give them.
-            let dt = Var::from_tensor(&rand(&mut rng, &[b, l, h], 0.2, 0.6).abs().unwrap()).unwrap();
-            let a = Var::from_tensor(&rand(&mut rng, &[h], 0.5, -1.0).abs().unwrap().neg().unwrap()).unwrap();
+            let dt = Var::from_tensor(&normal_tensor(&mut rng, &[b, l, h], 0.2, 0.6).abs().unwrap()).unwrap();
+            let a = Var::from_tensor(&normal_tensor(&mut rng, &[h], 0.5, -1.0).abs().unwrap().neg().unwrap()).unwrap();
             let ours = ssd_scan(xbc.as_tensor(), dt.as_tensor(), a.as_tensor(), p, g).unwrap();
             let xt = xbc.as_tensor();
             let x = xt.narrow(2, 0, h * p).unwrap().reshape((b, l, h, p)).unwrap();
@@ -277,7 +264,7 @@ mod tests {
             let (theirs, _) = ssd_chunked(&x, dt.as_tensor(), a.as_tensor(), &bm, &cm, q).unwrap();
             let case = (b, l, h, p, g, n, q);
             assert!(max_rel(&ours, &theirs) < 1e-5, "{case:?}: {}", max_rel(&ours, &theirs));
-            let wts = rand(&mut rng, ours.dims(), 1.0, 0.0);
+            let wts = normal_tensor(&mut rng, ours.dims(), 1.0, 0.0);
             let g1 = (ours * &wts).unwrap().sum_all().unwrap().backward().unwrap();
             let g2 = (theirs * &wts).unwrap().sum_all().unwrap().backward().unwrap();
             for (name, v) in [("xbc", &xbc), ("dt", &dt), ("a", &a)] {

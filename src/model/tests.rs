@@ -10,6 +10,21 @@ use crate::model::layers::max_abs_diff;
 use crate::model::weights::{self, Prng, WeightsMismatch};
 use crate::model::{BatchNormMode, DramaModel, ModelConfig, ModelOutput};
 
+/// A seeded tensor of normal values times `scale` plus `offset` (shared by the training ops' tests).
+pub(crate) fn normal_tensor(rng: &mut Prng, dims: &[usize], scale: f64, offset: f64) -> Tensor {
+    let n: usize = dims.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| (rng.normal() * scale + offset) as f32).collect();
+    Tensor::from_vec(v, dims, &Device::Cpu).unwrap()
+}
+
+/// The largest `|a − b|` over the largest `|b|`, in f32.
+pub(crate) fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
+    let (a, b) = (a.to_dtype(DType::F32).unwrap(), b.to_dtype(DType::F32).unwrap());
+    let d = (&a - &b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    let s = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    d / s.max(1e-6)
+}
+
 #[test]
 fn parameter_counts_exact() {
     let expect = [
