@@ -2,7 +2,7 @@
 //! add and the ReLU, as one op with its own backward pass. Composed from candle's ops the same layer makes
 //! about twenty passes over the activation forward and backward (three strided mean reductions, broadcasts
 //! whose gradients are strided sums, a zero-initialised gradient for every intermediate), and those
-//! passes were most of a training step's time. Here the forward pass reads the input twice (statistics,
+//! passes were a large share of a training step's time. Here the forward pass reads the input twice (statistics,
 //! output) and the backward pass reads it twice (per-channel sums, input gradient).
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Storage, Tensor, bail};
