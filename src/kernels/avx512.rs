@@ -212,9 +212,56 @@ unsafe fn epilogue_bf16_row32(acc: &[f32], bias: &[f32], res: Option<&[Bf16]>, r
     }
 }
 
-#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+/// The recurrence of [`super::scan::scan_block_body`] with one zmm register per 16-lane state
+/// row and FMAs (the compiler does not vectorise the fused form of the plain loop by itself).
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,fma")]
 fn scan_block_avx512(h: &super::scan::ScanBlock<'_>, l: usize, state: &mut [f32], out: &mut [f32]) {
-    super::scan::scan_block_body(h, l, state, out)
+    use super::scan::LANES;
+    const Q: usize = 4;
+    let n = h.n;
+    let state = &mut state[..n * LANES];
+    state.fill(0.0);
+    let mask: __mmask16 = if h.width >= LANES { !0 } else { (1u16 << h.width) - 1 };
+    let full = n / Q * Q;
+    // SAFETY: `h.d` holds 16 floats.
+    let dvec = unsafe { _mm512_loadu_ps(h.d.as_ptr()) };
+    for (t, o) in out[..l * LANES].chunks_exact_mut(LANES).enumerate() {
+        let row = &h.xbc[t * h.stride..(t + 1) * h.stride];
+        let xsrc = &row[h.x_off..h.x_off + h.width];
+        let (bv, cv) = (&row[h.b_off..h.b_off + n], &row[h.c_off..h.c_off + n]);
+        let (drow, arow) =
+            (&h.dt[t * h.dt_stride..(t + 1) * h.dt_stride], &h.decay[t * h.dt_stride..(t + 1) * h.dt_stride]);
+        let (mut dt, mut dec) = ([0f32; LANES], [0f32; LANES]);
+        for j in 0..LANES {
+            (dt[j], dec[j]) = (drow[h.dt_cols[j]], arow[h.dt_cols[j]]);
+        }
+        // SAFETY: the masked load reads only the `width` lanes that `xsrc` holds (masked-off
+        // lanes are neither read nor faulted on); every other load and store below reads or writes
+        // exactly the 16 floats of a 16-element array or chunk.
+        unsafe {
+            let x = _mm512_maskz_loadu_ps(mask, xsrc.as_ptr());
+            let xs = _mm512_mul_ps(_mm512_loadu_ps(dt.as_ptr()), x);
+            let decay = _mm512_loadu_ps(dec.as_ptr());
+            let mut y = [_mm512_mul_ps(dvec, x), _mm512_setzero_ps(), _mm512_setzero_ps(), _mm512_setzero_ps()];
+            let (s_full, s_tail) = state.split_at_mut(full * LANES);
+            for ((s, b), c) in s_full.chunks_exact_mut(Q * LANES).zip(bv.chunks_exact(Q)).zip(cv.chunks_exact(Q)) {
+                for (q, (yq, sq)) in y.iter_mut().zip(s.chunks_exact_mut(LANES)).enumerate() {
+                    let upd = _mm512_mul_ps(xs, _mm512_set1_ps(b[q]));
+                    let sv = _mm512_fmadd_ps(decay, _mm512_loadu_ps(sq.as_ptr()), upd);
+                    _mm512_storeu_ps(sq.as_mut_ptr(), sv);
+                    *yq = _mm512_fmadd_ps(sv, _mm512_set1_ps(c[q]), *yq);
+                }
+            }
+            for ((sq, &b), &c) in s_tail.chunks_exact_mut(LANES).zip(&bv[full..]).zip(&cv[full..]) {
+                let upd = _mm512_mul_ps(xs, _mm512_set1_ps(b));
+                let sv = _mm512_fmadd_ps(decay, _mm512_loadu_ps(sq.as_ptr()), upd);
+                _mm512_storeu_ps(sq.as_mut_ptr(), sv);
+                y[0] = _mm512_fmadd_ps(sv, _mm512_set1_ps(c), y[0]);
+            }
+            let sum = _mm512_add_ps(_mm512_add_ps(y[0], y[1]), _mm512_add_ps(y[2], y[3]));
+            _mm512_storeu_ps(o.as_mut_ptr(), sum);
+        }
+    }
 }
 
 pub(super) fn scan_block(h: &super::scan::ScanBlock<'_>, l: usize, state: &mut [f32], out: &mut [f32]) {
@@ -240,4 +287,44 @@ pub(super) fn silu_inplace(v: &mut [f32]) {
 pub(super) fn mul_silu(y: &mut [f32], z: &[f32]) {
     // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
     unsafe { mul_silu_avx512(y, z) }
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn dt_decay_avx512(raw: &[f32], bias: &[f32], a: &[f32], dt: &mut [f32], decay: &mut [f32]) {
+    super::math::dt_decay_body(raw, bias, a, dt, decay)
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn mul_acc_avx512(out: &mut [f32], x: &[f32], w: &[f32]) {
+    super::math::mul_acc_body(out, x, w)
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn gate_rms_norm_avx512(y: &mut [f32], z: &[f32], w: &[f32], eps: f32) {
+    super::math::gate_rms_norm_body(y, z, w, eps)
+}
+
+pub(super) fn dt_decay(raw: &[f32], bias: &[f32], a: &[f32], dt: &mut [f32], decay: &mut [f32]) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { dt_decay_avx512(raw, bias, a, dt, decay) }
+}
+
+pub(super) fn mul_acc(out: &mut [f32], x: &[f32], w: &[f32]) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { mul_acc_avx512(out, x, w) }
+}
+
+pub(super) fn gate_rms_norm(y: &mut [f32], z: &[f32], w: &[f32], eps: f32) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { gate_rms_norm_avx512(y, z, w, eps) }
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn layer_norm_avx512(x: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
+    super::math::layer_norm_body(x, w, b, eps)
+}
+
+pub(super) fn layer_norm(x: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { layer_norm_avx512(x, w, b, eps) }
 }

@@ -1,5 +1,6 @@
-//! Elementwise maths that the compiler can vectorise: an `exp` without a libm call (so a loop of
-//! it becomes SIMD code), and the SiLU gates of Mamba-2 built on it.
+//! Elementwise maths that the compiler can vectorise: `exp` and `ln` without a libm call (so a loop
+//! of them becomes SIMD code), and the pieces of Mamba-2 built on them (SiLU gates, softplus step
+//! sizes, the gated RMSNorm, the depthwise-conv tap).
 
 /// `eˣ` to about 2 ulp over the f32 range (Cephes' `expf`: `x = n·ln2 + r`, a degree-6
 /// polynomial in `r`, then `2ⁿ` from the exponent bits). Below −87.3 it returns 0·`2^-126`-ish
@@ -63,6 +64,155 @@ pub fn mul_silu(y: &mut [f32], z: &[f32]) {
     mul_silu_body(y, z)
 }
 
+/// `ln x` for positive normal `x`, to about 2 ulp (Cephes' `logf`: `x = m·2ᵉ` with `m` in
+/// `[√½, √2)`, a degree-8 polynomial in `m − 1`). Branch-free, so a loop of it vectorises.
+#[inline(always)]
+pub fn ln(x: f32) -> f32 {
+    const SQRT_HALF: f32 = std::f32::consts::FRAC_1_SQRT_2;
+    let bits = x.to_bits();
+    // m in [0.5, 1), x = m·2^e.
+    let e = ((bits >> 23) & 0xff) as i32 - 126;
+    let m = f32::from_bits((bits & 0x807f_ffff) | 0x3f00_0000);
+    let small = m < SQRT_HALF;
+    let e = (if small { e - 1 } else { e }) as f32;
+    let m = if small { m + m - 1.0 } else { m - 1.0 };
+    let z = m * m;
+    let mut y = 7.037_683_6e-2_f32;
+    y = y * m - 1.151_461_1e-1;
+    y = y * m + 1.167_699_9e-1;
+    y = y * m - 1.242_014_1e-1;
+    y = y * m + 1.424_932_3e-1;
+    y = y * m - 1.666_805_8e-1;
+    y = y * m + 2.000_071_5e-1;
+    y = y * m - 2.499_999_4e-1;
+    y = y * m + 3.333_333e-1;
+    let y = y * m * z - 2.121_944_4e-4 * e - 0.5 * z;
+    m + y + 0.693_359_4 * e
+}
+
+/// `ln(1 + eˣ)` as `F.softplus` computes it (`x` itself above 20), without a libm call. Below
+/// −87 (where `eˣ` is subnormal) it returns a tiny normal value, at most 1.3e-38.
+/// `ln(1 + u)` uses Kahan's correction `ln(w)·u / (w − 1)` with `w = 1 + u`, so that the rounding
+/// of `w` does not cost the small values (large negative `x`) their precision.
+#[inline(always)]
+pub fn softplus(x: f32) -> f32 {
+    let u = exp(x);
+    let w = 1.0 + u;
+    let l = if w == 1.0 { u } else { ln(w) * (u / (w - 1.0)) };
+    if x > 20.0 { x } else { l }
+}
+
+#[inline(always)]
+pub(super) fn dt_decay_body(raw: &[f32], bias: &[f32], a: &[f32], dt: &mut [f32], decay: &mut [f32]) {
+    for ((((d, e), &r), &b), &a) in dt.iter_mut().zip(decay.iter_mut()).zip(raw).zip(bias).zip(a) {
+        let v = softplus(r + b);
+        *d = v;
+        *e = exp(v * a);
+    }
+}
+
+/// Mamba-2's step sizes and decays for one token: `dt[h] = softplus(raw[h] + bias[h])` and
+/// `decay[h] = exp(dt[h]·a[h])` for every head `h`.
+pub fn dt_decay(raw: &[f32], bias: &[f32], a: &[f32], dt: &mut [f32], decay: &mut [f32]) {
+    let n = raw.len();
+    assert!(bias.len() == n && a.len() == n && dt.len() == n && decay.len() == n, "dt_decay lengths");
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx512 {
+        return super::avx512::dt_decay(raw, bias, a, dt, decay);
+    }
+    dt_decay_body(raw, bias, a, dt, decay)
+}
+
+#[inline(always)]
+pub(super) fn mul_acc_body(out: &mut [f32], x: &[f32], w: &[f32]) {
+    for ((o, &x), &w) in out.iter_mut().zip(x).zip(w) {
+        *o += x * w;
+    }
+}
+
+/// `out ← out + x ⊙ w` (one tap of a depthwise convolution).
+pub fn mul_acc(out: &mut [f32], x: &[f32], w: &[f32]) {
+    assert!(x.len() == out.len() && w.len() == out.len(), "mul_acc lengths");
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx512 {
+        return super::avx512::mul_acc(out, x, w);
+    }
+    mul_acc_body(out, x, w)
+}
+
+#[inline(always)]
+pub(super) fn gate_rms_norm_body(y: &mut [f32], z: &[f32], w: &[f32], eps: f32) {
+    const L: usize = 16;
+    // Sixteen partial sums of squares, so that the sum vectorises.
+    let mut acc = [0f32; L];
+    let split = y.len() / L * L;
+    let (yh, yt) = y.split_at_mut(split);
+    let (zh, zt) = z.split_at(split);
+    for (yc, zc) in yh.chunks_exact_mut(L).zip(zh.chunks_exact(L)) {
+        for j in 0..L {
+            let v = yc[j] * silu(zc[j]);
+            yc[j] = v;
+            acc[j] += v * v;
+        }
+    }
+    for (j, (v, &zv)) in yt.iter_mut().zip(zt).enumerate() {
+        *v *= silu(zv);
+        acc[j] += *v * *v;
+    }
+    let ms = acc.iter().sum::<f32>() / y.len() as f32;
+    let r = 1.0 / (ms + eps).sqrt();
+    for (v, &w) in y.iter_mut().zip(w) {
+        *v *= r * w;
+    }
+}
+
+/// Mamba-2's gated RMSNorm on one group (`norm_before_gate = False`): `y ← y·silu(z)`, then
+/// `y ← y / √(mean(y²) + eps) · w`.
+pub fn gate_rms_norm(y: &mut [f32], z: &[f32], w: &[f32], eps: f32) {
+    assert!(z.len() == y.len() && w.len() == y.len() && !y.is_empty(), "gate_rms_norm lengths");
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx512 {
+        return super::avx512::gate_rms_norm(y, z, w, eps);
+    }
+    gate_rms_norm_body(y, z, w, eps)
+}
+
+#[inline(always)]
+pub(super) fn layer_norm_body(x: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
+    const L: usize = 16;
+    let n = x.len() as f32;
+    // Two passes (mean, then the centred variance), each over sixteen partial sums.
+    let sum16 = |f: &dyn Fn(f32) -> f32, x: &[f32]| {
+        let mut acc = [0f32; L];
+        let split = x.len() / L * L;
+        for c in x[..split].chunks_exact(L) {
+            for j in 0..L {
+                acc[j] += f(c[j]);
+            }
+        }
+        for (j, &v) in x[split..].iter().enumerate() {
+            acc[j] += f(v);
+        }
+        acc.iter().sum::<f32>()
+    };
+    let mean = sum16(&|v| v, x) / n;
+    let var = sum16(&|v| (v - mean) * (v - mean), x) / n;
+    let r = 1.0 / (var + eps).sqrt();
+    for ((v, &w), &b) in x.iter_mut().zip(w).zip(b) {
+        *v = (*v - mean) * r * w + b;
+    }
+}
+
+/// `nn.LayerNorm` on one row: `x ← (x − mean) / √(var + eps) · w + b` (biased variance).
+pub fn layer_norm(x: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
+    assert!(w.len() == x.len() && b.len() == x.len() && !x.is_empty(), "layer_norm lengths");
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx512 {
+        return super::avx512::layer_norm(x, w, b, eps);
+    }
+    layer_norm_body(x, w, b, eps)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -95,6 +245,89 @@ mod tests {
             let want = (*x as f64) / (1.0 + (-*x as f64).exp());
             assert!((*a as f64 - want).abs() <= 1e-6 * want.abs().max(1e-3), "silu({x}) = {a}, want {want}");
             assert_eq!(a, b);
+        }
+    }
+
+    #[test]
+    fn ln_is_accurate_over_the_range() {
+        let mut worst = 0f64;
+        let mut x = 1e-30f32;
+        while x < 1e30 {
+            let want = (x as f64).ln();
+            let got = ln(x) as f64;
+            worst = worst.max((got - want).abs() / want.abs().max(1.0));
+            x *= 1.0137;
+        }
+        assert!(worst < 3e-7, "worst error {worst}");
+        assert_eq!(ln(1.0), 0.0);
+    }
+
+    /// Softplus against float64 over the values Mamba-2's step sizes take and beyond, including
+    /// the threshold at 20 and large negative inputs (where `1 + eˣ` rounds to 1).
+    #[test]
+    fn softplus_matches_float64_in_every_build() {
+        let xs: Vec<f32> =
+            (0..4000).map(|i| (i as f32 - 2500.0) * 0.013).chain([-90.0, -30.0, 19.99, 20.0, 20.01, 40.0]).collect();
+        let bias = vec![0f32; xs.len()];
+        let a: Vec<f32> = (0..xs.len()).map(|i| -0.05 - (i % 7) as f32).collect();
+        let (mut dt, mut decay) = (vec![0f32; xs.len()], vec![0f32; xs.len()]);
+        dt_decay(&xs, &bias, &a, &mut dt, &mut decay);
+        let (mut dt_plain, mut decay_plain) = (vec![0f32; xs.len()], vec![0f32; xs.len()]);
+        dt_decay_body(&xs, &bias, &a, &mut dt_plain, &mut decay_plain);
+        for (i, &x) in xs.iter().enumerate() {
+            let x64 = x as f64;
+            let want = if x64 > 20.0 { x64 } else { x64.exp().ln_1p() };
+            for (name, got) in [("dispatched", dt[i]), ("plain", dt_plain[i]), ("scalar", softplus(x))] {
+                if x < -87.0 {
+                    // `exp` clamps there: a tiny normal value instead of a subnormal one.
+                    assert!((0.0..=1.3e-38).contains(&got), "{name} softplus({x}) = {got}");
+                    continue;
+                }
+                assert!((got as f64 - want).abs() <= 1e-6 * want.abs(), "{name} softplus({x}) = {got}, want {want}");
+            }
+            // The product is rounded to f32 first, as the kernel rounds it.
+            let want_decay = ((dt[i] * a[i]) as f64).exp();
+            assert!((decay[i] as f64 - want_decay).abs() <= 1e-6 * want_decay.max(1e-30), "decay {i}");
+            assert_eq!(decay[i].to_bits(), decay_plain[i].to_bits(), "decay {i} differs between builds");
+        }
+    }
+
+    #[test]
+    fn layer_norm_matches_float64_in_every_build() {
+        let n = 131;
+        let x0: Vec<f32> = (0..n).map(|i| 3.0 + ((i * 29) % 17) as f32 * 0.37).collect();
+        let w: Vec<f32> = (0..n).map(|i| 0.5 + (i % 3) as f32 * 0.5).collect();
+        let b: Vec<f32> = (0..n).map(|i| (i % 4) as f32 * 0.1 - 0.2).collect();
+        let (mut x, mut plain) = (x0.clone(), x0.clone());
+        layer_norm(&mut x, &w, &b, 1e-5);
+        layer_norm_body(&mut plain, &w, &b, 1e-5);
+        let mean = x0.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+        let var = x0.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n as f64;
+        for i in 0..n {
+            let want = (x0[i] as f64 - mean) / (var + 1e-5).sqrt() * w[i] as f64 + b[i] as f64;
+            assert!((x[i] as f64 - want).abs() <= 2e-6 * want.abs().max(1.0), "{i}: {} vs {want}", x[i]);
+            assert!((plain[i] as f64 - want).abs() <= 2e-6 * want.abs().max(1.0), "plain {i}");
+        }
+    }
+
+    #[test]
+    fn mul_acc_and_gate_rms_norm_match_their_definitions() {
+        let n = 77;
+        let y0: Vec<f32> = (0..n).map(|i| ((i * 37) % 23) as f32 * 0.1 - 1.1).collect();
+        let z: Vec<f32> = (0..n).map(|i| ((i * 11) % 19) as f32 * 0.3 - 2.7).collect();
+        let w: Vec<f32> = (0..n).map(|i| 0.5 + (i % 5) as f32 * 0.25).collect();
+        let mut acc = y0.clone();
+        mul_acc(&mut acc, &z, &w);
+        for i in 0..n {
+            assert_eq!(acc[i], y0[i] + z[i] * w[i]);
+        }
+        let mut y = y0.clone();
+        gate_rms_norm(&mut y, &z, &w, 1e-5);
+        let g: Vec<f64> = (0..n).map(|i| y0[i] as f64 * (z[i] as f64 / (1.0 + (-z[i] as f64).exp()))).collect();
+        let r = 1.0 / (g.iter().map(|v| v * v).sum::<f64>() / n as f64 + 1e-5).sqrt();
+        for i in 0..n {
+            let want = g[i] * r * w[i] as f64;
+            assert!((y[i] as f64 - want).abs() <= 1e-5 * want.abs().max(1e-3), "{i}: {} vs {want}", y[i]);
         }
     }
 }

@@ -17,7 +17,9 @@ const PARTIAL_SUMS: usize = 4;
 
 /// One block's operands: row `t` of the (conv'd) `[x | B | C]` lives in `xbc` at `t·stride`,
 /// with this block's `x` channels at `x_off..x_off + width` and its group's `B` and `C` at
-/// `b_off` and `c_off`; `dt` (after softplus) at `t·dt_stride + dt_cols[lane]`.
+/// `b_off` and `c_off`; `dt` (after softplus) and the decay `exp(dt·A)` at
+/// `t·dt_stride + dt_cols[lane]`. The decays are computed once per head and token (see
+/// [`crate::kernels::math::dt_decay`]), not once per channel.
 #[derive(Clone, Copy, Debug)]
 pub struct ScanBlock<'a> {
     /// Rows of `[x | B | C]` after the causal conv and SiLU.
@@ -36,10 +38,10 @@ pub struct ScanBlock<'a> {
     pub dt: &'a [f32],
     /// Row length of `dt`.
     pub dt_stride: usize,
+    /// `exp(dt·A)`, laid out as `dt`.
+    pub decay: &'a [f32],
     /// The head (column of `dt`) of each lane.
     pub dt_cols: [usize; LANES],
-    /// `A = −exp(A_log)` of each lane's head.
-    pub a: [f32; LANES],
     /// The skip weight `D` of each lane's head.
     pub d: [f32; LANES],
     /// State size N.
@@ -58,14 +60,15 @@ pub(super) fn scan_block_body(h: &ScanBlock<'_>, l: usize, state: &mut [f32], ou
     for t in 0..l {
         let row = &h.xbc[t * h.stride..(t + 1) * h.stride];
         let drow = &h.dt[t * h.dt_stride..(t + 1) * h.dt_stride];
+        let arow = &h.decay[t * h.dt_stride..(t + 1) * h.dt_stride];
         let mut x = [0f32; LANES];
         x[..h.width].copy_from_slice(&row[h.x_off..h.x_off + h.width]);
         let (mut decay, mut xs) = ([0f32; LANES], [0f32; LANES]);
         let mut y = [[0f32; LANES]; PARTIAL_SUMS];
         for j in 0..LANES {
-            let dt = drow[h.dt_cols[j]];
-            decay[j] = super::math::exp(dt * h.a[j]);
-            xs[j] = dt * x[j];
+            let col = h.dt_cols[j];
+            decay[j] = arow[col];
+            xs[j] = drow[col] * x[j];
             y[0][j] = h.d[j] * x[j];
         }
         let (bv, cv) = (&row[h.b_off..h.b_off + n], &row[h.c_off..h.c_off + n]);
@@ -126,6 +129,7 @@ mod tests {
         let xbc: Vec<f32> = (0..l * stride).map(|_| rnd()).collect();
         let dt: Vec<f32> = (0..l * heads).map(|_| 0.05 + 0.5 * (rnd() + 1.0)).collect();
         let (a_h, d_h) = ([-0.7f32, -1.9], [0.3f32, -1.1]);
+        let decay: Vec<f32> = dt.iter().enumerate().map(|(i, &v)| (v * a_h[i % heads]).exp()).collect();
         let mut blk = ScanBlock {
             xbc: &xbc,
             stride,
@@ -135,14 +139,14 @@ mod tests {
             c_off: LANES + 1 + n,
             dt: &dt,
             dt_stride: heads,
+            decay: &decay,
             dt_cols: [0; LANES],
-            a: [0.0; LANES],
             d: [0.0; LANES],
             n,
         };
         for j in 0..LANES {
             let hd = (j / p).min(heads - 1);
-            (blk.dt_cols[j], blk.a[j], blk.d[j]) = (hd, a_h[hd], d_h[hd]);
+            (blk.dt_cols[j], blk.d[j]) = (hd, d_h[hd]);
         }
         let mut state = vec![0f32; n * LANES];
         let mut got = vec![0f32; l * LANES];
@@ -156,7 +160,7 @@ mod tests {
                 let row = &xbc[t * stride..];
                 let dtt = dt[t * heads + hd] as f64;
                 let x = row[1 + j] as f64;
-                let decay = (dtt * a_h[hd] as f64).exp();
+                let decay = decay[t * heads + hd] as f64;
                 let mut y = d_h[hd] as f64 * x;
                 for k in 0..n {
                     s[k] = decay * s[k] + dtt * x * row[LANES + 1 + k] as f64;

@@ -96,6 +96,16 @@ impl GptBlock {
     }
 }
 
+/// What [`FusionStage::mix_host`] reads, prepared once at load: the channel maps as packed dense
+/// layers, the positional embedding `[T, C]` and `ln_f`.
+#[derive(Debug)]
+struct HostStage {
+    lidar_to_img: PackedLinear,
+    img_to_lidar: PackedLinear,
+    pos_emb: Vec<f32>,
+    ln_f: (Vec<f32>, Vec<f32>, f32),
+}
+
 /// The token mixer of one fusion stage.
 #[derive(Clone, Debug)]
 enum Mixer {
@@ -108,6 +118,9 @@ enum Mixer {
 /// split, map channels back, upsample bilinearly and add as residuals.
 #[derive(Clone, Debug)]
 pub struct FusionStage {
+    /// The stage's inference parameters as host buffers, when the mixer is Mamba and packed
+    /// (see [`FusionStage::mix_host`]).
+    host: Option<Arc<HostStage>>,
     pos_emb: Tensor, // [1, T, C]
     mixer: Mixer,
     ln_f: LayerNorm,
@@ -136,6 +149,7 @@ impl FusionStage {
         let lidar_to_img = Conv2d::new(c_lidar, c_img, 1, 1, 0, true, vb.pp("lidar_channel_to_img").pp(i))?;
         let img_to_lidar = Conv2d::new(c_img, c_lidar, 1, 1, 0, true, vb.pp("img_channel_to_lidar").pp(i))?;
         Ok(Self {
+            host: None,
             pos_emb,
             mixer,
             ln_f,
@@ -147,12 +161,60 @@ impl FusionStage {
         })
     }
 
-    /// Packs the Mamba mixer's projections for the block kernels (`None`: candle's matmul).
+    /// Packs the mixer's projections for the block kernels (`None`: candle's matmul); with a
+    /// Mamba mixer also the rest of the stage, for [`FusionStage::mix_host`].
     pub fn pack_mixer(&mut self, precision: Option<crate::model::Precision>) -> Result<()> {
+        self.host = None;
         match &mut self.mixer {
-            Mixer::Mamba(m) => m.pack_projections(precision),
-            Mixer::Gpt(blocks) => blocks.iter_mut().try_for_each(|b| b.pack(precision)),
+            Mixer::Mamba(m) => m.pack_projections(precision)?,
+            Mixer::Gpt(blocks) => return blocks.iter_mut().try_for_each(|b| b.pack(precision)),
         }
+        if let Some(p) = precision {
+            self.host = Some(Arc::new(HostStage {
+                lidar_to_img: self.lidar_to_img.pack_pointwise(p)?,
+                img_to_lidar: self.img_to_lidar.pack_pointwise(p)?,
+                pos_emb: self.pos_emb.flatten_all()?.to_vec1::<f32>()?,
+                ln_f: self.ln_f.host_params()?,
+            }));
+        }
+        Ok(())
+    }
+
+    /// [`FusionStage::mix`] at inference on host buffers, for a packed Mamba stage (`None`
+    /// otherwise): `img` is the pooled image map `[B, iv, ih, C]` and `lidar` the pooled LiDAR
+    /// map `[B, lv, lh, Cl]`, both NHWC; the residuals come back in the same layouts. NHWC rows
+    /// are the tokens in TransFuser's order (row-major), so no permutes are needed.
+    pub fn mix_host(&self, img: &[f32], lidar: &[f32], b: usize) -> Result<Option<(Vec<f32>, Vec<f32>)>> {
+        use rayon::prelude::*;
+        let (Some(hs), Mixer::Mamba(m)) = (&self.host, &self.mixer) else { return Ok(None) };
+        let (ti, tl) = (self.img_anchors.0 * self.img_anchors.1, self.lidar_anchors.0 * self.lidar_anchors.1);
+        let (c, cl, t) = (hs.lidar_to_img.out_dim(), hs.img_to_lidar.out_dim(), ti + tl);
+        if img.len() != b * ti * c || lidar.len() != b * tl * cl {
+            candle_core::bail!(
+                "fusion stage: pooled maps of {} and {} values, want {b}·{ti}·{c} and {b}·{tl}·{cl}",
+                img.len(),
+                lidar.len()
+            );
+        }
+        let lidar_emb = hs.lidar_to_img.forward(lidar, b * tl);
+        let mut x = vec![0f32; b * t * c];
+        x.par_chunks_mut(c).enumerate().for_each(|(r, row)| {
+            let (bi, tok) = (r / t, r % t);
+            let src =
+                if tok < ti { &img[(bi * ti + tok) * c..][..c] } else { &lidar_emb[(bi * tl + tok - ti) * c..][..c] };
+            for ((o, &v), &p) in row.iter_mut().zip(src).zip(&hs.pos_emb[tok * c..(tok + 1) * c]) {
+                *o = v + p;
+            }
+        });
+        let mut x = m.forward_host(&x, b, t)?;
+        let (w, bias, eps) = &hs.ln_f;
+        x.par_chunks_mut(c).for_each(|row| crate::kernels::math::layer_norm(row, w, bias, *eps));
+        let (mut img_out, mut lidar_tok) = (Vec::with_capacity(b * ti * c), Vec::with_capacity(b * tl * c));
+        for seq in x.chunks_exact(t * c) {
+            img_out.extend_from_slice(&seq[..ti * c]);
+            lidar_tok.extend_from_slice(&seq[ti * c..]);
+        }
+        Ok(Some((img_out, hs.img_to_lidar.forward(&lidar_tok, b * tl))))
     }
 
     /// The fusion anchors: image `(rows, cols)` and LiDAR `(rows, cols)`.

@@ -69,6 +69,11 @@ pub struct LayerNorm {
 }
 
 impl LayerNorm {
+    /// Weight, bias and epsilon as host values (for the host passes of inference).
+    pub(crate) fn host_params(&self) -> Result<(Vec<f32>, Vec<f32>, f32)> {
+        Ok((self.weight.to_vec1::<f32>()?, self.bias.to_vec1::<f32>()?, self.eps as f32))
+    }
+
     /// Applies the norm. Inference uses candle's fused kernel; training uses the composed
     /// (differentiable) form, because the fused op has no backward pass.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
@@ -183,6 +188,25 @@ pub struct Conv2d {
 }
 
 impl Conv2d {
+    /// A 1×1 convolution as the dense layer it is (`[out, in]` weight, optional bias), packed
+    /// for the block kernels at `precision`; an error for any other kernel size.
+    pub(crate) fn pack_pointwise(
+        &self,
+        precision: crate::model::Precision,
+    ) -> Result<crate::model::nhwc::PackedLinear> {
+        let (cout, cin, kh, kw) = self.weight.dims4()?;
+        if (kh, kw, self.stride, self.padding) != (1, 1, 1, 0) {
+            candle_core::bail!(
+                "pack_pointwise: a {kh}x{kw} convolution (stride {}, padding {})",
+                self.stride,
+                self.padding
+            );
+        }
+        let w = self.weight.flatten_all()?.to_vec1::<f32>()?;
+        let b = self.bias.as_ref().map(|b| b.to_vec1::<f32>()).transpose()?;
+        Ok(crate::model::nhwc::PackedLinear::new(&w, (cout, cin), b.as_deref(), precision))
+    }
+
     /// Loads `weight` `[out, in, k, k]` and optionally `bias` `[out]` under `vb`, with PyTorch's
     /// default initialiser as hint.
     pub fn new(

@@ -85,9 +85,28 @@ pub struct Mamba2 {
     d: Tensor,
     norm_w: Tensor,
     out_proj: Linear,
-    /// `in_proj` and `out_proj` packed for the block kernels (inference only; see
-    /// [`Mamba2::pack_projections`]).
-    packed: Option<Arc<(PackedLinear, PackedLinear)>>,
+    /// `in_proj` and `out_proj` packed for the block kernels, and the host pass's parameters
+    /// (inference only; see [`Mamba2::pack_projections`]).
+    packed: Option<Arc<Packed>>,
+}
+
+/// What [`Mamba2::pack_projections`] prepares once, at load.
+#[derive(Debug)]
+struct Packed {
+    in_proj: PackedLinear,
+    out_proj: PackedLinear,
+    host: HostParams,
+}
+
+/// The parameters of the host pass as f32 slices: the conv taps `[K][conv_dim]`, `A = −exp(A_log)`.
+#[derive(Debug)]
+struct HostParams {
+    conv_w: Vec<f32>,
+    conv_b: Vec<f32>,
+    dt_bias: Vec<f32>,
+    a: Vec<f32>,
+    d: Vec<f32>,
+    norm_w: Vec<f32>,
 }
 
 impl Mamba2 {
@@ -115,10 +134,11 @@ impl Mamba2 {
     pub fn pack_projections(&mut self, precision: Option<Precision>) -> Result<()> {
         self.packed = match precision {
             None => None,
-            Some(p) => Some(Arc::new((
-                PackedLinear::from_linear(&self.in_proj, p)?,
-                PackedLinear::from_linear(&self.out_proj, p)?,
-            ))),
+            Some(p) => Some(Arc::new(Packed {
+                in_proj: PackedLinear::from_linear(&self.in_proj, p)?,
+                out_proj: PackedLinear::from_linear(&self.out_proj, p)?,
+                host: self.host_params()?,
+            })),
         };
         Ok(())
     }
@@ -153,46 +173,65 @@ impl Mamba2 {
     /// run on the block kernels once packed (candle's matmul before), everything between them
     /// is one pass over plain slices.
     pub fn forward_scan(&self, u: &Tensor) -> Result<Tensor> {
+        let (b, l, d_model) = u.dims3()?;
+        let y = self.forward_host(&u.flatten_all()?.to_vec1::<f32>()?, b, l)?;
+        Tensor::from_vec(y, (b, l, d_model), u.device())
+    }
+
+    /// [`Mamba2::forward_scan`] on host rows: `u` is `[b, l, d_model]` row-major, and so is the result.
+    pub fn forward_host(&self, u: &[f32], b: usize, l: usize) -> Result<Vec<f32>> {
+        use crate::kernels::math;
         use rayon::prelude::*;
-        let Mamba2Dims { d_inner, nheads, headdim, d_state, ngroups, conv_dim, d_conv, .. } = self.dims;
-        let (b, l, _) = u.dims3()?;
+        let Mamba2Dims { d_model, d_inner, nheads, headdim, d_state, ngroups, conv_dim, d_conv, .. } = self.dims;
+        if u.len() != b * l * d_model {
+            candle_core::bail!("mamba2 input has {} values, want {b}·{l}·{d_model}", u.len());
+        }
         let in_dim = self.dims.in_proj_dim();
+        let dev = candle_core::Device::Cpu;
         let zxbcdt = match &self.packed {
-            Some(p) => p.0.forward(&u.flatten_all()?.to_vec1::<f32>()?, b * l),
-            None => self.in_proj.forward(u)?.flatten_all()?.to_vec1::<f32>()?,
+            Some(p) => p.in_proj.forward(u, b * l),
+            None => {
+                let t = Tensor::from_slice(u, (b, l, d_model), &dev)?;
+                self.in_proj.forward(&t)?.flatten_all()?.to_vec1::<f32>()?
+            }
         };
-        let vec = |t: &Tensor| -> Result<Vec<f32>> { t.contiguous()?.flatten_all()?.to_vec1::<f32>() };
-        let (conv_w, conv_b, dt_bias) = (vec(&self.conv_w)?, vec(&self.conv_b)?, vec(&self.dt_bias)?);
-        let a: Vec<f32> = vec(&self.a_log)?.iter().map(|v| -v.exp()).collect();
-        let (dskip, norm_w) = (vec(&self.d)?, vec(&self.norm_w)?);
+        let computed;
+        let hp = match &self.packed {
+            Some(p) => &p.host,
+            None => {
+                computed = self.host_params()?;
+                &computed
+            }
+        };
         let mut y = vec![0f32; b * l * d_inner];
+        let gsize = d_inner / ngroups;
+        let per_group = gsize.div_ceil(LANES);
+        let mut xbc = vec![0f32; l * conv_dim];
+        let mut dt = vec![0f32; l * nheads];
+        let mut decay = vec![0f32; l * nheads];
+        let mut yb = vec![0f32; ngroups * per_group * l * LANES];
         for bi in 0..b {
             let rows = &zxbcdt[bi * l * in_dim..(bi + 1) * l * in_dim];
-            // Causal depthwise conv (K taps, left zero padding) + bias + SiLU over [x | B | C].
-            let mut xbc = vec![0f32; l * conv_dim];
-            xbc.par_chunks_mut(conv_dim).enumerate().for_each(|(t, out)| {
-                out.copy_from_slice(&conv_b);
-                for k in 0..d_conv {
-                    // Tap k reads step t − (K − 1) + k.
-                    let Some(src_t) = (t + k).checked_sub(d_conv - 1) else { continue };
-                    let src = &rows[src_t * in_dim + d_inner..src_t * in_dim + d_inner + conv_dim];
-                    let w = &conv_w[k * conv_dim..(k + 1) * conv_dim];
-                    for ((o, s), w) in out.iter_mut().zip(src).zip(w) {
-                        *o += s * w;
+            // Per token: the causal depthwise conv (K taps, left zero padding) + bias + SiLU over
+            // [x | B | C], and the heads' step sizes and decays.
+            xbc.par_chunks_mut(conv_dim)
+                .zip(dt.par_chunks_mut(nheads))
+                .zip(decay.par_chunks_mut(nheads))
+                .enumerate()
+                .for_each(|(t, ((out, dtr), der))| {
+                    out.copy_from_slice(&hp.conv_b);
+                    for k in 0..d_conv {
+                        // Tap k reads step t − (K − 1) + k.
+                        let Some(src_t) = (t + k).checked_sub(d_conv - 1) else { continue };
+                        let src = &rows[src_t * in_dim + d_inner..src_t * in_dim + d_inner + conv_dim];
+                        math::mul_acc(out, src, &hp.conv_w[k * conv_dim..(k + 1) * conv_dim]);
                     }
-                }
-                crate::kernels::math::silu_inplace(out);
-            });
-            let dt: Vec<f32> = (0..l * nheads)
-                .map(|i| {
-                    softplus_f32(rows[(i / nheads) * in_dim + d_inner + conv_dim + i % nheads] + dt_bias[i % nheads])
-                })
-                .collect();
+                    math::silu_inplace(out);
+                    let raw = &rows[t * in_dim + d_inner + conv_dim..t * in_dim + d_inner + conv_dim + nheads];
+                    math::dt_decay(raw, &hp.dt_bias, &hp.a, dtr, der);
+                });
             // The recurrence on blocks of 16 channels within one group (see `kernels::scan`):
             // yb[block][t][lane].
-            let gsize = d_inner / ngroups;
-            let per_group = gsize.div_ceil(LANES);
-            let mut yb = vec![0f32; ngroups * per_group * l * LANES];
             yb.par_chunks_mut(l * LANES).enumerate().for_each(|(blk, out)| {
                 let (g, j) = (blk / per_group, blk % per_group);
                 let c0 = g * gsize + j * LANES;
@@ -205,14 +244,14 @@ impl Mamba2 {
                     c_off: d_inner + ngroups * d_state + g * d_state,
                     dt: &dt,
                     dt_stride: nheads,
+                    decay: &decay,
                     dt_cols: [0; LANES],
-                    a: [0.0; LANES],
                     d: [0.0; LANES],
                     n: d_state,
                 };
                 for lane in 0..block.width {
                     let h = (c0 + lane) / headdim;
-                    (block.dt_cols[lane], block.a[lane], block.d[lane]) = (h, a[h], dskip[h]);
+                    (block.dt_cols[lane], block.d[lane]) = (h, hp.d[h]);
                 }
                 let mut state = vec![0f32; d_state * LANES];
                 crate::kernels::scan::scan_block(&block, l, &mut state, out);
@@ -225,21 +264,30 @@ impl Mamba2 {
                         let blk = g * per_group + j;
                         o.copy_from_slice(&yb[(blk * l + t) * LANES..][..o.len()]);
                     }
-                }
-                crate::kernels::math::mul_silu(out, z);
-                for (grp, w) in out.chunks_mut(gsize).zip(norm_w.chunks(gsize)) {
-                    let ms = grp.iter().map(|v| v * v).sum::<f32>() / gsize as f32;
-                    let r = 1.0 / (ms + 1e-5).sqrt();
-                    for (v, w) in grp.iter_mut().zip(w) {
-                        *v *= r * w;
-                    }
+                    let span = g * gsize..(g + 1) * gsize;
+                    math::gate_rms_norm(og, &z[span.clone()], &hp.norm_w[span], 1e-5);
                 }
             });
         }
         match &self.packed {
-            Some(p) => Tensor::from_vec(p.1.forward(&y, b * l), (b, l, p.1.out_dim()), u.device()),
-            None => self.out_proj.forward(&Tensor::from_vec(y, (b, l, d_inner), u.device())?),
+            Some(p) => Ok(p.out_proj.forward(&y, b * l)),
+            None => {
+                self.out_proj.forward(&Tensor::from_vec(y, (b, l, d_inner), &dev)?)?.flatten_all()?.to_vec1::<f32>()
+            }
         }
+    }
+
+    /// The parameters the host pass reads, as plain f32 slices.
+    fn host_params(&self) -> Result<HostParams> {
+        let vec = |t: &Tensor| -> Result<Vec<f32>> { t.contiguous()?.flatten_all()?.to_vec1::<f32>() };
+        Ok(HostParams {
+            conv_w: vec(&self.conv_w)?,
+            conv_b: vec(&self.conv_b)?,
+            dt_bias: vec(&self.dt_bias)?,
+            a: vec(&self.a_log)?.iter().map(|v| -v.exp()).collect(),
+            d: vec(&self.d)?,
+            norm_w: vec(&self.norm_w)?,
+        })
     }
 
     /// The same forward with the sequential recurrence instead of SSD (reference; slow,
@@ -296,12 +344,6 @@ impl Mamba2 {
         };
         self.out_proj.forward(&y)
     }
-}
-
-/// `log(1 + eˣ)`, stable for large |x| (as `F.softplus`, which switches to `x` above 20).
-#[inline(always)]
-fn softplus_f32(x: f32) -> f32 {
-    if x > 20.0 { x } else { x.exp().ln_1p() }
 }
 
 /// The SSM scan `y = SSM(x, dt, A, B, C)` (without the D skip), chunked SSD as in mamba_ssm's

@@ -418,12 +418,20 @@ impl DramaModel {
             let nhwc_to_nchw = |v: Vec<f32>, h: usize, w: usize, c: usize| -> Result<Tensor> {
                 Tensor::from_vec(v, (b, h, w, c), dev)?.permute((0, 3, 1, 2))
             };
-            let img_emb = nhwc_to_nchw(nhwc::avg_pool_to(&img, iv, ih), iv, ih, img.c())?;
-            let lid_emb = nhwc_to_nchw(nhwc::avg_pool_to(&lid, lv, lh), lv, lh, lid.c())?;
+            let (img_pooled, lid_pooled) = (nhwc::avg_pool_to(&img, iv, ih), nhwc::avg_pool_to(&lid, lv, lh));
             laps.lap("fusion_pool");
-            let (img_out, lid_out) = self.fusion[i].mix(&img_emb, &lid_emb, false)?;
-            let to_nhwc = |t: &Tensor| -> Result<Vec<f32>> { t.permute((0, 2, 3, 1))?.flatten_all()?.to_vec1::<f32>() };
-            let (img_out, lid_out) = (to_nhwc(&img_out)?, to_nhwc(&lid_out)?);
+            // A Mamba stage runs on the host buffers; a GPT stage goes through candle.
+            let (img_out, lid_out) = match self.fusion[i].mix_host(&img_pooled, &lid_pooled, b)? {
+                Some(out) => out,
+                None => {
+                    let img_emb = nhwc_to_nchw(img_pooled, iv, ih, img.c())?;
+                    let lid_emb = nhwc_to_nchw(lid_pooled, lv, lh, lid.c())?;
+                    let (img_out, lid_out) = self.fusion[i].mix(&img_emb, &lid_emb, false)?;
+                    let to_nhwc =
+                        |t: &Tensor| -> Result<Vec<f32>> { t.permute((0, 2, 3, 1))?.flatten_all()?.to_vec1::<f32>() };
+                    (to_nhwc(&img_out)?, to_nhwc(&lid_out)?)
+                }
+            };
             laps.lap("fusion_mix");
             // After the last stage only the LiDAR map is read (TransFuser's decoder join).
             if i < 3 {
