@@ -328,3 +328,23 @@ pub(super) fn layer_norm(x: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
     // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
     unsafe { layer_norm_avx512(x, w, b, eps) }
 }
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn max_assign_f32_avx512(dst: &mut [f32], src: &[f32]) {
+    super::math::max_assign_f32_body(dst, src)
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn max_assign_bf16_avx512(dst: &mut [Bf16], src: &[Bf16]) {
+    super::math::max_assign_bf16_body(dst, src)
+}
+
+pub(super) fn max_assign_f32(dst: &mut [f32], src: &[f32]) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { max_assign_f32_avx512(dst, src) }
+}
+
+pub(super) fn max_assign_bf16(dst: &mut [Bf16], src: &[Bf16]) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { max_assign_bf16_avx512(dst, src) }
+}

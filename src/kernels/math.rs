@@ -213,6 +213,41 @@ pub fn layer_norm(x: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
     layer_norm_body(x, w, b, eps)
 }
 
+#[inline(always)]
+pub(super) fn max_assign_f32_body(dst: &mut [f32], src: &[f32]) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d = if s > *d { s } else { *d };
+    }
+}
+
+#[inline(always)]
+pub(super) fn max_assign_bf16_body(dst: &mut [super::Bf16], src: &[super::Bf16]) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d = if s.to_f32() > d.to_f32() { s } else { *d };
+    }
+}
+
+/// `dst[i] ← src[i]` where `src[i] > dst[i]`, in f32 (a max-pool step: a NaN in `src` never
+/// replaces a value, a NaN in `dst` stays).
+pub fn max_assign_f32(dst: &mut [f32], src: &[f32]) {
+    assert_eq!(dst.len(), src.len(), "max_assign lengths");
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx512 {
+        return super::avx512::max_assign_f32(dst, src);
+    }
+    max_assign_f32_body(dst, src)
+}
+
+/// [`max_assign_f32`] on bf16 values (compared as the f32 values they are).
+pub fn max_assign_bf16(dst: &mut [super::Bf16], src: &[super::Bf16]) {
+    assert_eq!(dst.len(), src.len(), "max_assign lengths");
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx512 {
+        return super::avx512::max_assign_bf16(dst, src);
+    }
+    max_assign_bf16_body(dst, src)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -290,6 +325,27 @@ mod tests {
             assert!((decay[i] as f64 - want_decay).abs() <= 1e-6 * want_decay.max(1e-30), "decay {i}");
             assert_eq!(decay[i].to_bits(), decay_plain[i].to_bits(), "decay {i} differs between builds");
         }
+    }
+
+    /// Both builds of both element types keep the larger value, and a NaN never replaces one.
+    #[test]
+    fn max_assign_keeps_the_larger_value_in_every_build() {
+        use super::super::Bf16;
+        let a: Vec<f32> = (0..71).map(|i| ((i * 13) % 29) as f32 * 0.25 - 2.0).collect();
+        let mut b: Vec<f32> = (0..71).map(|i| ((i * 7) % 31) as f32 * 0.25 - 2.5).collect();
+        b[5] = f32::NAN;
+        let want: Vec<f32> = a.iter().zip(&b).map(|(&x, &y)| if y > x { y } else { x }).collect();
+        let (mut d, mut p) = (a.clone(), a.clone());
+        max_assign_f32(&mut d, &b);
+        max_assign_f32_body(&mut p, &b);
+        assert_eq!(d, want);
+        assert_eq!(p, want);
+        let to = |v: &[f32]| v.iter().map(|&x| Bf16::from_f32(x)).collect::<Vec<_>>();
+        let (mut d, mut p, bb) = (to(&a), to(&a), to(&b));
+        max_assign_bf16(&mut d, &bb);
+        max_assign_bf16_body(&mut p, &bb);
+        assert_eq!(d, to(&want));
+        assert_eq!(p, to(&want));
     }
 
     #[test]

@@ -127,6 +127,8 @@ pub trait Elem: Copy + Default + PartialEq + Send + Sync + fmt::Debug + 'static 
     fn block(isa: Isa, a: &BlockA<'_, Self>, panel: &[Self], acc: &mut [f32; MB * NB]);
     /// Bias + residual + optional ReLU for one output row of a block.
     fn epilogue(acc: &[f32], bias: &[f32], res: Option<&[Self]>, relu: bool, out: &mut [Self]);
+    /// `dst[i] ← src[i]` where `src[i] > dst[i]` (a max-pool step; NaN never replaces a value).
+    fn max_assign(dst: &mut [Self], src: &[Self]);
     /// Splits runs of `run` values into bf16 pairs for [`kernels::split_block`]
     /// (see [`kernels::split_f32`]; a bf16 value splits into itself and zero).
     fn split(src: &[Self], run: usize, dst: &mut [Bf16]) {
@@ -158,6 +160,9 @@ impl Elem for f32 {
     fn epilogue(acc: &[f32], bias: &[f32], res: Option<&[Self]>, relu: bool, out: &mut [Self]) {
         kernels::epilogue_f32(acc, bias, res, relu, out)
     }
+    fn max_assign(dst: &mut [Self], src: &[Self]) {
+        kernels::math::max_assign_f32(dst, src)
+    }
     fn split(src: &[Self], run: usize, dst: &mut [Bf16]) {
         kernels::split_f32(src, run, dst)
     }
@@ -181,6 +186,9 @@ impl Elem for Bf16 {
     }
     fn epilogue(acc: &[f32], bias: &[f32], res: Option<&[Self]>, relu: bool, out: &mut [Self]) {
         kernels::epilogue_bf16(acc, bias, res, relu, out)
+    }
+    fn max_assign(dst: &mut [Self], src: &[Self]) {
+        kernels::math::max_assign_bf16(dst, src)
     }
 }
 

@@ -29,11 +29,7 @@ pub fn maxpool_3x3_s2<T: Elem>(x: &Act<T>, pool: Option<&Arc<ActPool<T>>>) -> Ac
                         if dy == 0 && dx == 0 {
                             dst.copy_from_slice(src);
                         } else {
-                            for (d, s) in dst.iter_mut().zip(src) {
-                                if s.to_f32() > d.to_f32() {
-                                    *d = *s;
-                                }
-                            }
+                            T::max_assign(dst, src);
                         }
                     }
                 }
