@@ -15,7 +15,7 @@ use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::model::config::{DecoderKind, FsdConfig, ModelConfig};
-use crate::model::layers::{LayerNorm, Linear, attention, layer_norm};
+use crate::model::layers::{HostNorm, LayerNorm, Linear, attention, layer_norm};
 use crate::model::mamba2::Mamba2;
 use crate::model::nhwc::{PackedLinear, Precision};
 
@@ -89,6 +89,24 @@ impl MultiheadAttention {
         if train { None } else { self.packed.as_deref() }
     }
 
+    /// Self-attention at inference on host rows `x` `[b·t, d]` (packed only).
+    fn self_host(&self, p: &PackedMha, x: &[f32], b: usize, t: usize) -> Vec<f32> {
+        let d = p.out.out_dim();
+        let qkv = p.qkv.forward(x, b * t);
+        let y = attention_host(&qkv, 3 * d, 0, &qkv, 3 * d, d, 2 * d, b, t, t, d, self.n_head);
+        p.out.forward(&y, b * t)
+    }
+
+    /// Cross-attention at inference: queries from `x` `[b·tq, d]`, keys and values from `mem`
+    /// `[b·tk, d]` (packed only; no mask, feature state dropout being a training-only mask).
+    fn cross_host(&self, p: &PackedMha, x: &[f32], mem: &[f32], b: usize, tq: usize, tk: usize) -> Vec<f32> {
+        let d = p.out.out_dim();
+        let q = p.q.forward(x, b * tq);
+        let kv = p.kv.forward(mem, b * tk);
+        let y = attention_host(&q, d, 0, &kv, 2 * d, 0, d, b, tq, tk, d, self.n_head);
+        p.out.forward(&y, b * tq)
+    }
+
     fn proj(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
         let (bs, t, d) = x.dims3()?;
         x.reshape((bs * t, d))?.matmul(&w.t()?)?.broadcast_add(b)?.reshape((bs, t, ()))
@@ -127,6 +145,76 @@ impl MultiheadAttention {
     }
 }
 
+/// Scaled dot-product attention on host rows, as [`attention`] computes it at inference: per
+/// batch and head, `softmax(q·kᵀ / √hd)·v`. Row `r` of `q` holds the query at column `q_off`
+/// (row length `q_stride`); rows of `kv` hold the key at `k_off` and the value at `v_off`.
+/// Returns `[b·tq, d]`.
+#[allow(clippy::too_many_arguments)]
+fn attention_host(
+    q: &[f32],
+    q_stride: usize,
+    q_off: usize,
+    kv: &[f32],
+    kv_stride: usize,
+    k_off: usize,
+    v_off: usize,
+    b: usize,
+    tq: usize,
+    tk: usize,
+    d: usize,
+    n_head: usize,
+) -> Vec<f32> {
+    use rayon::prelude::*;
+    let hd = d / n_head;
+    let scale = 1.0 / (hd as f32).sqrt();
+    // One task per (batch, head): [tq, hd] each, scattered back into rows afterwards.
+    let mut heads = vec![0f32; b * n_head * tq * hd];
+    heads.par_chunks_mut(tq * hd).enumerate().for_each(|(bh, out)| {
+        let (bi, h) = (bh / n_head, bh % n_head);
+        let mut scores = vec![0f32; tk];
+        for (i, o) in out.chunks_exact_mut(hd).enumerate() {
+            let qr = &q[(bi * tq + i) * q_stride + q_off + h * hd..][..hd];
+            for (j, sc) in scores.iter_mut().enumerate() {
+                let kr = &kv[(bi * tk + j) * kv_stride + k_off + h * hd..][..hd];
+                *sc = qr.iter().zip(kr).map(|(a, b)| a * b).sum::<f32>() * scale;
+            }
+            let m = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for sc in scores.iter_mut() {
+                *sc = (*sc - m).exp();
+                sum += *sc;
+            }
+            o.fill(0.0);
+            for (j, &w) in scores.iter().enumerate() {
+                let vr = &kv[(bi * tk + j) * kv_stride + v_off + h * hd..][..hd];
+                for (acc, &v) in o.iter_mut().zip(vr) {
+                    *acc += w * v;
+                }
+            }
+            let inv = 1.0 / sum;
+            o.iter_mut().for_each(|v| *v *= inv);
+        }
+    });
+    let mut y = vec![0f32; b * tq * d];
+    y.par_chunks_mut(d).enumerate().for_each(|(r, row)| {
+        let (bi, i) = (r / tq, r % tq);
+        for (h, dst) in row.chunks_exact_mut(hd).enumerate() {
+            dst.copy_from_slice(&heads[((bi * n_head + h) * tq + i) * hd..][..hd]);
+        }
+    });
+    y
+}
+
+/// `x ← LayerNorm(x + r)` row by row (the decoder's post-norm residual), on host rows of width `d`.
+fn add_norm_host(x: &mut [f32], r: &[f32], norm: &HostNorm) {
+    use rayon::prelude::*;
+    let d = norm.0.len();
+    x.par_chunks_mut(d).zip(r.par_chunks(d)).for_each(|(row, add)| {
+        row.iter_mut().zip(add).for_each(|(v, a)| *v += a);
+        crate::kernels::math::layer_norm(row, &norm.0, &norm.1, norm.2);
+    });
+}
+
 #[derive(Clone, Debug)]
 enum SelfMixer {
     Attn(MultiheadAttention),
@@ -146,6 +234,8 @@ pub struct DecoderLayer {
     norm3: LayerNorm,
     /// `linear1` and `linear2` packed for the block kernels (inference only).
     packed_ffn: Option<Arc<(PackedLinear, PackedLinear)>>,
+    /// norm1..3 as host values, for [`DecoderLayer::forward_host`] (set with the packing).
+    host_norms: Option<Arc<[HostNorm; 3]>>,
 }
 
 impl DecoderLayer {
@@ -168,6 +258,7 @@ impl DecoderLayer {
             norm2: layer_norm(d, 1e-5, vb.pp("norm2"))?,
             norm3: layer_norm(d, 1e-5, vb.pp("norm3"))?,
             packed_ffn: None,
+            host_norms: None,
         })
     }
 
@@ -184,7 +275,37 @@ impl DecoderLayer {
                 PackedLinear::from_linear(&self.linear2, p)?,
             ))),
         };
+        self.host_norms = match precision {
+            None => None,
+            Some(_) => {
+                Some(Arc::new([self.norm1.host_params()?, self.norm2.host_params()?, self.norm3.host_params()?]))
+            }
+        };
         Ok(())
+    }
+
+    /// The layer at inference on host rows (`x` `[b·tq, d]`, `mem` `[b·tk, d]`), once packed;
+    /// `None` when it is not.
+    fn forward_host(&self, x: &mut [f32], mem: &[f32], b: usize, tq: usize, tk: usize) -> Result<Option<()>> {
+        let (Some(ffn), Some(norms), Some(cross)) = (&self.packed_ffn, &self.host_norms, self.cross.packed(false))
+        else {
+            return Ok(None);
+        };
+        let m = match &self.mixer {
+            SelfMixer::Attn(a) => match a.packed(false) {
+                Some(p) => a.self_host(p, x, b, tq),
+                None => return Ok(None),
+            },
+            SelfMixer::Mamba(mb) => mb.forward_host(x, b, tq)?,
+        };
+        add_norm_host(x, &m, &norms[0]);
+        let c = self.cross.cross_host(cross, x, mem, b, tq, tk);
+        add_norm_host(x, &c, &norms[1]);
+        let mut h = ffn.0.forward(x, b * tq);
+        h.iter_mut().for_each(|v| *v = v.max(0.0));
+        let f = ffn.1.forward(&h, b * tq);
+        add_norm_host(x, &f, &norms[2]);
+        Ok(Some(()))
     }
 
     fn forward(&self, x: &Tensor, mem: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
@@ -240,6 +361,22 @@ impl Decoder {
     /// Runs the layers on `query` `[B, Q, D]` with memory `mem` `[B, T, D]` (dropout is 0 in
     /// the official config, so `train` only selects differentiable kernels).
     pub fn forward(&self, query: &Tensor, mem: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        // Inference on packed layers: every layer on host rows, no candle op between them.
+        if !train && mask.is_none() && self.layers.iter().all(|l| l.host_norms.is_some()) {
+            let ((b, tq, d), (_, tk, _)) = (query.dims3()?, mem.dims3()?);
+            let mut x = query.flatten_all()?.to_vec1::<f32>()?;
+            let m = mem.flatten_all()?.to_vec1::<f32>()?;
+            let mut done = true;
+            for l in &self.layers {
+                if l.forward_host(&mut x, &m, b, tq, tk)?.is_none() {
+                    done = false;
+                    break;
+                }
+            }
+            if done {
+                return Tensor::from_vec(x, (b, tq, d), query.device());
+            }
+        }
         let mut x = query.clone();
         for l in &self.layers {
             x = l.forward(&x, mem, mask, train)?;

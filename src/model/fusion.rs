@@ -103,7 +103,7 @@ struct HostStage {
     lidar_to_img: PackedLinear,
     img_to_lidar: PackedLinear,
     pos_emb: Vec<f32>,
-    ln_f: (Vec<f32>, Vec<f32>, f32),
+    ln_f: crate::model::layers::HostNorm,
 }
 
 /// The token mixer of one fusion stage.

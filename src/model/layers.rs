@@ -68,9 +68,12 @@ pub struct LayerNorm {
     eps: f64,
 }
 
+/// A LayerNorm's weight, bias and epsilon as host values.
+pub(crate) type HostNorm = (Vec<f32>, Vec<f32>, f32);
+
 impl LayerNorm {
     /// Weight, bias and epsilon as host values (for the host passes of inference).
-    pub(crate) fn host_params(&self) -> Result<(Vec<f32>, Vec<f32>, f32)> {
+    pub(crate) fn host_params(&self) -> Result<HostNorm> {
         Ok((self.weight.to_vec1::<f32>()?, self.bias.to_vec1::<f32>()?, self.eps as f32))
     }
 

@@ -90,6 +90,27 @@ pub fn run(
     iterations: usize,
     settings: &[TrunkSetting],
 ) -> Result<serde_json::Value> {
+    in_worker_pool(|| run_in_pool(configs, batch_sizes, iterations, settings))
+}
+
+/// Runs `f` inside a thread pool of as many threads as the global one, as a serving worker runs
+/// the network (`serve::batcher`): parallel sections then start from a pool thread instead of
+/// being injected from outside and waited for, which costs a wake-up per section (hundreds per
+/// pass, most of the decoder's time at batch 1).
+fn in_worker_pool<R>(f: impl FnOnce() -> Result<R> + Send) -> Result<R>
+where
+    R: Send,
+{
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(rayon::current_num_threads()).build()?;
+    pool.install(f)
+}
+
+fn run_in_pool(
+    configs: &[(String, ModelConfig)],
+    batch_sizes: &[usize],
+    iterations: usize,
+    settings: &[TrunkSetting],
+) -> Result<serde_json::Value> {
     let dev = Device::Cpu;
     let iterations = iterations.max(1);
     let mut results = Vec::new();
@@ -177,6 +198,17 @@ pub fn run(
 /// one warm-up; the first setting's outputs (`image_features`, `lidar_features`) go to `output`
 /// (when given), so that another runtime can be checked against them.
 pub fn trunks(
+    variant: &str,
+    weights_path: Option<&std::path::Path>,
+    input: &std::path::Path,
+    output: Option<&std::path::Path>,
+    iterations: usize,
+    settings: &[TrunkSetting],
+) -> Result<serde_json::Value> {
+    in_worker_pool(|| trunks_in_pool(variant, weights_path, input, output, iterations, settings))
+}
+
+fn trunks_in_pool(
     variant: &str,
     weights_path: Option<&std::path::Path>,
     input: &std::path::Path,
