@@ -90,7 +90,90 @@ pub fn run(
     iterations: usize,
     settings: &[TrunkSetting],
 ) -> Result<serde_json::Value> {
-    in_worker_pool(|| run_in_pool(configs, batch_sizes, iterations, settings))
+    in_worker_pool(|| {
+        let dev = Device::Cpu;
+        let iterations = iterations.max(1);
+        let mut results = Vec::new();
+        for (v, cfg) in configs {
+            let cfg = cfg.clone();
+            let t = weights::init(&cfg, 0)?;
+            let base = weights::model_from_tensors(&cfg, &t, BatchNormMode::Folded, &dev)?;
+            drop(t);
+            let flops = flops_per_sample(&cfg);
+            for &b in batch_sizes {
+                let (cam, lid, st) = random_inputs(&cfg, b, 1, &dev)?;
+                let mut reference: Option<(String, crate::model::ModelOutput)> = None;
+                for s in settings {
+                    let model = base.clone().with_conv_backend(s.backend, s.precision)?;
+                    let rt = model.trunk_runtime();
+                    let label = format!("{}-{}", rt.conv_backend, rt.precision);
+                    let out = model.forward(&cam, &lid, &st)?; // warm-up
+                    let mut ms = Vec::with_capacity(iterations);
+                    let mut ms_traj = Vec::with_capacity(iterations);
+                    for _ in 0..iterations {
+                        let t0 = Instant::now();
+                        let o = model.forward(&cam, &lid, &st)?;
+                        let _ = o.trajectory.sum_all()?.to_scalar::<f32>()?;
+                        ms.push(t0.elapsed().as_secs_f64() * 1e3);
+                        let t0 = Instant::now();
+                        let tr = model.forward_trajectory(&cam, &lid, &st)?;
+                        let _ = tr.sum_all()?.to_scalar::<f32>()?;
+                        ms_traj.push(t0.elapsed().as_secs_f64() * 1e3);
+                    }
+                    let (_, parts) = model.forward_timed(&cam, &lid, &st)?;
+                    let median_ms = median(ms);
+                    let traj_ms = median(ms_traj);
+                    let diff = match &reference {
+                        None => serde_json::Value::Null,
+                        Some((name, r)) => {
+                            let mut d = serde_json::Map::new();
+                            d.insert("against".into(), json!(name));
+                            for (n, x, y) in [
+                                ("trajectory", &out.trajectory, &r.trajectory),
+                                ("agent_states", &out.agent_states, &r.agent_states),
+                                ("bev_semantic_map", &out.bev_semantic_map, &r.bev_semantic_map),
+                            ] {
+                                let e = crate::model::layers::max_abs_diff(x, y)?;
+                                let scale = y.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+                                d.insert(
+                                    n.into(),
+                                    json!({"max_abs": e, "max_rel": e / scale.max(1e-12), "scale": scale}),
+                                );
+                            }
+                            serde_json::Value::Object(d)
+                        }
+                    };
+                    if reference.is_none() {
+                        reference = Some((label.clone(), out));
+                    }
+                    results.push(json!({
+                        "variant": v,
+                        "batch": b,
+                        "setting": label,
+                        "conv_backend": rt.conv_backend,
+                        "precision": rt.precision,
+                        "isa": rt.isa,
+                        "iterations": iterations,
+                        "ms_per_batch_median": median_ms,
+                        "ms_per_sample": median_ms / b as f64,
+                        "trajectory_only_ms_per_sample": traj_ms / b as f64,
+                        "gflop_per_sample": flops / 1e9,
+                        "gflop_per_s": flops * b as f64 / (median_ms / 1e3) / 1e9,
+                        "peak_rss_mib_so_far": peak_rss_mib(),
+                        "difference": diff,
+                        "breakdown_ms_per_batch": parts.iter().map(|(n, t)| json!({"part": n, "ms": t})).collect::<Vec<_>>(),
+                    }));
+                }
+            }
+        }
+        Ok(json!({
+            "threads": rayon::current_num_threads(),
+            "avx512f": avx512(),
+            "amx_bf16": crate::kernels::caps().amx_bf16,
+            "batchnorm": "folded",
+            "results": results,
+        }))
+    })
 }
 
 /// Runs `f` inside a thread pool of as many threads as the global one, as a serving worker runs
@@ -103,93 +186,6 @@ where
 {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(rayon::current_num_threads()).build()?;
     pool.install(f)
-}
-
-fn run_in_pool(
-    configs: &[(String, ModelConfig)],
-    batch_sizes: &[usize],
-    iterations: usize,
-    settings: &[TrunkSetting],
-) -> Result<serde_json::Value> {
-    let dev = Device::Cpu;
-    let iterations = iterations.max(1);
-    let mut results = Vec::new();
-    for (v, cfg) in configs {
-        let cfg = cfg.clone();
-        let t = weights::init(&cfg, 0)?;
-        let base = weights::model_from_tensors(&cfg, &t, BatchNormMode::Folded, &dev)?;
-        drop(t);
-        let flops = flops_per_sample(&cfg);
-        for &b in batch_sizes {
-            let (cam, lid, st) = random_inputs(&cfg, b, 1, &dev)?;
-            let mut reference: Option<(String, crate::model::ModelOutput)> = None;
-            for s in settings {
-                let model = base.clone().with_conv_backend(s.backend, s.precision)?;
-                let rt = model.trunk_runtime();
-                let label = format!("{}-{}", rt.conv_backend, rt.precision);
-                let out = model.forward(&cam, &lid, &st)?; // warm-up
-                let mut ms = Vec::with_capacity(iterations);
-                let mut ms_traj = Vec::with_capacity(iterations);
-                for _ in 0..iterations {
-                    let t0 = Instant::now();
-                    let o = model.forward(&cam, &lid, &st)?;
-                    let _ = o.trajectory.sum_all()?.to_scalar::<f32>()?;
-                    ms.push(t0.elapsed().as_secs_f64() * 1e3);
-                    let t0 = Instant::now();
-                    let tr = model.forward_trajectory(&cam, &lid, &st)?;
-                    let _ = tr.sum_all()?.to_scalar::<f32>()?;
-                    ms_traj.push(t0.elapsed().as_secs_f64() * 1e3);
-                }
-                let (_, parts) = model.forward_timed(&cam, &lid, &st)?;
-                let median_ms = median(ms);
-                let traj_ms = median(ms_traj);
-                let diff = match &reference {
-                    None => serde_json::Value::Null,
-                    Some((name, r)) => {
-                        let mut d = serde_json::Map::new();
-                        d.insert("against".into(), json!(name));
-                        for (n, x, y) in [
-                            ("trajectory", &out.trajectory, &r.trajectory),
-                            ("agent_states", &out.agent_states, &r.agent_states),
-                            ("bev_semantic_map", &out.bev_semantic_map, &r.bev_semantic_map),
-                        ] {
-                            let e = crate::model::layers::max_abs_diff(x, y)?;
-                            let scale = y.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
-                            d.insert(n.into(), json!({"max_abs": e, "max_rel": e / scale.max(1e-12), "scale": scale}));
-                        }
-                        serde_json::Value::Object(d)
-                    }
-                };
-                if reference.is_none() {
-                    reference = Some((label.clone(), out));
-                }
-                results.push(json!({
-                    "variant": v,
-                    "batch": b,
-                    "setting": label,
-                    "conv_backend": rt.conv_backend,
-                    "precision": rt.precision,
-                    "isa": rt.isa,
-                    "iterations": iterations,
-                    "ms_per_batch_median": median_ms,
-                    "ms_per_sample": median_ms / b as f64,
-                    "trajectory_only_ms_per_sample": traj_ms / b as f64,
-                    "gflop_per_sample": flops / 1e9,
-                    "gflop_per_s": flops * b as f64 / (median_ms / 1e3) / 1e9,
-                    "peak_rss_mib_so_far": peak_rss_mib(),
-                    "difference": diff,
-                    "breakdown_ms_per_batch": parts.iter().map(|(n, t)| json!({"part": n, "ms": t})).collect::<Vec<_>>(),
-                }));
-            }
-        }
-    }
-    Ok(json!({
-        "threads": rayon::current_num_threads(),
-        "avx512f": avx512(),
-        "amx_bf16": crate::kernels::caps().amx_bf16,
-        "batchnorm": "folded",
-        "results": results,
-    }))
 }
 
 /// `drama bench trunks`: the two ResNet34 trunks alone (no fusion) of `variant` with the weights
@@ -205,64 +201,55 @@ pub fn trunks(
     iterations: usize,
     settings: &[TrunkSetting],
 ) -> Result<serde_json::Value> {
-    in_worker_pool(|| trunks_in_pool(variant, weights_path, input, output, iterations, settings))
-}
-
-fn trunks_in_pool(
-    variant: &str,
-    weights_path: Option<&std::path::Path>,
-    input: &std::path::Path,
-    output: Option<&std::path::Path>,
-    iterations: usize,
-    settings: &[TrunkSetting],
-) -> Result<serde_json::Value> {
-    let dev = Device::Cpu;
-    let cfg = ModelConfig::variant(variant)?;
-    let base = match weights_path {
-        Some(p) => weights::load(&cfg, p, &dev)?.model,
-        None => weights::model_from_tensors(&cfg, &weights::init(&cfg, 0)?, BatchNormMode::Folded, &dev)?,
-    };
-    let inputs = candle_core::safetensors::load(input, &dev)?;
-    let get = |name: &str| -> Result<Tensor> {
-        inputs.get(name).cloned().ok_or_else(|| anyhow::anyhow!("{} lacks tensor {name:?}", input.display()))
-    };
-    let (cam, lid) = (get("camera_feature")?, get("lidar_feature")?);
-    let b = cam.dim(0)?;
-    let flops = trunk_flops_per_sample(&cfg);
-    let mut results = Vec::new();
-    for (i, s) in settings.iter().enumerate() {
-        let model = base.clone().with_conv_backend(s.backend, s.precision)?;
-        let rt = model.trunk_runtime();
-        let (img, lidf) = model.forward_trunks(&cam, &lid)?;
-        if i == 0
-            && let Some(out) = output
-        {
-            let mut m = std::collections::HashMap::new();
-            m.insert("image_features".to_string(), img.clone());
-            m.insert("lidar_features".to_string(), lidf.clone());
-            weights::save(&m, out)?;
+    in_worker_pool(|| {
+        let dev = Device::Cpu;
+        let cfg = ModelConfig::variant(variant)?;
+        let base = match weights_path {
+            Some(p) => weights::load(&cfg, p, &dev)?.model,
+            None => weights::model_from_tensors(&cfg, &weights::init(&cfg, 0)?, BatchNormMode::Folded, &dev)?,
+        };
+        let inputs = candle_core::safetensors::load(input, &dev)?;
+        let get = |name: &str| -> Result<Tensor> {
+            inputs.get(name).cloned().ok_or_else(|| anyhow::anyhow!("{} lacks tensor {name:?}", input.display()))
+        };
+        let (cam, lid) = (get("camera_feature")?, get("lidar_feature")?);
+        let b = cam.dim(0)?;
+        let flops = trunk_flops_per_sample(&cfg);
+        let mut results = Vec::new();
+        for (i, s) in settings.iter().enumerate() {
+            let model = base.clone().with_conv_backend(s.backend, s.precision)?;
+            let rt = model.trunk_runtime();
+            let (img, lidf) = model.forward_trunks(&cam, &lid)?;
+            if i == 0
+                && let Some(out) = output
+            {
+                let mut m = std::collections::HashMap::new();
+                m.insert("image_features".to_string(), img.clone());
+                m.insert("lidar_features".to_string(), lidf.clone());
+                weights::save(&m, out)?;
+            }
+            let mut ms = Vec::with_capacity(iterations.max(1));
+            for _ in 0..iterations.max(1) {
+                let t0 = Instant::now();
+                let (a, _) = model.forward_trunks(&cam, &lid)?;
+                let _ = a.sum_all()?.to_scalar::<f32>()?;
+                ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+            let min = ms.iter().cloned().fold(f64::INFINITY, f64::min);
+            let med = median(ms);
+            results.push(json!({
+                "setting": format!("{}-{}", rt.conv_backend, rt.precision),
+                "isa": rt.isa,
+                "batch": b,
+                "ms_per_sample_median": med / b as f64,
+                "ms_per_sample_min": min / b as f64,
+                "gflop_per_s": flops * b as f64 / (med / 1e3) / 1e9,
+            }));
         }
-        let mut ms = Vec::with_capacity(iterations.max(1));
-        for _ in 0..iterations.max(1) {
-            let t0 = Instant::now();
-            let (a, _) = model.forward_trunks(&cam, &lid)?;
-            let _ = a.sum_all()?.to_scalar::<f32>()?;
-            ms.push(t0.elapsed().as_secs_f64() * 1e3);
-        }
-        let min = ms.iter().cloned().fold(f64::INFINITY, f64::min);
-        let med = median(ms);
-        results.push(json!({
-            "setting": format!("{}-{}", rt.conv_backend, rt.precision),
-            "isa": rt.isa,
-            "batch": b,
-            "ms_per_sample_median": med / b as f64,
-            "ms_per_sample_min": min / b as f64,
-            "gflop_per_s": flops * b as f64 / (med / 1e3) / 1e9,
-        }));
-    }
-    Ok(
-        json!({ "variant": variant, "threads": rayon::current_num_threads(), "gflop_per_sample": flops / 1e9, "results": results }),
-    )
+        Ok(
+            json!({ "variant": variant, "threads": rayon::current_num_threads(), "gflop_per_sample": flops / 1e9, "results": results }),
+        )
+    })
 }
 
 /// `drama bench kernels`: the block GEMM alone, one thread, on the 3×3-convolution shapes of the
