@@ -177,26 +177,29 @@ pub fn gate_rms_norm(y: &mut [f32], z: &[f32], w: &[f32], eps: f32) {
     gate_rms_norm_body(y, z, w, eps)
 }
 
+/// `Σ f(xᵢ)` over sixteen partial sums (so that the sum vectorises), then the partials in order.
+#[inline(always)]
+fn sum16(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    const L: usize = 16;
+    let mut acc = [0f32; L];
+    let split = x.len() / L * L;
+    for c in x[..split].chunks_exact(L) {
+        for j in 0..L {
+            acc[j] += f(c[j]);
+        }
+    }
+    for (j, &v) in x[split..].iter().enumerate() {
+        acc[j] += f(v);
+    }
+    acc.iter().sum::<f32>()
+}
+
 #[inline(always)]
 pub(super) fn layer_norm_body(x: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
-    const L: usize = 16;
     let n = x.len() as f32;
     // Two passes (mean, then the centred variance), each over sixteen partial sums.
-    let sum16 = |f: &dyn Fn(f32) -> f32, x: &[f32]| {
-        let mut acc = [0f32; L];
-        let split = x.len() / L * L;
-        for c in x[..split].chunks_exact(L) {
-            for j in 0..L {
-                acc[j] += f(c[j]);
-            }
-        }
-        for (j, &v) in x[split..].iter().enumerate() {
-            acc[j] += f(v);
-        }
-        acc.iter().sum::<f32>()
-    };
-    let mean = sum16(&|v| v, x) / n;
-    let var = sum16(&|v| (v - mean) * (v - mean), x) / n;
+    let mean = sum16(x, |v| v) / n;
+    let var = sum16(x, |v| (v - mean) * (v - mean)) / n;
     let r = 1.0 / (var + eps).sqrt();
     for ((v, &w), &b) in x.iter_mut().zip(w).zip(b) {
         *v = (*v - mean) * r * w + b;

@@ -284,18 +284,22 @@ impl DecoderLayer {
         Ok(())
     }
 
-    /// The layer at inference on host rows (`x` `[b·tq, d]`, `mem` `[b·tk, d]`), once packed;
-    /// `None` when it is not.
-    fn forward_host(&self, x: &mut [f32], mem: &[f32], b: usize, tq: usize, tk: usize) -> Result<Option<()>> {
+    /// Whether [`DecoderLayer::forward_host`] can run: one `pack` call sets every part it reads.
+    fn host_ready(&self) -> bool {
+        self.host_norms.is_some()
+    }
+
+    /// The layer at inference on host rows (`x` `[b·tq, d]`, `mem` `[b·tk, d]`), once packed.
+    fn forward_host(&self, x: &mut [f32], mem: &[f32], b: usize, tq: usize, tk: usize) -> Result<()> {
         let (Some(ffn), Some(norms), Some(cross)) = (&self.packed_ffn, &self.host_norms, self.cross.packed(false))
         else {
-            return Ok(None);
+            candle_core::bail!("decoder layer is not packed for the host pass");
         };
         let m = match &self.mixer {
-            SelfMixer::Attn(a) => match a.packed(false) {
-                Some(p) => a.self_host(p, x, b, tq),
-                None => return Ok(None),
-            },
+            SelfMixer::Attn(a) => {
+                let Some(p) = a.packed(false) else { candle_core::bail!("self-attention is not packed") };
+                a.self_host(p, x, b, tq)
+            }
             SelfMixer::Mamba(mb) => mb.forward_host(x, b, tq)?,
         };
         add_norm_host(x, &m, &norms[0]);
@@ -305,7 +309,7 @@ impl DecoderLayer {
         h.iter_mut().for_each(|v| *v = v.max(0.0));
         let f = ffn.1.forward(&h, b * tq);
         add_norm_host(x, &f, &norms[2]);
-        Ok(Some(()))
+        Ok(())
     }
 
     fn forward(&self, x: &Tensor, mem: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
@@ -362,20 +366,14 @@ impl Decoder {
     /// the official config, so `train` only selects differentiable kernels).
     pub fn forward(&self, query: &Tensor, mem: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
         // Inference on packed layers: every layer on host rows, no candle op between them.
-        if !train && mask.is_none() && self.layers.iter().all(|l| l.host_norms.is_some()) {
+        if !train && mask.is_none() && self.layers.iter().all(DecoderLayer::host_ready) {
             let ((b, tq, d), (_, tk, _)) = (query.dims3()?, mem.dims3()?);
             let mut x = query.flatten_all()?.to_vec1::<f32>()?;
             let m = mem.flatten_all()?.to_vec1::<f32>()?;
-            let mut done = true;
             for l in &self.layers {
-                if l.forward_host(&mut x, &m, b, tq, tk)?.is_none() {
-                    done = false;
-                    break;
-                }
+                l.forward_host(&mut x, &m, b, tq, tk)?;
             }
-            if done {
-                return Tensor::from_vec(x, (b, tq, d), query.device());
-            }
+            return Tensor::from_vec(x, (b, tq, d), query.device());
         }
         let mut x = query.clone();
         for l in &self.layers {
