@@ -6,7 +6,8 @@
 #
 # PRECISION is the server's --precision (fp32 or bf16, default fp32); CONCURRENCIES a space-separated list
 # (default "1 4 16 64"). Prints one JSON line per run (loadgen's report plus the server settings), then the
-# example request (examples/plan_request.json) end to end over REST with one client, then the model bench.
+# example request (examples/plan_request.json) end to end over REST with one client, then the model and features
+# benches and the plans/s ceiling they give together.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=./target/release/drama
@@ -47,4 +48,27 @@ start 8 2
   | python3 -c "import json,sys; r=json.load(sys.stdin); r.update(example='examples/plan_request.json', protocol='http', precision='$PRECISION'); print(json.dumps(r))"
 kill -TERM "$pid"; wait "$pid" || true
 
-"$BIN" bench model --variants "$VARIANT" --batch-sizes 1,8 --iterations 3 --conv-backends nhwc --precisions "$PRECISION"
+MODEL=$(mktemp --suffix .json) FEAT=$(mktemp --suffix .json)
+trap 'rm -f "$REQ" "$MODEL" "$FEAT"' EXIT
+"$BIN" bench model --variants "$VARIANT" --batch-sizes 1,8 --iterations 3 --conv-backends nhwc --precisions "$PRECISION" \
+  | tee "$MODEL"
+"$BIN" bench features --iterations 10 --request "$REQ" | tee "$FEAT"
+
+# What the cores can serve at most: each plan costs the network's batched time on all cores plus the features
+# stage (decode, stitch, raster) on one core, and both share the same cores. Served plans/s at saturation are
+# to be read against both this ceiling and the network alone.
+python3 - "$MODEL" "$FEAT" <<'EOF'
+import json, os, sys
+model, feat = (json.load(open(p)) for p in sys.argv[1:3])
+b8 = [r for r in model["results"] if r["batch"] == 8][0]
+net_s = b8["trajectory_only_ms_per_sample"] / 1e3
+feat_s = feat["single_thread_ms"]["build"]["median"] / 1e3
+cores = os.cpu_count()
+print(json.dumps({
+    "cores": cores,
+    "network_plans_per_s": round(1 / net_s, 2),
+    "features_core_ms": round(feat_s * 1e3, 1),
+    "jpeg_simd": feat["jpeg_simd"],
+    "ceiling_plans_per_s": round(cores / (cores * net_s + feat_s), 2),
+}))
+EOF

@@ -440,6 +440,10 @@ enum BenchCommand {
         /// Timed iterations (after one warm-up).
         #[arg(long, default_value_t = 20)]
         iterations: usize,
+        /// Time the sensors of this request file (proto3 JSON of drama.v1.PlanRequest) instead of the built-in
+        /// benchmark scene.
+        #[arg(long)]
+        request: Option<PathBuf>,
     },
     /// PDM scoring (two proposals), EPDMS per scene (human filter included) and as one batch, and PDM-Closed
     /// plans per second on one thread: the NAVSIM cases and a dense scene (100 agents, 200 polygons).
@@ -635,7 +639,9 @@ fn features(request: PathBuf, output: PathBuf, png: Option<PathBuf>, ground: boo
 fn bench(what: BenchCommand) -> anyhow::Result<ExitCode> {
     let report = match what {
         BenchCommand::Render { iterations } => drama::cli::bench::render::run(iterations)?,
-        BenchCommand::Features { iterations } => drama::cli::bench::features::run(iterations),
+        BenchCommand::Features { iterations, request } => {
+            drama::cli::bench::features::run(iterations, request.as_deref())?
+        }
         BenchCommand::Pdm { cases, iterations } => drama::cli::bench::pdm::run(&cases, iterations),
         BenchCommand::Kernels { iterations } => drama::cli::bench::model::kernels(iterations)?,
         BenchCommand::Trunks { model, input, output, iterations, conv_backends, precisions } => {

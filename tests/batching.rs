@@ -591,6 +591,8 @@ async fn model_info_and_build_info_report_how_the_trunks_run() {
     let line = text.lines().find(|l| l.starts_with("drama_build_info{")).expect("drama_build_info");
     assert!(line.contains(r#"precision="fp32""#) && line.contains(r#"conv_backend="nhwc""#), "{line}");
     assert!(line.contains(&format!(r#"kernel="{}""#, model.kernel)), "{line}");
+    let simd = if drama::features::jpeg_simd::available() { "true" } else { "false" };
+    assert!(line.contains(&format!(r#"jpeg_simd="{simd}""#)), "{line}");
     running.shutdown();
     running.wait().await.unwrap();
 }

@@ -404,6 +404,73 @@ pub(crate) fn stitch_resize(images: [Option<&RgbImage<'_>>; 3], width: usize, he
     let (top, side) = crop_geometry(width, height);
     // Segments of the stitched image, left to right: (first source column, width) in cameras l0, f0, r0.
     let segs = [(side, width - 2 * side), (0, width), (side, width - 2 * side)];
+    let stitched_h = height - 2 * top;
+    if stitched_h == 4 * CAMERA_HEIGHT
+        && segs.iter().map(|s| s.1).sum::<usize>() == 4 * CAMERA_WIDTH
+        && segs.iter().all(|s| s.1 % 4 == 0)
+    {
+        quarter(images, width, top, segs)
+    } else {
+        stitch_resize_general(images, width, height)
+    }
+}
+
+/// `v / 255` in f32 for every u8 `v`, as ToTensor computes it.
+fn unit_table() -> [f32; 256] {
+    std::array::from_fn(|v| v as f32 / 255.0)
+}
+
+/// The exact 4:1 case, NAVSIM's own (1920×1080 cameras, 4096×1024 stitched, 1024×256 out). There every source
+/// coordinate `(d + 0.5)·4 − 0.5` is `4d + 1.5`, so both taps weigh 1024/2048 in each direction, no tap is
+/// clamped and no tap pair straddles two cameras (each segment is a multiple of 4 wide); the horizontal sum is
+/// `1024·(p0 + p1)` and the vertical combine above reduces, with no rounding lost, to
+/// `(p00 + p01 + p10 + p11 + 2) >> 2` over stitched rows `4r+1, 4r+2` and columns `4c+1, 4c+2`: a rounded 2×2
+/// mean, which the compiler vectorises. Equal to [`stitch_resize_general`] (tested on random images).
+fn quarter(images: [Option<&RgbImage<'_>>; 3], width: usize, top: usize, segs: [(usize, usize); 3]) -> Vec<f32> {
+    let unit = unit_table();
+    let plane = CAMERA_HEIGHT * CAMERA_WIDTH;
+    let mut out = vec![0.0f32; 3 * plane];
+    let zeros = vec![0u8; width * 3];
+    let (r_plane, gb) = out.split_at_mut(plane);
+    let (g_plane, b_plane) = gb.split_at_mut(plane);
+    let rows = r_plane
+        .chunks_exact_mut(CAMERA_WIDTH)
+        .zip(g_plane.chunks_exact_mut(CAMERA_WIDTH))
+        .zip(b_plane.chunks_exact_mut(CAMERA_WIDTH));
+    for (dy, ((r_row, g_row), b_row)) in rows.enumerate() {
+        let y = top + 4 * dy + 1;
+        let mut dx = 0;
+        for (k, &(x0, w)) in segs.iter().enumerate() {
+            let (row0, row1) = match images[k] {
+                Some(img) => {
+                    (&img.data[y * width * 3..(y + 1) * width * 3], &img.data[(y + 1) * width * 3..(y + 2) * width * 3])
+                }
+                None => (&zeros[..], &zeros[..]),
+            };
+            // 12 bytes (4 pixels) of each source row per output column, from column x0 + 4j.
+            let span = x0 * 3..(x0 + w) * 3;
+            let n = w / 4;
+            let cells = row0[span.clone()].chunks_exact(12).zip(row1[span].chunks_exact(12));
+            let outs = r_row[dx..dx + n].iter_mut().zip(&mut g_row[dx..dx + n]).zip(&mut b_row[dx..dx + n]);
+            for (((r, g), b), (a, c)) in outs.zip(cells) {
+                let mean = |ch: usize| {
+                    let sum = a[3 + ch] as u16 + a[6 + ch] as u16 + c[3 + ch] as u16 + c[6 + ch] as u16;
+                    unit[((sum + 2) >> 2) as usize]
+                };
+                *r = mean(0);
+                *g = mean(1);
+                *b = mean(2);
+            }
+            dx += n;
+        }
+    }
+    out
+}
+
+/// Any other geometry: OpenCV's INTER_LINEAR in general, one output column's taps at a time.
+fn stitch_resize_general(images: [Option<&RgbImage<'_>>; 3], width: usize, height: usize) -> Vec<f32> {
+    let (top, side) = crop_geometry(width, height);
+    let segs = [(side, width - 2 * side), (0, width), (side, width - 2 * side)];
     let stitched_w: usize = segs.iter().map(|s| s.1).sum();
     let stitched_h = height - 2 * top;
     let zeros = vec![0u8; width * 3];
@@ -668,6 +735,30 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// NAVSIM's geometry takes the 2×2-mean path; it must equal OpenCV's general arithmetic on any pixels,
+    /// including a zero-filled (missing) camera. Random noise reaches every sum the mean can see.
+    #[test]
+    fn the_quarter_path_equals_the_general_one() {
+        let (w, h) = (1920, 1080);
+        let mut rng = crate::prng::Prng::new(7);
+        let mut noise = || (0..w * h * 3).map(|_| (rng.next_u64() >> 56) as u8).collect::<Vec<u8>>();
+        let imgs: Vec<RgbImage<'_>> =
+            (0..3).map(|_| RgbImage { width: w, height: h, data: Cow::Owned(noise()) }).collect();
+        for missing in [None, Some(0), Some(1), Some(2)] {
+            let set: [Option<&RgbImage<'_>>; 3] = std::array::from_fn(|k| (Some(k) != missing).then_some(&imgs[k]));
+            let fast = stitch_resize(set, w, h);
+            let general = stitch_resize_general(set, w, h);
+            assert_eq!(fast.len(), general.len());
+            let bad = fast.iter().zip(&general).position(|(a, b)| a.to_bits() != b.to_bits());
+            assert_eq!(bad, None, "missing {missing:?}: first difference at {bad:?}");
+        }
+        // Another resolution goes the general way (and still gives the feature's shape).
+        let small: Vec<RgbImage<'_>> =
+            (0..3).map(|_| RgbImage { width: 640, height: 360, data: Cow::Owned(vec![9; 640 * 360 * 3]) }).collect();
+        let out = stitch_resize([Some(&small[0]), Some(&small[1]), Some(&small[2])], 640, 360);
+        assert_eq!(out.len(), 3 * CAMERA_HEIGHT * CAMERA_WIDTH);
     }
 
     fn encode_jpeg(w: usize, h: usize, rgb: &[u8], quality: u8) -> Vec<u8> {

@@ -39,6 +39,7 @@ use crate::scene::{FieldViolation, Violations};
 
 pub mod camera;
 pub mod export;
+pub mod jpeg_simd;
 pub mod lidar;
 pub mod status;
 

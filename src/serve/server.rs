@@ -128,6 +128,12 @@ pub async fn start(cfg: ServeConfig, planners: Planners) -> anyhow::Result<Runni
         };
     let scheme = if tls.is_some() { "https" } else { "http" };
     tracing::info!(%http_addr, %grpc_addr, "listening; warming up");
+    if !crate::features::jpeg_simd::available() {
+        tracing::warn!(
+            "the JPEG decoder has no SIMD here (libjpeg-turbo built without nasm, or an old CPU): the features \
+             stage runs about a third slower; the pixels are the same"
+        );
+    }
     // Serving already, so probes get an honest "not ready" during the warm-up instead of no answer.
     service.warm_up().await?;
     tracing::info!(%http_addr, %grpc_addr, "ready: REST on {scheme}://{http_addr}, gRPC on {grpc_addr}");
