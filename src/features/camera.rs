@@ -34,6 +34,7 @@ use std::time::{Duration, Instant};
 
 use rayon::prelude::*;
 
+use crate::kernels::math::{YccRows, ycc_quarter};
 use crate::scene::sensors::{CameraId, CameraImage, ImageEncoding};
 use crate::scene::{FieldViolation, Violations};
 
@@ -118,8 +119,15 @@ pub fn decode_image(img: &CameraImage, max_pixels: usize) -> Result<RgbImage<'_>
             return Err(vec![FieldViolation::new("data", format!("{name}: invalid or truncated {kind}: {why}"))]);
         }
     };
+    let v = stated_size_violations(img, image.width, image.height, kind);
+    if v.is_empty() { Ok(image) } else { Err(v) }
+}
+
+/// A width or height the request states (non-zero) that the decoded image does not have.
+fn stated_size_violations(img: &CameraImage, width: usize, height: usize, kind: &str) -> Vec<FieldViolation> {
+    let name = img.camera.name();
     let mut v = Vec::new();
-    for (field, stated, actual) in [("width", img.width, image.width), ("height", img.height, image.height)] {
+    for (field, stated, actual) in [("width", img.width, width), ("height", img.height, height)] {
         if stated != 0 && stated as usize != actual {
             v.push(FieldViolation::new(
                 field,
@@ -127,7 +135,95 @@ pub fn decode_image(img: &CameraImage, max_pixels: usize) -> Result<RgbImage<'_>
             ));
         }
     }
-    if v.is_empty() { Ok(image) } else { Err(v) }
+    v
+}
+
+/// A camera image decoded for the feature: RGB8, or, for the common case, libjpeg's planes before upsampling.
+#[derive(Debug)]
+pub(crate) enum Decoded<'a> {
+    /// Interleaved RGB8: PNG, raw RGB8, and JPEGs of another size, sampling or colour space.
+    Rgb(RgbImage<'a>),
+    /// A 1920×1080 YCbCr 4:2:0 JPEG (the cameras' own format) as its IDCT output, not upsampled nor converted.
+    Ycc(YccPlanes),
+}
+
+impl Decoded<'_> {
+    /// Width and height in pixels.
+    pub(crate) fn size(&self) -> (usize, usize) {
+        match self {
+            Decoded::Rgb(img) => (img.width, img.height),
+            Decoded::Ycc(p) => (p.width, p.height),
+        }
+    }
+}
+
+/// libjpeg's raw output (`raw_data_out`) of a 3-component YCbCr JPEG with 2×2 luma and 1×1 chroma sampling:
+/// exactly the rows its upsampler and colour converter would read, so the pixels the feature uses can be
+/// finished here ([`ycc_quarter`]) without upsampling and converting the 5/6 of the image it never reads.
+#[derive(Debug)]
+pub(crate) struct YccPlanes {
+    width: usize,
+    height: usize,
+    /// Luma, `y_stride` bytes per row (padded to whole blocks), rows padded to whole MCUs.
+    y: Vec<u8>,
+    y_stride: usize,
+    /// Chroma at half resolution in both directions, `c_stride` bytes per row.
+    cb: Vec<u8>,
+    cr: Vec<u8>,
+    c_stride: usize,
+}
+
+/// Decodes a camera for the feature: a NAVSIM-size 4:2:0 JPEG into planes ([`Decoded::Ycc`]), anything else
+/// with [`decode_image`]. A JPEG the planes path does not take (another geometry or colour space) or cannot
+/// decode goes through [`decode_image`], which then reports any error in its own words.
+pub(crate) fn decode_for_feature(img: &CameraImage, max_pixels: usize) -> Result<Decoded<'_>, Vec<FieldViolation>> {
+    if img.encoding == ImageEncoding::Jpeg
+        && let Ok(Ok(Some(planes))) = catch_unwind(AssertUnwindSafe(|| decode_jpeg_planes(&img.data, max_pixels)))
+    {
+        let v = stated_size_violations(img, planes.width, planes.height, "JPEG");
+        return if v.is_empty() { Ok(Decoded::Ycc(planes)) } else { Err(v) };
+    }
+    decode_image(img, max_pixels).map(Decoded::Rgb)
+}
+
+/// The planes of a 1920×1080 YCbCr JPEG with 2×2/1×1/1×1 sampling; `None` for any other JPEG.
+fn decode_jpeg_planes(data: &[u8], max_pixels: usize) -> Result<Option<YccPlanes>, DecodeError> {
+    use mozjpeg::CompInfoExt;
+    if !ends_with_eoi(data) {
+        return Err(DecodeError::Corrupt("truncated".into()));
+    }
+    let dec = mozjpeg::Decompress::new_mem(data).map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    let (w, h) = dec.size();
+    let comps = dec.components();
+    let sampled_420 = comps.len() == 3
+        && comps[0].sampling() == (2, 2)
+        && comps[1].sampling() == (1, 1)
+        && comps[2].sampling() == (1, 1);
+    if (w, h) != NAVSIM_IMAGE_SIZE
+        || w * h > max_pixels
+        || dec.color_space() != mozjpeg::ColorSpace::JCS_YCbCr
+        || !sampled_420
+    {
+        return Ok(None);
+    }
+    // The decoder's defaults are the RGB path's (ISLOW IDCT, block smoothing for progressive scans), and raw
+    // output stops right before the upsampler, which is fancy (triangular) in the RGB path.
+    let mut started = dec.raw().map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    let strides: Vec<usize> = started.components().iter().map(|c| c.row_stride()).collect();
+    let (mut y, mut cb, mut cr) = (Vec::new(), Vec::new(), Vec::new());
+    started.read_raw_data(&mut [&mut y, &mut cb, &mut cr]);
+    started.finish().map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    let (y_stride, c_stride) = (strides[0], strides[1]);
+    if strides[2] != c_stride
+        || y_stride < w
+        || c_stride < w / 2
+        || y.len() < y_stride * h
+        || cb.len() < c_stride * (h / 2)
+        || cr.len() < c_stride * (h / 2)
+    {
+        return Ok(None);
+    }
+    Ok(Some(YccPlanes { width: w, height: h, y, y_stride, cb, cr, c_stride }))
 }
 
 /// The text of a decoder's unwind payload (libjpeg's formatted message, or a panic's).
@@ -301,14 +397,14 @@ pub fn camera_feature(
     }
 
     let t = Instant::now();
-    let decode_one = |slot: &Option<usize>| slot.map(|i| decode_image(&cameras[i], cfg.max_image_pixels));
-    let decoded: Vec<Option<Result<RgbImage<'_>, Vec<FieldViolation>>>> = match pool {
+    let decode_one = |slot: &Option<usize>| slot.map(|i| decode_for_feature(&cameras[i], cfg.max_image_pixels));
+    let decoded: Vec<Option<Result<Decoded<'_>, Vec<FieldViolation>>>> = match pool {
         Some(pool) => pool.install(|| slots.par_iter().map(decode_one).collect()),
         None => slots.iter().map(decode_one).collect(),
     };
     let decode = t.elapsed();
 
-    let mut images: [Option<RgbImage<'_>>; 3] = [None, None, None];
+    let mut images: [Option<Decoded<'_>>; 3] = [None, None, None];
     for (k, d) in decoded.into_iter().enumerate() {
         match d {
             Some(Ok(img)) => images[k] = Some(img),
@@ -320,12 +416,13 @@ pub fn camera_feature(
     let reference = [1, 0, 2].into_iter().find(|&k| images[k].is_some());
     let (width, height) = match reference {
         Some(k) => {
-            let r = images[k].as_ref().map(|i| (i.width, i.height)).unwrap_or(NAVSIM_IMAGE_SIZE);
+            let r = images[k].as_ref().map(Decoded::size).unwrap_or(NAVSIM_IMAGE_SIZE);
             for j in 0..3 {
                 let (Some(img), Some(i)) = (&images[j], slots[j]) else { continue };
-                let field = if img.width != r.0 {
+                let (w, h) = img.size();
+                let field = if w != r.0 {
                     "width"
-                } else if img.height != r.1 {
+                } else if h != r.1 {
                     "height"
                 } else {
                     continue;
@@ -335,8 +432,8 @@ pub fn camera_feature(
                     format!(
                         "{} is {}×{} but {} is {}×{}: the stitched cameras must share one resolution",
                         STITCHED_CAMERAS[j].name(),
-                        img.width,
-                        img.height,
+                        w,
+                        h,
                         STITCHED_CAMERAS[k].name(),
                         r.0,
                         r.1
@@ -400,7 +497,7 @@ fn taps(src: usize, dst: usize, clamp_x: bool) -> Vec<Tap> {
 /// Crops, stitches and resizes three `width`×`height` RGB8 images (`None` = zero-filled) into the
 /// [3, 256, 1024] feature, k/255. Each image must be `width`×`height` with `width * height * 3` bytes, as
 /// [`camera_feature`] ensures.
-pub(crate) fn stitch_resize(images: [Option<&RgbImage<'_>>; 3], width: usize, height: usize) -> Vec<f32> {
+pub(crate) fn stitch_resize(images: [Option<&Decoded<'_>>; 3], width: usize, height: usize) -> Vec<f32> {
     let (top, side) = crop_geometry(width, height);
     // Segments of the stitched image, left to right: (first source column, width) in cameras l0, f0, r0.
     let segs = [(side, width - 2 * side), (0, width), (side, width - 2 * side)];
@@ -408,10 +505,17 @@ pub(crate) fn stitch_resize(images: [Option<&RgbImage<'_>>; 3], width: usize, he
     if stitched_h == 4 * CAMERA_HEIGHT
         && segs.iter().map(|s| s.1).sum::<usize>() == 4 * CAMERA_WIDTH
         && segs.iter().all(|s| s.1 % 4 == 0)
+        && top % 2 == 0
     {
         quarter(images, width, top, segs)
     } else {
-        stitch_resize_general(images, width, height)
+        // Planes are only made at 1920×1080, which is the quarter geometry above, so every image here is RGB.
+        debug_assert!(images.iter().flatten().all(|d| matches!(d, Decoded::Rgb(_))));
+        let rgb = images.map(|d| match d {
+            Some(Decoded::Rgb(img)) => Some(img),
+            _ => None,
+        });
+        stitch_resize_general(rgb, width, height)
     }
 }
 
@@ -426,7 +530,7 @@ fn unit_table() -> [f32; 256] {
 /// `1024·(p0 + p1)` and the vertical combine above reduces, with no rounding lost, to
 /// `(p00 + p01 + p10 + p11 + 2) >> 2` over stitched rows `4r+1, 4r+2` and columns `4c+1, 4c+2`: a rounded 2×2
 /// mean, which the compiler vectorises. Equal to [`stitch_resize_general`] (tested on random images).
-fn quarter(images: [Option<&RgbImage<'_>>; 3], width: usize, top: usize, segs: [(usize, usize); 3]) -> Vec<f32> {
+fn quarter(images: [Option<&Decoded<'_>>; 3], width: usize, top: usize, segs: [(usize, usize); 3]) -> Vec<f32> {
     let unit = unit_table();
     let plane = CAMERA_HEIGHT * CAMERA_WIDTH;
     let mut out = vec![0.0f32; 3 * plane];
@@ -441,30 +545,57 @@ fn quarter(images: [Option<&RgbImage<'_>>; 3], width: usize, top: usize, segs: [
         let y = top + 4 * dy + 1;
         let mut dx = 0;
         for (k, &(x0, w)) in segs.iter().enumerate() {
-            let (row0, row1) = match images[k] {
-                Some(img) => {
-                    (&img.data[y * width * 3..(y + 1) * width * 3], &img.data[(y + 1) * width * 3..(y + 2) * width * 3])
-                }
-                None => (&zeros[..], &zeros[..]),
-            };
-            // 12 bytes (4 pixels) of each source row per output column, from column x0 + 4j.
-            let span = x0 * 3..(x0 + w) * 3;
             let n = w / 4;
-            let cells = row0[span.clone()].chunks_exact(12).zip(row1[span].chunks_exact(12));
-            let outs = r_row[dx..dx + n].iter_mut().zip(&mut g_row[dx..dx + n]).zip(&mut b_row[dx..dx + n]);
-            for (((r, g), b), (a, c)) in outs.zip(cells) {
-                let mean = |ch: usize| {
-                    let sum = a[3 + ch] as u16 + a[6 + ch] as u16 + c[3 + ch] as u16 + c[6 + ch] as u16;
-                    unit[((sum + 2) >> 2) as usize]
-                };
-                *r = mean(0);
-                *g = mean(1);
-                *b = mean(2);
+            let outs = (&mut r_row[dx..dx + n], &mut g_row[dx..dx + n], &mut b_row[dx..dx + n]);
+            match images[k] {
+                Some(Decoded::Ycc(p)) => quarter_ycc(p, y, x0, outs),
+                Some(Decoded::Rgb(img)) => {
+                    let row = |y: usize| &img.data[y * width * 3..(y + 1) * width * 3];
+                    quarter_rgb(row(y), row(y + 1), x0, outs, &unit)
+                }
+                None => quarter_rgb(&zeros, &zeros, x0, outs, &unit),
             }
             dx += n;
         }
     }
     out
+}
+
+/// One camera segment's output columns from two RGB8 rows: 12 bytes (4 pixels) of each row per column, from
+/// column `x0 + 4j`, of which pixels 1 and 2 are averaged.
+fn quarter_rgb(row0: &[u8], row1: &[u8], x0: usize, outs: (&mut [f32], &mut [f32], &mut [f32]), unit: &[f32; 256]) {
+    let (r, g, b) = outs;
+    let span = x0 * 3..(x0 + 4 * r.len()) * 3;
+    let cells = row0[span.clone()].chunks_exact(12).zip(row1[span].chunks_exact(12));
+    for (((r, g), b), (a, c)) in r.iter_mut().zip(g.iter_mut()).zip(b.iter_mut()).zip(cells) {
+        let mean = |ch: usize| {
+            let sum = a[3 + ch] as u16 + a[6 + ch] as u16 + c[3 + ch] as u16 + c[6 + ch] as u16;
+            unit[((sum + 2) >> 2) as usize]
+        };
+        *r = mean(0);
+        *g = mean(1);
+        *b = mean(2);
+    }
+}
+
+/// One camera segment's output columns straight from the JPEG's planes: the four pixels of each 2×2 mean
+/// (rows `y`, `y + 1`, columns `x0 + 4j + 1`, `+ 2`) finished as libjpeg would have finished them, then
+/// averaged as [`quarter_rgb`] averages. `y` is odd (the crop's top is even), so the two rows' nearest chroma
+/// rows are `y / 2` and `y / 2 + 1`, each the other's vertical neighbour; the first column is odd and the
+/// second even. That is h2v2_fancy_upsample's interior arithmetic (jdsample.c: column sums
+/// `3·nearest + other` down, then `(3·this + next + 7) >> 4` for an odd output column and
+/// `(3·this + last + 8) >> 4` for an even one); its edge cases (the outer outputs of the first and last
+/// chroma columns, the image's first and last rows) are never among these pixels at 1920×1080.
+fn quarter_ycc(p: &YccPlanes, y: usize, x0: usize, outs: (&mut [f32], &mut [f32], &mut [f32])) {
+    let (r, g, b) = outs;
+    let (ys, cs) = (p.y_stride, p.c_stride);
+    let c = y / 2;
+    let rows = YccRows {
+        y: [&p.y[y * ys..(y + 1) * ys], &p.y[(y + 1) * ys..(y + 2) * ys]],
+        cb: [&p.cb[c * cs..(c + 1) * cs], &p.cb[(c + 1) * cs..(c + 2) * cs]],
+        cr: [&p.cr[c * cs..(c + 1) * cs], &p.cr[(c + 1) * cs..(c + 2) * cs]],
+    };
+    ycc_quarter(rows, x0 + 1, r, g, b)
 }
 
 /// Any other geometry: OpenCV's INTER_LINEAR in general, one output column's taps at a time.
@@ -744,21 +875,105 @@ mod tests {
         let (w, h) = (1920, 1080);
         let mut rng = crate::prng::Prng::new(7);
         let mut noise = || (0..w * h * 3).map(|_| (rng.next_u64() >> 56) as u8).collect::<Vec<u8>>();
-        let imgs: Vec<RgbImage<'_>> =
+        let plain: Vec<RgbImage<'_>> =
             (0..3).map(|_| RgbImage { width: w, height: h, data: Cow::Owned(noise()) }).collect();
+        let imgs: Vec<Decoded<'_>> = plain.iter().cloned().map(Decoded::Rgb).collect();
         for missing in [None, Some(0), Some(1), Some(2)] {
-            let set: [Option<&RgbImage<'_>>; 3] = std::array::from_fn(|k| (Some(k) != missing).then_some(&imgs[k]));
-            let fast = stitch_resize(set, w, h);
-            let general = stitch_resize_general(set, w, h);
+            let keep = |k: usize| Some(k) != missing;
+            let fast = stitch_resize(std::array::from_fn(|k| keep(k).then_some(&imgs[k])), w, h);
+            let general = stitch_resize_general(std::array::from_fn(|k| keep(k).then_some(&plain[k])), w, h);
             assert_eq!(fast.len(), general.len());
             let bad = fast.iter().zip(&general).position(|(a, b)| a.to_bits() != b.to_bits());
             assert_eq!(bad, None, "missing {missing:?}: first difference at {bad:?}");
         }
         // Another resolution goes the general way (and still gives the feature's shape).
-        let small: Vec<RgbImage<'_>> =
-            (0..3).map(|_| RgbImage { width: 640, height: 360, data: Cow::Owned(vec![9; 640 * 360 * 3]) }).collect();
+        let small: Vec<Decoded<'_>> = (0..3)
+            .map(|_| Decoded::Rgb(RgbImage { width: 640, height: 360, data: Cow::Owned(vec![9; 640 * 360 * 3]) }))
+            .collect();
         let out = stitch_resize([Some(&small[0]), Some(&small[1]), Some(&small[2])], 640, 360);
         assert_eq!(out.len(), 3 * CAMERA_HEIGHT * CAMERA_WIDTH);
+    }
+
+    /// A 1920×1080 JPEG with the given sampling and scan mode.
+    fn encode_jpeg_with(rgb: &[u8], quality: u8, sampling: jpeg_encoder::SamplingFactor, progressive: bool) -> Vec<u8> {
+        let mut out = Vec::new();
+        let mut enc = jpeg_encoder::Encoder::new(&mut out, quality);
+        enc.set_sampling_factor(sampling);
+        enc.set_progressive(progressive);
+        enc.encode(rgb, 1920, 1080, jpeg_encoder::ColorType::Rgb).unwrap();
+        out
+    }
+
+    /// The planes path (a 1920×1080 4:2:0 JPEG finished from libjpeg's raw output at the pixels the feature
+    /// reads) gives the feature of the RGB path (libjpeg's own upsampling and colour conversion, checked
+    /// against PIL above) bit for bit: noise (every chroma and clamp case) and smooth images, baseline and
+    /// progressive, low and high quality. Other samplings decode to RGB.
+    #[test]
+    fn jpeg_planes_give_the_rgb_paths_feature() {
+        use jpeg_encoder::SamplingFactor;
+        let (w, h) = NAVSIM_IMAGE_SIZE;
+        let cases = [
+            (true, 90, SamplingFactor::R_4_2_0, false),
+            (true, 30, SamplingFactor::R_4_2_0, true),
+            (false, 75, SamplingFactor::R_4_2_0, false),
+            (false, 100, SamplingFactor::R_4_2_0, true),
+            (true, 80, SamplingFactor::R_4_4_4, false),
+            (false, 80, SamplingFactor::R_4_2_2, false),
+        ];
+        let max = FeatureConfig::default().max_image_pixels;
+        for (i, &(noise, quality, sampling, progressive)) in cases.iter().enumerate() {
+            let cams: Vec<CameraImage> = STITCHED_CAMERAS
+                .iter()
+                .enumerate()
+                .map(|(k, &id)| {
+                    let rgb = synth_image(w, h, 40 + (3 * i + k) as u32, noise);
+                    let jpg = encode_jpeg_with(&rgb, quality, sampling, progressive);
+                    CameraImage {
+                        camera: id,
+                        encoding: ImageEncoding::Jpeg,
+                        data: Bytes::from(jpg),
+                        width: 0,
+                        height: 0,
+                    }
+                })
+                .collect();
+            let planes: Vec<Decoded<'_>> = cams.iter().map(|c| decode_for_feature(c, max).unwrap()).collect();
+            let is_420 = matches!(sampling, SamplingFactor::R_4_2_0);
+            assert!(planes.iter().all(|d| matches!(d, Decoded::Ycc(_)) == is_420), "case {i}: path");
+            let rgb: Vec<Decoded<'_>> = cams.iter().map(|c| Decoded::Rgb(decode_image(c, max).unwrap())).collect();
+            let a = stitch_resize([Some(&planes[0]), Some(&planes[1]), Some(&planes[2])], w, h);
+            let b = stitch_resize([Some(&rgb[0]), Some(&rgb[1]), Some(&rgb[2])], w, h);
+            let bad = a.iter().zip(&b).position(|(x, y)| x.to_bits() != y.to_bits());
+            assert_eq!(bad, None, "case {i}: first difference at {bad:?}");
+        }
+    }
+
+    /// Hostile bytes on the planes path: never a panic, errors worded as the RGB path words them.
+    #[test]
+    fn mutated_full_size_jpegs_never_panic() {
+        let rgb = synth_image(1920, 1080, 5, false);
+        let good = encode_jpeg_with(&rgb, 60, jpeg_encoder::SamplingFactor::R_4_2_0, false);
+        let mut state = 0x9e37_79b9u32;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            state as usize
+        };
+        for round in 0..40 {
+            let mut data = good.clone();
+            // Half the rounds hit the header (the first 700 bytes: tables, frame and scan headers).
+            let span = if round % 2 == 0 { 700 } else { data.len() };
+            for _ in 0..1 + next() % 4 {
+                let i = next() % span;
+                data[i] = next() as u8;
+            }
+            let cam = camera(ImageEncoding::Jpeg, data);
+            match decode_for_feature(&cam, 1 << 22) {
+                Ok(d) => assert!(d.size().0 > 0 && d.size().1 > 0),
+                Err(v) => assert!(v.iter().all(|v| v.description.starts_with("cam_f0")), "{v:?}"),
+            }
+        }
     }
 
     fn encode_jpeg(w: usize, h: usize, rgb: &[u8], quality: u8) -> Vec<u8> {

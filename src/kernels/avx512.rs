@@ -348,3 +348,13 @@ pub(super) fn max_assign_bf16(dst: &mut [Bf16], src: &[Bf16]) {
     // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
     unsafe { max_assign_bf16_avx512(dst, src) }
 }
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn ycc_quarter_avx512(rows: super::math::YccRows<'_>, x: usize, r: &mut [f32], g: &mut [f32], b: &mut [f32]) {
+    super::math::ycc_quarter_body(rows, x, r, g, b)
+}
+
+pub(super) fn ycc_quarter(rows: super::math::YccRows<'_>, x: usize, r: &mut [f32], g: &mut [f32], b: &mut [f32]) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { ycc_quarter_avx512(rows, x, r, g, b) }
+}

@@ -251,6 +251,85 @@ pub fn max_assign_bf16(dst: &mut [super::Bf16], src: &[super::Bf16]) {
     max_assign_bf16_body(dst, src)
 }
 
+/// The rows of one output row of the camera feature in a 4:2:0 JPEG's planes (see [`ycc_quarter`]).
+#[derive(Clone, Copy)]
+pub struct YccRows<'a> {
+    /// The two luma rows of the 2×2 means, top and bottom.
+    pub y: [&'a [u8]; 2],
+    /// The chroma rows nearest to the top and to the bottom luma row, Cb.
+    pub cb: [&'a [u8]; 2],
+    /// The same for Cr.
+    pub cr: [&'a [u8]; 2],
+}
+
+/// libjpeg's `ycc_rgb_convert` on one pixel: its tables written out (`FIX`, `ONE_HALF`), `range_limit` as a
+/// clamp; its SIMD builds give the same bytes.
+#[inline(always)]
+fn ycc_pixel(y: i32, cb: i32, cr: i32) -> [i32; 3] {
+    const fn fix(x: f64) -> i32 {
+        (x * 65536.0 + 0.5) as i32
+    }
+    const HALF: i32 = 1 << 15;
+    let (cb, cr) = (cb - 128, cr - 128);
+    let r = y + ((fix(1.40200) * cr + HALF) >> 16);
+    let g = y + ((-fix(0.34414) * cb + HALF - fix(0.71414) * cr) >> 16);
+    let b = y + ((fix(1.77200) * cb + HALF) >> 16);
+    [r.clamp(0, 255), g.clamp(0, 255), b.clamp(0, 255)]
+}
+
+/// h2v2_fancy_upsample's interior arithmetic for the 2×2 cell over chroma columns `h`, `h + 1`: column sums
+/// `3·nearest + other` down, then `(3·this + next + 7) >> 4` for the odd (left) output column and
+/// `(3·this + last + 8) >> 4` for the even (right) one. Top-left, top-right, bottom-left, bottom-right.
+#[inline(always)]
+fn fancy_cell(near: [u8; 2], far: [u8; 2]) -> [i32; 4] {
+    let (n0, n1, f0, f1) = (near[0] as i32, near[1] as i32, far[0] as i32, far[1] as i32);
+    let (t0, t1) = (3 * n0 + f0, 3 * n1 + f1);
+    let (b0, b1) = (3 * f0 + n0, 3 * f1 + n1);
+    [(3 * t0 + t1 + 7) >> 4, (3 * t1 + t0 + 8) >> 4, (3 * b0 + b1 + 7) >> 4, (3 * b1 + b0 + 8) >> 4]
+}
+
+#[inline(always)]
+pub(super) fn ycc_quarter_body(rows: YccRows<'_>, x: usize, r: &mut [f32], g: &mut [f32], b: &mut [f32]) {
+    let n = r.len();
+    let h = x / 2;
+    // Exact lengths, so that the loop's indices are provably in bounds.
+    let [y0, y1] = rows.y.map(|row| &row[x..x + 4 * n - 2]);
+    let [cb0, cb1] = rows.cb.map(|row| &row[h..h + 2 * n]);
+    let [cr0, cr1] = rows.cr.map(|row| &row[h..h + 2 * n]);
+    let (g, b) = (&mut g[..n], &mut b[..n]);
+    for j in 0..n {
+        let (q, c) = (4 * j, 2 * j);
+        let luma = [y0[q], y0[q + 1], y1[q], y1[q + 1]];
+        let cb = fancy_cell([cb0[c], cb0[c + 1]], [cb1[c], cb1[c + 1]]);
+        let cr = fancy_cell([cr0[c], cr0[c + 1]], [cr1[c], cr1[c + 1]]);
+        let mut sum = [0i32; 3];
+        for i in 0..4 {
+            let px = ycc_pixel(luma[i] as i32, cb[i], cr[i]);
+            sum[0] += px[0];
+            sum[1] += px[1];
+            sum[2] += px[2];
+        }
+        // ToTensor's `/ 255` of the rounded mean.
+        r[j] = ((sum[0] + 2) >> 2) as f32 / 255.0;
+        g[j] = ((sum[1] + 2) >> 2) as f32 / 255.0;
+        b[j] = ((sum[2] + 2) >> 2) as f32 / 255.0;
+    }
+}
+
+/// The camera feature's output columns of one row straight from a 1920×1080 4:2:0 JPEG's planes (issue #9's
+/// features stage): for output column `j`, the rounded mean of the four pixels at luma columns
+/// `x + 4j`, `x + 4j + 1` (`x` odd) of `rows.y`, each finished as libjpeg finishes it (fancy upsampling from
+/// the chroma columns `x / 2 + 2j`, `+ 1`, then YCbCr→RGB), as `v / 255` into `r`, `g`, `b` (one length).
+/// Requires `x + 4·len − 2` luma and `x / 2 + 2·len` chroma bytes per row.
+pub fn ycc_quarter(rows: YccRows<'_>, x: usize, r: &mut [f32], g: &mut [f32], b: &mut [f32]) {
+    assert!(x % 2 == 1 && g.len() == r.len() && b.len() == r.len() && !r.is_empty(), "ycc_quarter shape");
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx512 {
+        return super::avx512::ycc_quarter(rows, x, r, g, b);
+    }
+    ycc_quarter_body(rows, x, r, g, b)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -387,6 +466,30 @@ mod tests {
         for i in 0..n {
             let want = g[i] * r * w[i] as f64;
             assert!((y[i] as f64 - want).abs() <= 1e-5 * want.abs().max(1e-3), "{i}: {} vs {want}", y[i]);
+        }
+    }
+
+    /// The dispatched build of the camera-feature kernel equals the plain body on random planes, including
+    /// the clamps (noise reaches RGB values below 0 and above 255 before the clamp).
+    #[test]
+    fn ycc_quarter_builds_agree() {
+        let mut rng = crate::prng::Prng::new(11);
+        let mut row = |n: usize| (0..n).map(|_| (rng.next_u64() >> 56) as u8).collect::<Vec<u8>>();
+        let (y0, y1, cb0, cb1, cr0, cr1) = (row(1920), row(1920), row(960), row(960), row(960), row(960));
+        let rows = YccRows { y: [&y0, &y1], cb: [&cb0, &cb1], cr: [&cr0, &cr1] };
+        for (x, n) in [(1usize, 480usize), (417, 272), (5, 3)] {
+            let (mut ar, mut ag, mut ab) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+            ycc_quarter(rows, x, &mut ar, &mut ag, &mut ab);
+            let (mut br, mut bg, mut bb) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+            ycc_quarter_body(rows, x, &mut br, &mut bg, &mut bb);
+            assert_eq!((&ar, &ag, &ab), (&br, &bg, &bb), "x {x}");
+            // The first output by hand: the rounded mean of four converted pixels.
+            let (h, q) = (x / 2, x);
+            let cb = fancy_cell([cb0[h], cb0[h + 1]], [cb1[h], cb1[h + 1]]);
+            let cr = fancy_cell([cr0[h], cr0[h + 1]], [cr1[h], cr1[h + 1]]);
+            let luma = [y0[q], y0[q + 1], y1[q], y1[q + 1]];
+            let s: i32 = (0..4).map(|i| ycc_pixel(luma[i] as i32, cb[i], cr[i])[0]).sum();
+            assert_eq!(ar[0], ((s + 2) >> 2) as f32 / 255.0);
         }
     }
 }
