@@ -18,7 +18,10 @@ PRECISION=${3:-bf16}
 VARIANT=${4:-drama}
 REQ=$(mktemp --suffix .json) LOG=$(mktemp --suffix .json)
 pid=
-cleanup() { [ -n "$pid" ] && kill -TERM "$pid" 2>/dev/null; rm -f "$REQ" "$LOG"; }
+cleanup() {
+  if [ -n "$pid" ]; then kill -TERM "$pid" 2>/dev/null || true; wait "$pid" 2>/dev/null || true; fi
+  rm -f "$REQ" "$LOG"
+}
 trap cleanup EXIT
 "$BIN" synth --texture --out "$REQ" --planner "$VARIANT"
 
@@ -27,6 +30,8 @@ trap cleanup EXIT
   --max-queue-size 256 --drain-grace-ms 0 ${SERVE_ARGS:-} >/dev/null 2>&1 &
 pid=$!
 for _ in $(seq 1 300); do "$BIN" healthcheck --url http://127.0.0.1:18480/readyz 2>/dev/null && break; sleep 0.5; done
+kill -0 "$pid" 2>/dev/null && "$BIN" healthcheck --url http://127.0.0.1:18480/readyz \
+  || { echo "the server did not become ready" >&2; exit 1; }
 
 for round in $(seq 1 "$ROUNDS"); do
   served=$("$BIN" loadgen --target 127.0.0.1:18451 --request "$REQ" --concurrency 64 --duration-s "$DURATION" \

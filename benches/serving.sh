@@ -15,8 +15,14 @@ DURATION=${1:-20}
 VARIANT=${2:-drama}
 PRECISION=${3:-fp32}
 CONCURRENCIES=${4:-1 4 16 64}
-REQ=$(mktemp --suffix .json)
-trap 'rm -f "$REQ"' EXIT
+REQ=$(mktemp --suffix .json) MODEL=$(mktemp --suffix .json) FEAT=$(mktemp --suffix .json)
+pid=
+# A failing step must not leave a server on the ports.
+cleanup() {
+  if [ -n "$pid" ]; then kill -TERM "$pid" 2>/dev/null || true; wait "$pid" 2>/dev/null || true; fi
+  rm -f "$REQ" "$MODEL" "$FEAT"
+}
+trap cleanup EXIT
 "$BIN" synth --texture --out "$REQ" --planner "$VARIANT"
 
 start() { # batch_size delay_ms
@@ -33,7 +39,7 @@ run() { # batch_size delay_ms concurrency
   "$BIN" loadgen --target 127.0.0.1:18451 --request "$REQ" --concurrency "$conc" --duration-s "$DURATION" \
     --timeout-ms 600000 \
     | python3 -c "import json,sys; r=json.load(sys.stdin); r.update(max_batch_size=$bs, max_batch_delay_ms=$delay, precision='$PRECISION'); print(json.dumps(r))"
-  kill -TERM "$pid"; wait "$pid" || true
+  kill -TERM "$pid"; wait "$pid" || true; pid=
 }
 
 for conc in $CONCURRENCIES; do
@@ -46,16 +52,14 @@ start 8 2
 "$BIN" loadgen --protocol http --target 127.0.0.1:18480 --request examples/plan_request.json --concurrency 1 \
   --duration-s "$DURATION" --timeout-ms 600000 \
   | python3 -c "import json,sys; r=json.load(sys.stdin); r.update(example='examples/plan_request.json', protocol='http', precision='$PRECISION'); print(json.dumps(r))"
-kill -TERM "$pid"; wait "$pid" || true
+kill -TERM "$pid"; wait "$pid" || true; pid=
 
-MODEL=$(mktemp --suffix .json) FEAT=$(mktemp --suffix .json)
-trap 'rm -f "$REQ" "$MODEL" "$FEAT"' EXIT
 "$BIN" bench model --variants "$VARIANT" --batch-sizes 1,8 --iterations 3 --conv-backends nhwc --precisions "$PRECISION" \
   | tee "$MODEL"
 "$BIN" bench features --iterations 10 --request "$REQ" | tee "$FEAT"
 
 # What the cores can serve at most: each plan costs the network's batched time on all cores plus the features
-# stage (decode, stitch, raster) on one core, and both share the same cores. Served plans/s at saturation are
+# stage (decode, stitch, raster) of the load generator's request on one core, and both share the same cores. Served plans/s at saturation are
 # to be read against both this ceiling and the network alone.
 python3 - "$MODEL" "$FEAT" <<'EOF'
 import json, os, sys

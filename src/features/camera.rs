@@ -157,10 +157,11 @@ impl Decoded<'_> {
     }
 }
 
-/// libjpeg's raw output (`raw_data_out`) of a 3-component YCbCr JPEG with 2×2 luma and 1×1 chroma sampling:
-/// exactly the rows its upsampler and colour converter would read, so the pixels the feature uses can be
-/// finished here ([`ycc_quarter`]) without upsampling and converting the 5/6 of the image it never reads.
-#[derive(Debug)]
+/// libjpeg's raw output (`raw_data_out`) of a 3-component YCbCr JPEG with 2×2 luma and 1×1 chroma sampling,
+/// cut to the image's rows: the samples its upsampler and colour converter read for every pixel away from the
+/// image's border (at the border they repeat the edge row or column, which the feature never reaches), so the
+/// pixels the feature uses can be finished here ([`ycc_quarter`]) without upsampling and converting the 5/6 of
+/// the image it never reads.
 pub(crate) struct YccPlanes {
     width: usize,
     height: usize,
@@ -173,9 +174,16 @@ pub(crate) struct YccPlanes {
     c_stride: usize,
 }
 
+impl std::fmt::Debug for YccPlanes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "YccPlanes {{ {}×{}, strides {}/{} }}", self.width, self.height, self.y_stride, self.c_stride)
+    }
+}
+
 /// Decodes a camera for the feature: a NAVSIM-size 4:2:0 JPEG into planes ([`Decoded::Ycc`]), anything else
 /// with [`decode_image`]. A JPEG the planes path does not take (another geometry or colour space) or cannot
-/// decode goes through [`decode_image`], which then reports any error in its own words.
+/// decode goes through [`decode_image`], which then reports any error in its own words: a corrupt full-size
+/// JPEG is decoded twice, the price of one set of error messages for both paths.
 pub(crate) fn decode_for_feature(img: &CameraImage, max_pixels: usize) -> Result<Decoded<'_>, Vec<FieldViolation>> {
     if img.encoding == ImageEncoding::Jpeg
         && let Ok(Ok(Some(planes))) = catch_unwind(AssertUnwindSafe(|| decode_jpeg_planes(&img.data, max_pixels)))
@@ -210,19 +218,41 @@ fn decode_jpeg_planes(data: &[u8], max_pixels: usize) -> Result<Option<YccPlanes
     // output stops right before the upsampler, which is fancy (triangular) in the RGB path.
     let mut started = dec.raw().map_err(|e| DecodeError::Corrupt(e.to_string()))?;
     let strides: Vec<usize> = started.components().iter().map(|c| c.row_stride()).collect();
-    let (mut y, mut cb, mut cr) = (Vec::new(), Vec::new(), Vec::new());
-    started.read_raw_data(&mut [&mut y, &mut cb, &mut cr]);
+    // `read_raw_data` appends whole iMCU rows (16 luma, 8 chroma rows) and marks them all as filled, but libjpeg
+    // writes only the block rows the image has: luma rows 1080..1088 stay unwritten. So each buffer is sized for
+    // all 68 iMCU rows up front (no reallocation while it is read) and its last iMCU row starts zeroed, which
+    // makes every byte it exposes initialised.
+    let imcu_rows = h.div_ceil(16);
+    let mut planes: Vec<Vec<u8>> = strides
+        .iter()
+        .zip([16, 8, 8])
+        .map(|(&stride, rows_per)| {
+            let rows = rows_per * imcu_rows;
+            let mut v = Vec::with_capacity(stride * rows);
+            v.spare_capacity_mut()[stride * (rows - rows_per)..stride * rows].fill(std::mem::MaybeUninit::new(0));
+            v
+        })
+        .collect();
+    {
+        let [y, cb, cr] = &mut planes[..] else { return Ok(None) };
+        started.read_raw_data(&mut [y, cb, cr]);
+    }
     started.finish().map_err(|e| DecodeError::Corrupt(e.to_string()))?;
+    let [mut y, mut cb, mut cr]: [Vec<u8>; 3] = planes.try_into().map_err(|_| DecodeError::Corrupt("planes".into()))?;
     let (y_stride, c_stride) = (strides[0], strides[1]);
     if strides[2] != c_stride
         || y_stride < w
         || c_stride < w / 2
-        || y.len() < y_stride * h
-        || cb.len() < c_stride * (h / 2)
-        || cr.len() < c_stride * (h / 2)
+        || y.len() != y_stride * 16 * imcu_rows
+        || cb.len() != c_stride * 8 * imcu_rows
+        || cr.len() != c_stride * 8 * imcu_rows
     {
         return Ok(None);
     }
+    // Only the image's own rows: below them lie the zeroed rows and the IDCT of padding blocks.
+    y.truncate(y_stride * h);
+    cb.truncate(c_stride * (h / 2));
+    cr.truncate(c_stride * (h / 2));
     Ok(Some(YccPlanes { width: w, height: h, y, y_stride, cb, cr, c_stride }))
 }
 

@@ -19,9 +19,10 @@ unsafe extern "C" {
 /// this CPU; false when it was built without SIMD or the CPU lacks the instructions it needs.
 pub fn available() -> bool {
     // SAFETY: a C function with no arguments and no preconditions, defined by the statically linked libjpeg-turbo
-    // in both of its builds (SIMD or not), so the symbol always resolves; it only reads CPUID and an optional
-    // environment variable (`JSIMD_FORCENONE`) and caches the answer in a static int, a benign race between
-    // threads that all store the same value.
+    // in both of its builds (SIMD or not), so the symbol always resolves. It reads CPUID and, once per thread,
+    // the `JSIMD_FORCE*` / `JSIMD_NOHUFFENC` environment variables with `getenv`, caching the answer in a
+    // thread-local int; the one hazard, a `getenv` racing a `setenv` in another thread, is the same one every
+    // JPEG decode already carries, and this program sets no environment variables after start-up.
     unsafe { jsimd_can_idct_islow() != 0 }
 }
 

@@ -93,7 +93,10 @@ pub fn caps() -> CpuCaps {
     *CAPS.get_or_init(|| {
         #[cfg(target_arch = "x86_64")]
         {
-            let avx512 = std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bw");
+            // The kernels in `avx512` are compiled for F, BW and VL (and FMA, which every AVX-512F CPU has).
+            let avx512 = std::is_x86_feature_detected!("avx512f")
+                && std::is_x86_feature_detected!("avx512bw")
+                && std::is_x86_feature_detected!("avx512vl");
             let avx512_bf16 = avx512 && std::is_x86_feature_detected!("avx512bf16");
             let amx_bf16 = avx512 && std::env::var_os("DRAMA_DISABLE_AMX").is_none() && amx::request_permission();
             CpuCaps { avx512, avx512_bf16, amx_bf16 }
