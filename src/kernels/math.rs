@@ -51,6 +51,10 @@ pub fn silu_inplace(v: &mut [f32]) {
     if super::caps().avx512 {
         return super::avx512::silu_inplace(v);
     }
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx2 {
+        return super::avx2::silu_inplace(v);
+    }
     silu_inplace_body(v)
 }
 
@@ -60,6 +64,10 @@ pub fn mul_silu(y: &mut [f32], z: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     if super::caps().avx512 {
         return super::avx512::mul_silu(y, z);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx2 {
+        return super::avx2::mul_silu(y, z);
     }
     mul_silu_body(y, z)
 }
@@ -120,6 +128,10 @@ pub fn dt_decay(raw: &[f32], bias: &[f32], a: &[f32], dt: &mut [f32], decay: &mu
     if super::caps().avx512 {
         return super::avx512::dt_decay(raw, bias, a, dt, decay);
     }
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx2 {
+        return super::avx2::dt_decay(raw, bias, a, dt, decay);
+    }
     dt_decay_body(raw, bias, a, dt, decay)
 }
 
@@ -136,6 +148,10 @@ pub fn mul_acc(out: &mut [f32], x: &[f32], w: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     if super::caps().avx512 {
         return super::avx512::mul_acc(out, x, w);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx2 {
+        return super::avx2::mul_acc(out, x, w);
     }
     mul_acc_body(out, x, w)
 }
@@ -173,6 +189,10 @@ pub fn gate_rms_norm(y: &mut [f32], z: &[f32], w: &[f32], eps: f32) {
     #[cfg(target_arch = "x86_64")]
     if super::caps().avx512 {
         return super::avx512::gate_rms_norm(y, z, w, eps);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx2 {
+        return super::avx2::gate_rms_norm(y, z, w, eps);
     }
     gate_rms_norm_body(y, z, w, eps)
 }
@@ -213,6 +233,10 @@ pub fn layer_norm(x: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
     if super::caps().avx512 {
         return super::avx512::layer_norm(x, w, b, eps);
     }
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx2 {
+        return super::avx2::layer_norm(x, w, b, eps);
+    }
     layer_norm_body(x, w, b, eps)
 }
 
@@ -238,6 +262,10 @@ pub fn max_assign_f32(dst: &mut [f32], src: &[f32]) {
     if super::caps().avx512 {
         return super::avx512::max_assign_f32(dst, src);
     }
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx2 {
+        return super::avx2::max_assign_f32(dst, src);
+    }
     max_assign_f32_body(dst, src)
 }
 
@@ -247,6 +275,10 @@ pub fn max_assign_bf16(dst: &mut [super::Bf16], src: &[super::Bf16]) {
     #[cfg(target_arch = "x86_64")]
     if super::caps().avx512 {
         return super::avx512::max_assign_bf16(dst, src);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx2 {
+        return super::avx2::max_assign_bf16(dst, src);
     }
     max_assign_bf16_body(dst, src)
 }
@@ -326,6 +358,10 @@ pub fn ycc_quarter(rows: YccRows<'_>, x: usize, r: &mut [f32], g: &mut [f32], b:
     #[cfg(target_arch = "x86_64")]
     if super::caps().avx512 {
         return super::avx512::ycc_quarter(rows, x, r, g, b);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx2 {
+        return super::avx2::ycc_quarter(rows, x, r, g, b);
     }
     ycc_quarter_body(rows, x, r, g, b)
 }

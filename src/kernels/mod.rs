@@ -10,12 +10,14 @@
 //! * [`Isa::Avx512Bf16`]: the same bf16 blocks on AVX-512 BF16 dot products (`vdpbf16ps`), for
 //!   CPUs with AVX-512 BF16 but no AMX (Cooper Lake, Zen 4), in [`avx512`].
 //! * [`Isa::Avx512`]: f32 with AVX-512 FMAs, in [`avx512`].
+//! * [`Isa::Avx2`]: f32 with AVX2 FMAs (256-bit), in [`avx2`], for x86-64 CPUs without AVX-512
+//!   (AMD Zen 1-3, Intel client cores).
 //! * [`Isa::AmxBf16x3`]: f32 on AMX tiles, each operand split into two bf16 parts
 //!   (`x = hi + lo + O(2⁻¹⁸·x)`) and the three significant products `hi·hi + hi·lo + lo·hi`
 //!   accumulated in f32 (the 3xTF32 idea of GPU libraries), in [`amx`]: about 16 significant
 //!   bits per product, 3× the bf16 work, and still past the FMA peak on AMX.
 //! * [`Isa::Portable`]: plain Rust for both element types: the fallback on CPUs without
-//!   AVX-512 and the reference the other two are tested against.
+//!   AVX2 and the reference the others are tested against.
 //!
 //! All `unsafe` of the path lives in the two ISA modules, behind the safe, bounds-checking
 //! entry points [`f32_block`], [`bf16_block`] and [`split_block`]; the callers never see a pointer.
@@ -27,6 +29,8 @@ pub mod scan;
 
 #[cfg(target_arch = "x86_64")]
 mod amx;
+#[cfg(target_arch = "x86_64")]
+mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
 
@@ -52,6 +56,8 @@ pub enum Isa {
     Portable,
     /// AVX-512F FMAs on f32.
     Avx512,
+    /// AVX2 FMAs (256-bit) on f32.
+    Avx2,
     /// AVX-512 BF16 dot products (`vdpbf16ps`) on bf16, accumulating in f32.
     Avx512Bf16,
     /// AMX tiles (`amx-tile` + `amx-bf16`) on bf16, accumulating in f32.
@@ -66,6 +72,7 @@ impl Isa {
         match self {
             Isa::Portable => "portable",
             Isa::Avx512 => "avx512",
+            Isa::Avx2 => "avx2",
             Isa::Avx512Bf16 => "avx512-bf16",
             Isa::Amx => "amx",
             Isa::AmxBf16x3 => "amx-bf16x3",
@@ -78,6 +85,8 @@ impl Isa {
 pub struct CpuCaps {
     /// AVX-512F (and BW, for the bf16 epilogues) usable.
     pub avx512: bool,
+    /// AVX2 and FMA usable (every AVX-512 CPU has them too).
+    pub avx2: bool,
     /// AVX-512 BF16 (`vdpbf16ps`) usable.
     pub avx512_bf16: bool,
     /// AMX tiles with bf16 usable: CPUID says so, the OS enabled the tile state in XCR0 and the
@@ -97,13 +106,14 @@ pub fn caps() -> CpuCaps {
             let avx512 = std::is_x86_feature_detected!("avx512f")
                 && std::is_x86_feature_detected!("avx512bw")
                 && std::is_x86_feature_detected!("avx512vl");
+            let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
             let avx512_bf16 = avx512 && std::is_x86_feature_detected!("avx512bf16");
             let amx_bf16 = avx512 && std::env::var_os("DRAMA_DISABLE_AMX").is_none() && amx::request_permission();
-            CpuCaps { avx512, avx512_bf16, amx_bf16 }
+            CpuCaps { avx512, avx2, avx512_bf16, amx_bf16 }
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
-            CpuCaps { avx512: false, avx512_bf16: false, amx_bf16: false }
+            CpuCaps { avx512: false, avx2: false, avx512_bf16: false, amx_bf16: false }
         }
     })
 }
@@ -112,10 +122,11 @@ pub fn caps() -> CpuCaps {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Fp32Kernel {
-    /// The fastest this CPU has: [`Isa::AmxBf16x3`] with AMX, else [`Isa::Avx512`], else plain Rust.
+    /// The fastest this CPU has: [`Isa::AmxBf16x3`] with AMX, else [`Isa::Avx512`], else
+    /// [`Isa::Avx2`], else plain Rust.
     #[default]
     Auto,
-    /// AVX-512 FMAs (full f32 products; plain Rust without AVX-512).
+    /// FMAs (full f32 products): AVX-512, else AVX2, else plain Rust.
     Avx512,
     /// The split AMX kernel (AVX-512 FMAs without AMX).
     AmxBf16x3,
@@ -153,6 +164,7 @@ pub fn select_f32_kernel(want: Fp32Kernel) -> Isa {
     let resolve = |k: Fp32Kernel| match k {
         Fp32Kernel::Auto | Fp32Kernel::AmxBf16x3 if c.amx_bf16 => Isa::AmxBf16x3,
         _ if c.avx512 => Isa::Avx512,
+        _ if c.avx2 => Isa::Avx2,
         _ => Isa::Portable,
     };
     let chosen = *F32_CHOICE.get_or_init(|| {
@@ -325,6 +337,8 @@ pub fn f32_block(isa: Isa, a: &BlockA<'_, f32>, panel: &[f32], acc: &mut [f32; M
         #[cfg(target_arch = "x86_64")]
         // A caller holding the split ISA but plain f32 operands still gets the FMA kernel.
         Isa::Avx512 | Isa::AmxBf16x3 if caps().avx512 => avx512::f32_block(a, panel, acc),
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 | Isa::Avx512 | Isa::AmxBf16x3 if caps().avx2 => avx2::f32_block(a, panel, acc),
         _ => portable::f32_block(a, panel, acc),
     }
 }
@@ -415,11 +429,16 @@ pub fn split_block(isa: Isa, a: &BlockA<'_, Bf16>, panel: &[Bf16], acc: &mut [f3
 }
 
 /// One output row of an epilogue: `out[j] = act(acc[j] + bias[j] + res[j])` over `out.len()`
-/// channels, `act` = ReLU when `relu`. The AVX-512 build of the same code runs when the CPU has it.
+/// channels, `act` = ReLU when `relu`. The AVX-512 (else AVX2) build of the same code runs when the CPU
+/// has it.
 pub fn epilogue_f32(acc: &[f32], bias: &[f32], res: Option<&[f32]>, relu: bool, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if caps().avx512 {
         return avx512::epilogue_f32(acc, bias, res, relu, out);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if caps().avx2 {
+        return avx2::epilogue_f32(acc, bias, res, relu, out);
     }
     portable::epilogue_f32(acc, bias, res, relu, out)
 }
@@ -429,6 +448,10 @@ pub fn epilogue_bf16(acc: &[f32], bias: &[f32], res: Option<&[Bf16]>, relu: bool
     #[cfg(target_arch = "x86_64")]
     if caps().avx512 {
         return avx512::epilogue_bf16(acc, bias, res, relu, out);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if caps().avx2 {
+        return avx2::epilogue_bf16(acc, bias, res, relu, out);
     }
     portable::epilogue_bf16(acc, bias, res, relu, out)
 }

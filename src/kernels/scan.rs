@@ -107,6 +107,10 @@ pub fn scan_block(h: &ScanBlock<'_>, l: usize, state: &mut [f32], out: &mut [f32
     if super::caps().avx512 {
         return super::avx512::scan_block(h, l, state, out);
     }
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx2 {
+        return super::avx2::scan_block(h, l, state, out);
+    }
     scan_block_body(h, l, state, out)
 }
 

@@ -35,12 +35,25 @@ fn max_rel(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale
 }
 
+/// The f32 kernels this CPU runs besides the portable one.
+fn f32_isas() -> Vec<Isa> {
+    let c = caps();
+    let isas: Vec<Isa> =
+        [(c.avx512, Isa::Avx512), (c.avx2, Isa::Avx2)].into_iter().filter(|p| p.0).map(|p| p.1).collect();
+    if isas.is_empty() {
+        eprintln!("neither AVX-512 nor AVX2 on this CPU: only the portable f32 kernel exists here");
+    }
+    isas
+}
+
 #[test]
 fn f32_kernel_matches_the_reference() {
-    let isa = f32_isa();
-    if isa == Isa::Portable {
-        eprintln!("no AVX-512 on this CPU: only the portable f32 kernel exists here");
+    for isa in f32_isas() {
+        check_f32_kernel(isa);
     }
+}
+
+fn check_f32_kernel(isa: Isa) {
     for (k, lda, taps) in cases() {
         let n = 64;
         let len = taps.iter().max().unwrap() + 40 * lda + k + 64;
@@ -55,7 +68,7 @@ fn f32_kernel_matches_the_reference() {
             let mut want = [0f32; MB * NB];
             f32_block(isa, &blk, panel, &mut got);
             portable::f32_block(&blk, panel, &mut want);
-            assert!(max_rel(&got, &want) < 1e-5, "k={k} lda={lda}: {}", max_rel(&got, &want));
+            assert!(max_rel(&got, &want) < 1e-5, "{} k={k} lda={lda}: {}", isa.name(), max_rel(&got, &want));
             // The reference itself against a direct sum over the unpacked weights.
             for i in [0, 7, 16, 31] {
                 for j in [0, 5, 31] {
@@ -245,4 +258,109 @@ fn split_kernel_keeps_fp32_accuracy() {
             assert!(e < 2e-5, "k={k} lda={lda}: split vs f32 {e}");
         }
     }
+}
+
+/// The AVX2 builds of the plain loops compute exactly what the plain build computes (the same
+/// operations in the same order, with the features on), on CPUs with AVX2 whatever else they have.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn avx2_builds_equal_the_plain_loops() {
+    use super::{avx2, math, scan};
+    if !caps().avx2 {
+        eprintln!("no AVX2 on this CPU: its builds are not exercised");
+        return;
+    }
+    let n = 203;
+    let (x, y, z) = (values(n, 3), values(n, 4), values(n, 5));
+    let to_bf16 = |v: &[f32]| v.iter().map(|&f| Bf16::from_f32(f)).collect::<Vec<_>>();
+    for (res, relu) in [(None, false), (Some(&z[..]), true)] {
+        let (mut a, mut b) = (vec![0f32; n], vec![0f32; n]);
+        avx2::epilogue_f32(&x, &y, res, relu, &mut a);
+        portable::epilogue_f32_body(&x, &y, res, relu, &mut b);
+        assert_eq!(a, b, "epilogue_f32");
+        let res16 = res.map(to_bf16);
+        let (mut a, mut b) = (vec![Bf16::default(); n], vec![Bf16::default(); n]);
+        avx2::epilogue_bf16(&x, &y, res16.as_deref(), relu, &mut a);
+        portable::epilogue_bf16_body(&x, &y, res16.as_deref(), relu, &mut b);
+        assert_eq!(a, b, "epilogue_bf16");
+    }
+    let scaled: Vec<f32> = x.iter().map(|v| v * 30.0).collect();
+    let (mut a, mut b) = (scaled.clone(), scaled.clone());
+    avx2::silu_inplace(&mut a);
+    math::silu_inplace_body(&mut b);
+    assert_eq!(a, b, "silu");
+    let (mut a, mut b) = (y.clone(), y.clone());
+    avx2::mul_silu(&mut a, &scaled);
+    math::mul_silu_body(&mut b, &scaled);
+    assert_eq!(a, b, "mul_silu");
+    let neg: Vec<f32> = z.iter().map(|v| -0.1 - v.abs()).collect();
+    let (mut dt_a, mut dec_a, mut dt_b, mut dec_b) = (vec![0f32; n], vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+    avx2::dt_decay(&scaled, &y, &neg, &mut dt_a, &mut dec_a);
+    math::dt_decay_body(&scaled, &y, &neg, &mut dt_b, &mut dec_b);
+    assert_eq!((dt_a, dec_a), (dt_b, dec_b), "dt_decay");
+    let (mut a, mut b) = (z.clone(), z.clone());
+    avx2::mul_acc(&mut a, &x, &y);
+    math::mul_acc_body(&mut b, &x, &y);
+    assert_eq!(a, b, "mul_acc");
+    let (mut a, mut b) = (x.clone(), x.clone());
+    avx2::gate_rms_norm(&mut a, &y, &z, 1e-5);
+    math::gate_rms_norm_body(&mut b, &y, &z, 1e-5);
+    assert_eq!(a, b, "gate_rms_norm");
+    let (mut a, mut b) = (x.clone(), x.clone());
+    avx2::layer_norm(&mut a, &y, &z, 1e-5);
+    math::layer_norm_body(&mut b, &y, &z, 1e-5);
+    assert_eq!(a, b, "layer_norm");
+    let mut with_nan = y.clone();
+    with_nan[7] = f32::NAN;
+    let (mut a, mut b) = (x.clone(), x.clone());
+    avx2::max_assign_f32(&mut a, &with_nan);
+    math::max_assign_f32_body(&mut b, &with_nan);
+    assert_eq!(a, b, "max_assign_f32");
+    let (mut a, mut b) = (to_bf16(&x), to_bf16(&x));
+    avx2::max_assign_bf16(&mut a, &to_bf16(&with_nan));
+    math::max_assign_bf16_body(&mut b, &to_bf16(&with_nan));
+    assert_eq!(a, b, "max_assign_bf16");
+
+    let bytes =
+        |seed: u64, len: usize| values(len, seed).iter().map(|v| ((v + 1.0) * 127.5) as u8).collect::<Vec<u8>>();
+    let (y0, y1, cb0, cb1, cr0, cr1) =
+        (bytes(6, 1920), bytes(7, 1920), bytes(8, 960), bytes(9, 960), bytes(10, 960), bytes(11, 960));
+    let rows = math::YccRows { y: [&y0, &y1], cb: [&cb0, &cb1], cr: [&cr0, &cr1] };
+    let (mut a, mut b) =
+        ([vec![0f32; 272], vec![0f32; 272], vec![0f32; 272]], [vec![0f32; 272], vec![0f32; 272], vec![0f32; 272]]);
+    {
+        let [r, g, bl] = &mut a;
+        avx2::ycc_quarter(rows, 417, r, g, bl);
+        let [r, g, bl] = &mut b;
+        math::ycc_quarter_body(rows, 417, r, g, bl);
+    }
+    assert_eq!(a, b, "ycc_quarter");
+
+    let (l, states, heads) = (29usize, 10usize, 2usize);
+    let stride = scan::LANES + 2 * states + 3;
+    let xbc = values(l * stride, 12);
+    let dt: Vec<f32> = values(l * heads, 13).iter().map(|v| 0.05 + 0.25 * (v + 1.0)).collect();
+    let decay: Vec<f32> = dt.iter().enumerate().map(|(i, &v)| (-v * (0.7 + i as f32 % 2.0)).exp()).collect();
+    let mut blk = scan::ScanBlock {
+        xbc: &xbc,
+        stride,
+        x_off: 1,
+        width: 13,
+        b_off: scan::LANES + 1,
+        c_off: scan::LANES + 1 + states,
+        dt: &dt,
+        dt_stride: heads,
+        decay: &decay,
+        dt_cols: [0; scan::LANES],
+        d: [0.0; scan::LANES],
+        n: states,
+    };
+    for j in 0..scan::LANES {
+        (blk.dt_cols[j], blk.d[j]) = ((j / 8).min(heads - 1), 0.3 - j as f32 * 0.1);
+    }
+    let (mut state, mut a, mut b) =
+        (vec![0f32; states * scan::LANES], vec![0f32; l * scan::LANES], vec![0f32; l * scan::LANES]);
+    avx2::scan_block(&blk, l, &mut state, &mut a);
+    scan::scan_block_body(&blk, l, &mut state, &mut b);
+    assert_eq!(a, b, "scan_block");
 }

@@ -264,6 +264,9 @@ pub fn kernels(iterations: usize) -> Result<serde_json::Value> {
     if caps.avx512 {
         isas.push((Isa::Avx512, "f32"));
     }
+    if caps.avx2 {
+        isas.push((Isa::Avx2, "f32"));
+    }
     if caps.avx512_bf16 {
         isas.push((Isa::Avx512Bf16, "bf16"));
     }

@@ -103,6 +103,9 @@ fn f32_isas() -> Vec<Isa> {
     if kernels::caps().avx512 {
         isas.push(Isa::Avx512);
     }
+    if kernels::caps().avx2 {
+        isas.push(Isa::Avx2);
+    }
     // Without AMX the split panels run on the portable split kernel: still the split path.
     isas.push(Isa::AmxBf16x3);
     isas

@@ -161,7 +161,7 @@ impl FastTrunks {
             (Precision::Bf16, Isa::Amx | Isa::Avx512Bf16 | Isa::Portable) => {
                 Ok(Self::Bf16(TrunkPair::new(image, lidar, msc, isa)?))
             }
-            (Precision::Fp32, Isa::Avx512 | Isa::AmxBf16x3 | Isa::Portable) => {
+            (Precision::Fp32, Isa::Avx512 | Isa::Avx2 | Isa::AmxBf16x3 | Isa::Portable) => {
                 Ok(Self::F32(TrunkPair::new(image, lidar, msc, isa)?))
             }
             _ => candle_core::bail!("kernel {} does not run {precision}", isa.name()),
