@@ -121,6 +121,12 @@ pub struct ServeConfig {
     #[arg(long, env = "DRAMA_CPU_THREADS", default_value_t = 0)]
     pub cpu_threads: usize,
 
+    /// Where a model planner's features (JPEG decoding, stitching, the LiDAR raster) are built: `worker` (by
+    /// the model worker on its compute threads, right before the batch runs, so they never compete with the
+    /// network for the cores) or `pool` (on the CPU pool before queueing, overlapping the running batch).
+    #[arg(long, env = "DRAMA_FEATURES_ON", value_enum, default_value_t = FeaturePlacement::Worker)]
+    pub features_on: FeaturePlacement,
+
     /// Deadline of a request that sets none, ms.
     #[arg(long, env = "DRAMA_DEFAULT_TIMEOUT_MS", default_value_t = 10_000)]
     pub default_timeout_ms: u64,
@@ -172,6 +178,15 @@ pub struct ServeConfig {
     /// health), `metrics` (/metrics), `web` (the page at / and its example request), or `none`.
     #[arg(long, env = "DRAMA_AUTH_EXEMPT", value_delimiter = ',', default_value = "health,metrics,web")]
     pub auth_exempt: Vec<crate::serve::auth::Exempt>,
+}
+
+/// Where the service builds a model planner's features (`--features-on`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum FeaturePlacement {
+    /// In the model worker, between batches, on the worker's compute threads.
+    Worker,
+    /// On the CPU pool, before the request is queued.
+    Pool,
 }
 
 /// A value that must not show in logs or `Debug` output (tokens).

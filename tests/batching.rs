@@ -10,7 +10,7 @@ use common::*;
 use drama::{
     api::pb,
     cli::synth::{SynthOptions, plan_request as synth_request},
-    config::ServeConfig,
+    config::{FeaturePlacement, ServeConfig},
     planner::{Planners, drama::ModelPlanner, drama::small_serving_config},
     serve::{self, Running},
 };
@@ -240,6 +240,65 @@ async fn two_workers_with_their_own_replicas_answer_like_one() {
     assert!((5.0..=9.0).contains(&ok), "{ok} batches: {text}");
     running.shutdown();
     running.wait().await.unwrap();
+}
+
+/// Features built by the model worker right before the batch (the default) or on the CPU pool before queueing
+/// give the same plans, the same warnings and the same errors: a camera that does not decode fails only its
+/// own request, naming the field, while the rest of its batch is answered.
+#[tokio::test]
+async fn features_on_the_worker_or_the_cpu_pool_give_the_same_answers() {
+    let mut reqs = requests(6);
+    // one request without its left camera (allowed: zero-filled, with a warning)
+    reqs[1].scene.as_mut().unwrap().cameras.retain(|c| c.camera != pb::CameraId::CamL0 as i32);
+    reqs[1].options.as_mut().unwrap().allow_missing_cameras = true;
+    // one whose front camera starts like a JPEG and does not decode: only the feature builder can tell
+    let mut corrupt = reqs[4].clone();
+    corrupt.request_id = "corrupt".into();
+    let cams = &mut corrupt.scene.as_mut().unwrap().cameras;
+    let front = cams.iter().position(|c| c.camera == pb::CameraId::CamF0 as i32).unwrap();
+    cams[front].data = [&[0xFF, 0xD8, 0xFF, 0xE0][..], &[0u8; 200]].concat().into();
+    let alone = planned_alone(&reqs).await;
+    assert_eq!(ServeConfig::defaults().features_on, FeaturePlacement::Worker);
+    for placement in [FeaturePlacement::Worker, FeaturePlacement::Pool] {
+        let mut cfg = test_config();
+        cfg.features_on = placement;
+        cfg.max_batch_size = 8;
+        cfg.max_batch_delay_ms = 200;
+        cfg.workers = 1;
+        let running = start_model(cfg).await;
+        let client = grpc(&running).await;
+        let mut all = reqs.clone();
+        all.push(corrupt.clone());
+        let tasks: Vec<_> = all
+            .into_iter()
+            .map(|r| {
+                let mut c = client.clone();
+                tokio::spawn(async move { c.plan(r).await })
+            })
+            .collect();
+        let mut answers = Vec::new();
+        for t in tasks {
+            answers.push(t.await.unwrap());
+        }
+        let err = answers.pop().unwrap().expect_err("the corrupt camera fails its request");
+        assert_eq!(err.code(), Code::InvalidArgument, "{placement:?}: {err:?}");
+        let fields = grpc_fields(&err);
+        assert_eq!(fields, [format!("scene.cameras[{front}].data")], "{placement:?}");
+        let mut max_batch = 0;
+        for (i, answer) in answers.into_iter().enumerate() {
+            let resp = answer.unwrap_or_else(|e| panic!("{placement:?}: request {i}: {e:?}")).into_inner();
+            assert_same_plans(&resp, &alone[i], &format!("{placement:?}: request {i}"));
+            assert_eq!(resp.warnings, alone[i].warnings, "{placement:?}: request {i}");
+            assert!(resp.timings.unwrap().features_ms > 0.0, "{placement:?}: request {i} reports its features");
+            max_batch = max_batch.max(resp.batch_size);
+        }
+        assert!(alone[1].warnings.iter().any(|w| w.contains("cam_l0")), "{:?}", alone[1].warnings);
+        assert!(max_batch > 1, "{placement:?}: no batch larger than one formed");
+        let text = metrics_text(&running).await;
+        assert!(metric(&text, r#"drama_rejections_total{reason="invalid"}"#) >= 1.0, "{placement:?}");
+        running.shutdown();
+        running.wait().await.unwrap();
+    }
 }
 
 #[tokio::test]
@@ -578,9 +637,9 @@ async fn model_info_and_build_info_report_how_the_trunks_run() {
     let model = info.planners.iter().find(|p| p.name == "drama").expect("the model planner is listed");
     assert_eq!(model.precision, "fp32");
     assert_eq!(model.conv_backend, "nhwc");
-    // The kernel this CPU picks for fp32: the split AMX kernel, AVX-512 FMAs or plain Rust.
+    // The kernel this CPU picks for fp32: the split AMX kernel, AVX-512 or AVX2 FMAs, or plain Rust.
     assert_eq!(model.kernel, drama::kernels::f32_isa().name());
-    assert!(["amx-bf16x3", "avx512", "portable"].contains(&model.kernel.as_str()), "kernel {:?}", model.kernel);
+    assert!(["amx-bf16x3", "avx512", "avx2", "portable"].contains(&model.kernel.as_str()), "kernel {:?}", model.kernel);
     // The same over REST, in proto3 JSON.
     let body: serde_json::Value = http().get(url(&running, "/v1/models")).send().await.unwrap().json().await.unwrap();
     let planners = body["planners"].as_array().unwrap();

@@ -41,7 +41,7 @@ pub struct ModelDescription {
     pub precision: String,
     /// Trunk convolution implementation (`nhwc`, `candle`).
     pub conv_backend: String,
-    /// Kernel instruction set of the trunks (`amx`, `avx512`, `portable`, `candle`).
+    /// Kernel instruction set of the trunks (`amx`, `amx-bf16x3`, `avx512-bf16`, `avx512`, `avx2`, `portable`, `candle`).
     pub kernel: String,
     /// How the weights were trained, for a shipped model (its card's note); empty otherwise.
     pub training: String,

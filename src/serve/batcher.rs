@@ -22,8 +22,9 @@ use super::{
     metrics::Metrics,
 };
 use crate::{
+    features::{FeatureBuilder, Features},
     planner::{PlanError, PlanInput, Planner},
-    scene::context::Trajectory,
+    scene::{FieldViolation, context::Trajectory, sensors::SensorScene},
 };
 
 /// Sizing of one planner pool.
@@ -55,6 +56,16 @@ pub struct Job {
     pub span: tracing::Span,
     /// The `queue` span, open from submission to the start of the job's batch.
     pub queued: tracing::Span,
+    /// Features the worker builds into `input` before the batch runs (`--features-on worker`).
+    pub features: Option<FeatureWork>,
+}
+
+/// A scene whose network inputs the worker builds itself, on its compute threads, right before the batch.
+pub struct FeatureWork {
+    /// The builder, configured for this request and planner.
+    pub builder: FeatureBuilder,
+    /// The sensors to build from.
+    pub sensors: SensorScene,
 }
 
 impl Job {
@@ -67,7 +78,14 @@ impl Job {
             reply,
             span: tracing::Span::current(),
             queued: tracing::info_span!("queue"),
+            features: None,
         }
+    }
+
+    /// The same job, with its features left for the worker to build.
+    pub fn with_features(mut self, work: FeatureWork) -> Self {
+        self.features = Some(work);
+        self
     }
 }
 
@@ -82,6 +100,10 @@ pub struct JobOutput {
     pub inference: Duration,
     /// Size of that batch.
     pub batch_size: usize,
+    /// The features the worker built for it ([`Job::with_features`]), for the response's warnings and picture.
+    pub features: Option<Arc<Features>>,
+    /// How long the worker's feature phase took before the batch (zero without one).
+    pub features_time: Duration,
 }
 
 struct WorkItem {
@@ -387,6 +409,51 @@ impl WorkerCtx {
         }
     }
 
+    /// Builds the features of the jobs that left them to the worker ([`Job::with_features`]), in parallel on
+    /// this worker's compute threads (one job: its cameras in parallel). Returns how long it took and, per job,
+    /// whether its features were built here, or why they could not be.
+    fn build_features(&self, jobs: &mut [Job]) -> (Duration, Vec<Result<bool, ServiceError>>) {
+        let work: Vec<(usize, FeatureWork)> =
+            jobs.iter_mut().enumerate().filter_map(|(i, j)| j.features.take().map(|w| (i, w))).collect();
+        let mut outcomes: Vec<Result<bool, ServiceError>> = (0..jobs.len()).map(|_| Ok(false)).collect();
+        if work.is_empty() {
+            return (Duration::ZERO, outcomes);
+        }
+        let started = Instant::now();
+        let build = |w: &FeatureWork, parallel: bool| -> Result<Features, ServiceError> {
+            let built = std::panic::catch_unwind(AssertUnwindSafe(|| {
+                if parallel { w.builder.build_in(&w.sensors, &self.compute) } else { w.builder.build(&w.sensors) }
+            }));
+            match built {
+                Ok(Ok(f)) => Ok(f),
+                Ok(Err(v)) => Err(ServiceError::InvalidArgument(
+                    v.into_iter().map(|f: FieldViolation| f.prefixed("scene")).collect(),
+                )),
+                Err(_) => Err(ServiceError::Internal("feature building panicked".into())),
+            }
+        };
+        let built: Vec<Result<Features, ServiceError>> = if let [(i, w)] = &work[..] {
+            let _span = tracing::info_span!(parent: &jobs[*i].span, "features").entered();
+            vec![build(w, true)]
+        } else {
+            use rayon::prelude::*;
+            let spans: Vec<tracing::Span> =
+                work.iter().map(|(i, _)| tracing::info_span!(parent: &jobs[*i].span, "features")).collect();
+            self.compute.install(|| {
+                work.par_iter().zip(spans).map(|((_, w), span)| span.in_scope(|| build(w, false))).collect()
+            })
+        };
+        let took = started.elapsed();
+        for ((i, _), result) in work.iter().zip(built) {
+            self.metrics.observe_stage("features", took.as_secs_f64());
+            outcomes[*i] = result.map(|f| {
+                jobs[*i].input.features = Some(Arc::new(f));
+                true
+            });
+        }
+        (took, outcomes)
+    }
+
     fn run_batch(&self, item: WorkItem) {
         let mut jobs = Vec::with_capacity(item.jobs.len());
         for job in item.jobs {
@@ -404,41 +471,73 @@ impl WorkerCtx {
         if jobs.is_empty() {
             return;
         }
-        let n = jobs.len();
         let started = Instant::now();
-        // each member's queue wait ends here and its inference begins, in the member's own span
-        let spans: Vec<tracing::Span> = jobs
-            .iter_mut()
-            .map(|j| {
-                j.queued = tracing::Span::none();
-                tracing::info_span!(parent: &j.span, "inference", batch_size = n)
-            })
-            .collect();
+        self.clock.started(self.index, jobs.len());
+        // each member's queue wait ends here
+        for j in &mut jobs {
+            j.queued = tracing::Span::none();
+        }
+        let (features_time, outcomes) = self.build_features(&mut jobs);
+        let now = Instant::now();
+        let (mut kept, mut built_here) = (Vec::with_capacity(jobs.len()), Vec::with_capacity(jobs.len()));
+        for (job, outcome) in jobs.into_iter().zip(outcomes) {
+            match outcome {
+                Ok(here) if features_time.is_zero() || now < job.deadline => {
+                    kept.push(job);
+                    built_here.push(here);
+                }
+                // the deadline passed while the features were built: not worth the network's time
+                Ok(_) => {
+                    self.metrics.reject("deadline");
+                    let _ = job.reply.send(Err(ServiceError::DeadlineExceeded(job.enqueued.elapsed())));
+                }
+                Err(e) => {
+                    if matches!(e, ServiceError::InvalidArgument(_)) {
+                        self.metrics.reject("invalid");
+                    }
+                    let _ = job.reply.send(Err(e));
+                }
+            }
+        }
+        let jobs = kept;
+        if jobs.is_empty() {
+            self.clock.finished(self.index);
+            return;
+        }
+        let n = jobs.len();
+        // each member's inference begins here, in the member's own span
+        let spans: Vec<tracing::Span> =
+            jobs.iter().map(|j| tracing::info_span!(parent: &j.span, "inference", batch_size = n)).collect();
         let inputs: Vec<PlanInput> = jobs.iter().map(|j| j.input.clone()).collect();
         let last_deadline = jobs.iter().map(|j| j.deadline).max().unwrap_or_else(Instant::now);
         let planner = &self.planner;
-        self.clock.started(self.index, n);
+        let network_started = Instant::now();
         let result = std::panic::catch_unwind(AssertUnwindSafe(|| {
             // searches that could outlast the batch stop at its members' last deadline
             self.compute.install(|| crate::pdm::closed::budget::within(last_deadline, || planner.plan_batch(&inputs)))
         }));
-        let inference = started.elapsed();
+        let inference = network_started.elapsed();
+        // the clock forecasts how long the worker is busy, so its batches include the feature phase
+        let busy = started.elapsed();
         self.clock.finished(self.index);
         // The first batch of a worker carries its one-time costs (weight packing, page faults): an upper
         // bound until a real batch of that size is measured.
         if self.batches_run.fetch_add(1, Ordering::Relaxed) > 0 {
-            self.clock.record(n, inference);
+            self.clock.record(n, busy);
         } else {
-            self.clock.record_first(n, inference);
+            self.clock.record_first(n, busy);
         }
         self.metrics.batch_size.with_label_values(&[&self.name]).observe(n as f64);
         self.metrics.observe_stage("inference", inference.as_secs_f64());
         let outcome = match result {
             Ok(outputs) if outputs.len() == n => {
                 self.metrics.batches.with_label_values(&[&self.name, "ok"]).inc();
-                for ((job, out), span) in jobs.into_iter().zip(outputs).zip(spans) {
+                let answers = jobs.into_iter().zip(outputs).zip(spans).zip(inputs.into_iter().zip(built_here));
+                for (((job, out), span), (input, here)) in answers {
                     let _entered = span.enter();
                     let queue_wait = started.saturating_duration_since(job.enqueued);
+                    let (features, features_time) =
+                        if here { (input.features, features_time) } else { (None, Duration::ZERO) };
                     let answer = match out {
                         // No response may carry a non-finite number: such a plan fails its request.
                         Ok(trajectory) if trajectory.poses.iter().flatten().any(|x| !x.is_finite()) => {
@@ -447,7 +546,7 @@ impl WorkerCtx {
                             Err(ServiceError::Internal(format!("planner {} produced a non-finite pose", self.name)))
                         }
                         Ok(trajectory) if Instant::now() < job.deadline => {
-                            Ok(JobOutput { trajectory, queue_wait, inference, batch_size: n })
+                            Ok(JobOutput { trajectory, queue_wait, inference, batch_size: n, features, features_time })
                         }
                         Ok(_) => Err(ServiceError::DeadlineExceeded(job.enqueued.elapsed())),
                         Err(PlanError::Unplannable(why)) => Err(ServiceError::FailedPrecondition(why)),

@@ -9,6 +9,7 @@ use tracing::Instrument;
 use super::{Admission, CallContext, Service, ms, score::Scored};
 use crate::{
     api::{self, pb},
+    config::FeaturePlacement,
     features::{FeatureBuilder, FeatureConfig, Features},
     planner::PlanInput,
     render,
@@ -16,7 +17,10 @@ use crate::{
         context::{Pose, ScoringScene},
         sensors::LidarPointCloud,
     },
-    serve::{batcher::Job, errors::ServiceError},
+    serve::{
+        batcher::{FeatureWork, Job},
+        errors::ServiceError,
+    },
 };
 
 impl Service {
@@ -78,33 +82,43 @@ impl Service {
         // a picture shows the cameras even when the planner does not read them
         let picture_sensors = (valid.render && !info.needs.sensors && !valid.sensors.cameras.is_empty())
             .then(|| crate::scene::sensors::SensorScene { lidar: None, ..valid.sensors.clone() });
-        // Decode, stitch and rasterise before queueing, so the queue holds fixed-size tensors.
         let mut features_ms = 0.0;
         let mut warnings = Vec::new();
-        let features = if info.needs.sensors {
-            let started = Instant::now();
-            let builder = FeatureBuilder::new(FeatureConfig {
+        let builder = info.needs.sensors.then(|| {
+            FeatureBuilder::new(FeatureConfig {
                 allow_missing_cameras: valid.allow_missing_cameras,
                 lidar_ground_plane: info.needs.lidar_ground_plane,
                 ..self.inner.features.clone()
-            });
+            })
+        });
+        // `--features-on worker`: the model worker decodes, stitches and rasterises right before the batch.
+        let mut work = None;
+        // `--features-on pool`: here, before queueing, so the queue holds fixed-size tensors.
+        let features = if let Some(builder) = builder {
             let sensors = valid.sensors;
-            // The deadline holds during feature building too (the CPU pool can be backed up under load).
-            let built = match tokio::time::timeout_at(deadline.into(), self.offload(move || builder.build(&sensors)))
-                .instrument(tracing::info_span!("features"))
-                .await
-            {
-                Ok(built) => built?,
-                Err(_) => {
-                    self.inner.metrics.reject("deadline");
-                    return Err(ServiceError::DeadlineExceeded(start.elapsed()));
-                }
-            };
-            let f = built.map_err(|v| self.invalid(v.into_iter().map(|f| f.prefixed("scene")).collect()))?;
-            features_ms = ms(started.elapsed());
-            self.inner.metrics.observe_stage("features", started.elapsed().as_secs_f64());
-            warnings.extend(f.degraded.iter().cloned());
-            Some(Arc::new(f))
+            if self.inner.cfg.features_on == FeaturePlacement::Worker {
+                work = Some(FeatureWork { builder, sensors });
+                None
+            } else {
+                let started = Instant::now();
+                // The deadline holds during feature building too (the CPU pool can be backed up under load).
+                let built =
+                    match tokio::time::timeout_at(deadline.into(), self.offload(move || builder.build(&sensors)))
+                        .instrument(tracing::info_span!("features"))
+                        .await
+                    {
+                        Ok(built) => built?,
+                        Err(_) => {
+                            self.inner.metrics.reject("deadline");
+                            return Err(ServiceError::DeadlineExceeded(start.elapsed()));
+                        }
+                    };
+                let f = built.map_err(|v| self.invalid(v.into_iter().map(|f| f.prefixed("scene")).collect()))?;
+                features_ms = ms(started.elapsed());
+                self.inner.metrics.observe_stage("features", started.elapsed().as_secs_f64());
+                warnings.extend(f.degraded.iter().cloned());
+                Some(Arc::new(f))
+            }
         } else {
             None
         };
@@ -133,7 +147,12 @@ impl Service {
         let input = PlanInput { status, features: features.clone(), scoring: scoring.clone() };
         let (tx, rx) = oneshot::channel();
         drop(reservation);
-        self.pool(&valid.planner)?.submit(Job::new(input, deadline, tx))?;
+        let job = Job::new(input, deadline, tx);
+        let job = match work {
+            Some(w) => job.with_features(w),
+            None => job,
+        };
+        self.pool(&valid.planner)?.submit(job)?;
         let out = match tokio::time::timeout_at(deadline.into(), rx).await {
             Ok(Ok(answer)) => answer?,
             Ok(Err(_)) => return Err(ServiceError::Internal("the worker dropped the request".into())),
@@ -143,6 +162,12 @@ impl Service {
             }
         };
         self.inner.metrics.observe_stage("queue", out.queue_wait.as_secs_f64());
+        if let Some(f) = &out.features {
+            // built by the worker: its warnings go first, as they would have from the CPU pool
+            features_ms = ms(out.features_time);
+            warnings.splice(0..0, f.degraded.iter().cloned());
+            picture_features = Some(f.clone());
+        }
 
         let mut scoring_ms = 0.0;
         let (mut score, mut epdms, mut scored) = (None, None, None);
