@@ -222,9 +222,13 @@ def main():
         row = {"round": rnd + 1, "ort_trunks_ms": o, **{f"trunks_{k}_ms": v for k, v in trunks.items()},
                **{f"whole_{k}_ms": v for k, v in whole.items()}}
         rows.append(row)
-        print(f"round {rnd + 1}: onnxruntime trunks {o:.1f} ms | project trunks fp32 {trunks.get('nhwc-fp32', 0):.1f}, "
-              f"bf16 {trunks.get('nhwc-bf16', 0):.1f} ms | project whole DRAMA fp32 {whole.get('nhwc-fp32', 0):.1f}, "
-              f"bf16 {whole.get('nhwc-bf16', 0):.1f} ms")
+        def ms(v):
+            # bf16 is absent where the CPU has no bf16 kernel (the model then runs fp32)
+            return "n/a" if v is None else f"{v:.1f} ms"
+
+        print(f"round {rnd + 1}: onnxruntime trunks {o:.1f} ms | project trunks fp32 {ms(trunks.get('nhwc-fp32'))}, "
+              f"bf16 {ms(trunks.get('nhwc-bf16'))} | project whole DRAMA fp32 {ms(whole.get('nhwc-fp32'))}, "
+              f"bf16 {ms(whole.get('nhwc-bf16'))}")
         for k in ("trunks_nhwc-fp32_ms", "trunks_nhwc-bf16_ms", "whole_nhwc-fp32_ms", "whole_nhwc-bf16_ms"):
             if k in row:
                 print(f"    ratio {k[:-3]} / onnxruntime trunks = {row[k] / o:.2f}")

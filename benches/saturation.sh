@@ -7,6 +7,9 @@
 #
 #   cargo build --release --bin drama && benches/saturation.sh [ROUNDS] [DURATION_S] [PRECISION] [VARIANT]
 #
+# VARIANT is a full-size variant (default drama) or drama-mini, the shipped model (the default of
+# `drama serve`), whose network is benchmarked from its config file.
+#
 # Prints one JSON line per round and a summary line: the median of the rounds' ratios and the ratio of the
 # summed throughputs. SERVE_ARGS adds options to `drama serve` (for example "--cpu-threads 1").
 set -euo pipefail
@@ -23,6 +26,7 @@ cleanup() {
   rm -f "$REQ" "$LOG"
 }
 trap cleanup EXIT
+if [ "$VARIANT" = drama-mini ]; then NET=(--model-config models/drama-mini.json); else NET=(--variants "$VARIANT"); fi
 "$BIN" synth --texture --out "$REQ" --planner "$VARIANT"
 
 "$BIN" serve --model-variant "$VARIANT" --precision "$PRECISION" --http-addr 127.0.0.1:18480 \
@@ -36,7 +40,7 @@ kill -0 "$pid" 2>/dev/null && "$BIN" healthcheck --url http://127.0.0.1:18480/re
 for round in $(seq 1 "$ROUNDS"); do
   served=$("$BIN" loadgen --target 127.0.0.1:18451 --request "$REQ" --concurrency 64 --duration-s "$DURATION" \
     --timeout-ms 600000 | python3 -c "import json,sys; print(json.load(sys.stdin)['throughput_rps'])")
-  net_ms=$("$BIN" bench model --variants "$VARIANT" --batch-sizes 8 --iterations 5 --conv-backends nhwc \
+  net_ms=$("$BIN" bench model "${NET[@]}" --batch-sizes 8 --iterations 5 --conv-backends nhwc \
     --precisions "$PRECISION" 2>/dev/null \
     | python3 -c "import json,sys; print(json.load(sys.stdin)['results'][0]['trajectory_only_ms_per_sample'])")
   python3 -c "
