@@ -44,7 +44,8 @@ pub struct ServeConfig {
     pub precision: crate::model::Precision,
 
     /// Kernel of the fp32 path: `auto` (the split AMX kernel where the CPU has AMX, else AVX-512 FMAs),
-    /// `avx512` (FMAs: full f32 products) or `amx-bf16x3`. One choice per process.
+    /// `avx512` (FMAs, full f32 products: AVX-512, else AVX2), `avx2` (AVX2 FMAs even with AVX-512) or `amx-bf16x3`.
+    /// One choice per process.
     #[arg(long, env = "DRAMA_FP32_KERNEL", default_value = "auto")]
     pub fp32_kernel: crate::kernels::Fp32Kernel,
 

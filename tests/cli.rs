@@ -291,6 +291,23 @@ fn render_command_draws_a_request_and_a_case_and_benches() {
     assert_eq!(report["scene"]["lidar_points"], 100_000);
 }
 
+/// `DRAMA_FP32_KERNEL=avx2` runs the AVX2 kernels even where the CPU has AVX-512 (plain Rust without AVX2),
+/// and the report says which kernel ran.
+#[test]
+fn the_fp32_kernel_can_be_forced_to_avx2() {
+    let mini = concat!(env!("CARGO_MANIFEST_DIR"), "/models/table1/t-mf-mini.json");
+    let out = Command::new(BIN)
+        .env("DRAMA_FP32_KERNEL", "avx2")
+        .args(["bench", "model", "--model-config", mini, "--batch-sizes", "1", "--iterations", "1"])
+        .args(["--conv-backends", "nhwc", "--precisions", "fp32"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let want = if drama::kernels::caps().avx2 { "avx2" } else { "portable" };
+    assert_eq!(report["results"][0]["isa"], want, "{report}");
+}
+
 /// `bench model --model-config` times a configuration file (the mini Table 1's inference column) under
 /// the file's name, beside a named variant's absence; a file that is not a configuration is refused by name.
 #[test]

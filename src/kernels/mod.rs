@@ -128,6 +128,9 @@ pub enum Fp32Kernel {
     Auto,
     /// FMAs (full f32 products): AVX-512, else AVX2, else plain Rust.
     Avx512,
+    /// AVX2 FMAs even where the CPU has AVX-512 (plain Rust without AVX2): to bisect, or to measure
+    /// what CPUs without AVX-512 get.
+    Avx2,
     /// The split AMX kernel (AVX-512 FMAs without AMX).
     AmxBf16x3,
 }
@@ -138,8 +141,9 @@ impl std::str::FromStr for Fp32Kernel {
         match s {
             "auto" => Ok(Self::Auto),
             "avx512" => Ok(Self::Avx512),
+            "avx2" => Ok(Self::Avx2),
             "amx-bf16x3" => Ok(Self::AmxBf16x3),
-            _ => Err(format!("unknown fp32 kernel {s:?} (expected auto, avx512 or amx-bf16x3)")),
+            _ => Err(format!("unknown fp32 kernel {s:?} (expected auto, avx512, avx2 or amx-bf16x3)")),
         }
     }
 }
@@ -149,6 +153,7 @@ impl std::fmt::Display for Fp32Kernel {
         f.write_str(match self {
             Self::Auto => "auto",
             Self::Avx512 => "avx512",
+            Self::Avx2 => "avx2",
             Self::AmxBf16x3 => "amx-bf16x3",
         })
     }
@@ -163,6 +168,8 @@ pub fn select_f32_kernel(want: Fp32Kernel) -> Isa {
     let c = caps();
     let resolve = |k: Fp32Kernel| match k {
         Fp32Kernel::Auto | Fp32Kernel::AmxBf16x3 if c.amx_bf16 => Isa::AmxBf16x3,
+        Fp32Kernel::Avx2 if c.avx2 => Isa::Avx2,
+        Fp32Kernel::Avx2 => Isa::Portable,
         _ if c.avx512 => Isa::Avx512,
         _ if c.avx2 => Isa::Avx2,
         _ => Isa::Portable,
@@ -173,6 +180,9 @@ pub fn select_f32_kernel(want: Fp32Kernel) -> Isa {
                 "fp32 kernel amx-bf16x3 requested but this CPU or kernel has no AMX: using {}",
                 resolve(want).name()
             );
+        }
+        if want == Fp32Kernel::Avx2 && !c.avx2 {
+            tracing::warn!("fp32 kernel avx2 requested but this CPU has no AVX2 and FMA: using portable");
         }
         resolve(want)
     });
