@@ -291,19 +291,24 @@ fn render_command_draws_a_request_and_a_case_and_benches() {
     assert_eq!(report["scene"]["lidar_points"], 100_000);
 }
 
-/// `DRAMA_FP32_KERNEL=avx2` runs the AVX2 kernels even where the CPU has AVX-512 (plain Rust without AVX2),
-/// and the report says which kernel ran.
-#[test]
-fn the_fp32_kernel_can_be_forced_to_avx2() {
+/// `drama bench model` on the mini Table 1's T+MF configuration file (batch 1, fp32, NHWC), with `env` set.
+fn bench_mini(env: &[(&str, &str)]) -> serde_json::Value {
     let mini = concat!(env!("CARGO_MANIFEST_DIR"), "/models/table1/t-mf-mini.json");
     let out = Command::new(BIN)
-        .env("DRAMA_FP32_KERNEL", "avx2")
+        .envs(env.iter().copied())
         .args(["bench", "model", "--model-config", mini, "--batch-sizes", "1", "--iterations", "1"])
         .args(["--conv-backends", "nhwc", "--precisions", "fp32"])
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// `DRAMA_FP32_KERNEL=avx2` runs the AVX2 kernels even where the CPU has AVX-512 (plain Rust without AVX2),
+/// and the report says which kernel ran.
+#[test]
+fn the_fp32_kernel_can_be_forced_to_avx2() {
+    let report = bench_mini(&[("DRAMA_FP32_KERNEL", "avx2")]);
     let want = if drama::kernels::caps().avx2 { "avx2" } else { "portable" };
     assert_eq!(report["results"][0]["isa"], want, "{report}");
 }
@@ -312,14 +317,7 @@ fn the_fp32_kernel_can_be_forced_to_avx2() {
 /// the file's name, beside a named variant's absence; a file that is not a configuration is refused by name.
 #[test]
 fn bench_model_takes_configuration_files() {
-    let mini = concat!(env!("CARGO_MANIFEST_DIR"), "/models/table1/t-mf-mini.json");
-    let out = Command::new(BIN)
-        .args(["bench", "model", "--model-config", mini, "--batch-sizes", "1", "--iterations", "1"])
-        .args(["--conv-backends", "nhwc", "--precisions", "fp32"])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let report = bench_mini(&[]);
     let results = report["results"].as_array().unwrap();
     assert_eq!(results.len(), 1, "{report}");
     assert_eq!(results[0]["variant"], "t-mf-mini");
