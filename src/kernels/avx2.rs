@@ -1,14 +1,15 @@
 //! AVX2 + FMA kernels, for x86-64 CPUs without AVX-512 (AMD Zen 1-3, Intel before Skylake-SP and
-//! the client cores since Alder Lake): the f32 block GEMM in intrinsics, and AVX2 builds of the
-//! plain-Rust loops (epilogues, Mamba-2's elementwise maths and scan, the max-pool step, the JPEG
-//! planes' finishing).
+//! the client cores since Alder Lake): the f32 block GEMM and the Mamba-2 scan in intrinsics, and
+//! AVX2 builds of the plain-Rust loops (epilogues, Mamba-2's elementwise maths, the max-pool step,
+//! the JPEG planes' finishing).
 //!
 //! Safety: every function here is only reached through the safe entry points of `super`, which
 //! run it only when `caps().avx2` reports AVX2 and FMA and, for the block, after `BlockA::check`
 //! proved that every row the block reads, `base[h] + taps[t] + i·lda + [0, k)` for `i < 16`, lies
 //! inside `a.a`, and that the panel holds `taps·k·32` values. The builds of the plain loops are
 //! safe, bounds-checked Rust compiled with the features enabled: they compute exactly what the
-//! plain build computes (Rust does not contract or reorder float operations), which the tests check.
+//! plain build computes (Rust does not contract or reorder float operations), which the tests check;
+//! the scan fuses its multiply-adds, so it is checked against the plain build to rounding.
 
 use std::arch::x86_64::*;
 
@@ -126,6 +127,66 @@ avx2_build! {
     max_assign_bf16 => super::math::max_assign_bf16_body, (dst: &mut [Bf16], src: &[Bf16]);
     ycc_quarter => super::math::ycc_quarter_body,
         (rows: super::math::YccRows<'_>, x: usize, r: &mut [f32], g: &mut [f32], b: &mut [f32]);
-    scan_block => super::scan::scan_block_body,
-        (h: &super::scan::ScanBlock<'_>, l: usize, state: &mut [f32], out: &mut [f32]);
+}
+
+/// The recurrence of [`super::scan::scan_block_body`] with two ymm registers per 16-lane state row
+/// and FMAs (the compiler does not fuse the plain loop's multiply-adds by itself), two partial
+/// readout sums per half.
+#[target_feature(enable = "avx2,fma")]
+fn scan_block_avx2(h: &super::scan::ScanBlock<'_>, l: usize, state: &mut [f32], out: &mut [f32]) {
+    use super::scan::LANES;
+    const Q: usize = 2;
+    let n = h.n;
+    let state = &mut state[..n * LANES];
+    state.fill(0.0);
+    let full = n / Q * Q;
+    for (t, o) in out[..l * LANES].chunks_exact_mut(LANES).enumerate() {
+        let row = &h.xbc[t * h.stride..(t + 1) * h.stride];
+        let mut x = [0f32; LANES];
+        x[..h.width].copy_from_slice(&row[h.x_off..h.x_off + h.width]);
+        let (bv, cv) = (&row[h.b_off..h.b_off + n], &row[h.c_off..h.c_off + n]);
+        let (drow, arow) =
+            (&h.dt[t * h.dt_stride..(t + 1) * h.dt_stride], &h.decay[t * h.dt_stride..(t + 1) * h.dt_stride]);
+        let (mut dt, mut dec) = ([0f32; LANES], [0f32; LANES]);
+        for j in 0..LANES {
+            (dt[j], dec[j]) = (drow[h.dt_cols[j]], arow[h.dt_cols[j]]);
+        }
+        // SAFETY: every load and store below reads or writes the 8 floats at offset 0 or 8 of a
+        // 16-element array or chunk.
+        unsafe {
+            let half = |v: &[f32; LANES], i: usize| _mm256_loadu_ps(v.as_ptr().add(8 * i));
+            let xv = [half(&x, 0), half(&x, 1)];
+            let xs = [_mm256_mul_ps(half(&dt, 0), xv[0]), _mm256_mul_ps(half(&dt, 1), xv[1])];
+            let decay = [half(&dec, 0), half(&dec, 1)];
+            let mut y =
+                [[_mm256_mul_ps(half(&h.d, 0), xv[0]), _mm256_mul_ps(half(&h.d, 1), xv[1])], [_mm256_setzero_ps(); 2]];
+            let (s_full, s_tail) = state.split_at_mut(full * LANES);
+            let step = |s: &mut [f32], b: f32, c: f32, yq: &mut [__m256; 2]| {
+                let (bb, cc) = (_mm256_set1_ps(b), _mm256_set1_ps(c));
+                for i in 0..2 {
+                    let p = s.as_mut_ptr().add(8 * i);
+                    let sv = _mm256_fmadd_ps(decay[i], _mm256_loadu_ps(p), _mm256_mul_ps(xs[i], bb));
+                    _mm256_storeu_ps(p, sv);
+                    yq[i] = _mm256_fmadd_ps(sv, cc, yq[i]);
+                }
+            };
+            for ((s, b), c) in s_full.chunks_exact_mut(Q * LANES).zip(bv.chunks_exact(Q)).zip(cv.chunks_exact(Q)) {
+                for (q, (yq, sq)) in y.iter_mut().zip(s.chunks_exact_mut(LANES)).enumerate() {
+                    step(sq, b[q], c[q], yq);
+                }
+            }
+            for ((sq, &b), &c) in s_tail.chunks_exact_mut(LANES).zip(&bv[full..]).zip(&cv[full..]) {
+                step(sq, b, c, &mut y[0]);
+            }
+            for (i, (&a, &b)) in y[0].iter().zip(&y[1]).enumerate() {
+                _mm256_storeu_ps(o.as_mut_ptr().add(8 * i), _mm256_add_ps(a, b));
+            }
+        }
+    }
+}
+
+pub(super) fn scan_block(h: &super::scan::ScanBlock<'_>, l: usize, state: &mut [f32], out: &mut [f32]) {
+    // SAFETY: only the CPU features are required (`caps().avx2`, checked by the caller); every
+    // access is to a 16-float chunk the function itself sliced.
+    unsafe { scan_block_avx2(h, l, state, out) }
 }

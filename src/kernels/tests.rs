@@ -261,7 +261,8 @@ fn split_kernel_keeps_fp32_accuracy() {
 }
 
 /// The AVX2 builds of the plain loops compute exactly what the plain build computes (the same
-/// operations in the same order, with the features on), on CPUs with AVX2 whatever else they have.
+/// operations in the same order, with the features on), and the AVX2 scan the same to rounding, on
+/// CPUs with AVX2 whatever else they have.
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn avx2_builds_equal_the_plain_loops() {
@@ -362,5 +363,7 @@ fn avx2_builds_equal_the_plain_loops() {
         (vec![0f32; states * scan::LANES], vec![0f32; l * scan::LANES], vec![0f32; l * scan::LANES]);
     avx2::scan_block(&blk, l, &mut state, &mut a);
     scan::scan_block_body(&blk, l, &mut state, &mut b);
-    assert_eq!(a, b, "scan_block");
+    // the intrinsics fuse the multiply-adds: equal to rounding
+    assert!(max_rel(&a, &b) < 1e-5, "scan_block: {}", max_rel(&a, &b));
+    assert!((0..l).all(|t| a[t * scan::LANES + 13..(t + 1) * scan::LANES].iter().all(|&v| v == 0.0)));
 }
