@@ -49,6 +49,12 @@ pub struct ServeConfig {
     #[arg(long, env = "DRAMA_FP32_KERNEL", default_value = "auto")]
     pub fp32_kernel: crate::kernels::Fp32Kernel,
 
+    /// How the fp32 trunks run their 3×3 stride-1 convolutions: `auto` (Winograd's F(2×2, 3×3) on the FMA
+    /// kernels, the direct form on the split AMX kernel), `direct` (shifted GEMMs) or `winograd`. One choice
+    /// per process.
+    #[arg(long, env = "DRAMA_CONV3X3", default_value = "auto")]
+    pub conv3x3: crate::model::Conv3x3,
+
     /// Implementation of the trunk convolutions: `nhwc` (the fast path) or `candle` (the plain path, kept to
     /// bisect regressions).
     #[arg(long, env = "DRAMA_CONV_BACKEND", default_value = "nhwc")]

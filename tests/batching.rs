@@ -640,16 +640,21 @@ async fn model_info_and_build_info_report_how_the_trunks_run() {
     // The kernel this CPU picks for fp32: the split AMX kernel, AVX-512 or AVX2 FMAs, or plain Rust.
     assert_eq!(model.kernel, drama::kernels::f32_isa().name());
     assert!(["amx-bf16x3", "avx512", "avx2", "portable"].contains(&model.kernel.as_str()), "kernel {:?}", model.kernel);
+    // `--conv3x3 auto`: Winograd on the FMA kernels, the direct form on the split AMX kernel.
+    let form = if model.kernel == "amx-bf16x3" { "direct" } else { "winograd" };
+    assert_eq!(model.conv3x3, form);
     // The same over REST, in proto3 JSON.
     let body: serde_json::Value = http().get(url(&running, "/v1/models")).send().await.unwrap().json().await.unwrap();
     let planners = body["planners"].as_array().unwrap();
     let m = planners.iter().find(|p| p["name"] == "drama").unwrap();
     assert_eq!(m["precision"], "fp32");
     assert_eq!(m["convBackend"], "nhwc");
+    assert_eq!(m["conv3x3"], form);
     let text = metrics_text(&running).await;
     let line = text.lines().find(|l| l.starts_with("drama_build_info{")).expect("drama_build_info");
     assert!(line.contains(r#"precision="fp32""#) && line.contains(r#"conv_backend="nhwc""#), "{line}");
     assert!(line.contains(&format!(r#"kernel="{}""#, model.kernel)), "{line}");
+    assert!(line.contains(&format!(r#"conv3x3="{form}""#)), "{line}");
     let simd = if drama::features::jpeg_simd::available() { "true" } else { "false" };
     assert!(line.contains(&format!(r#"jpeg_simd="{simd}""#)), "{line}");
     running.shutdown();

@@ -313,6 +313,19 @@ fn the_fp32_kernel_can_be_forced_to_avx2() {
     assert_eq!(report["results"][0]["isa"], want, "{report}");
 }
 
+/// `DRAMA_CONV3X3` picks the form of the fp32 3×3 convolutions (by default Winograd's on the FMA
+/// kernels, the direct one on the split AMX kernel), and the report says which ran.
+#[test]
+fn the_3x3_convolution_form_can_be_chosen() {
+    let direct = bench_mini(&[("DRAMA_CONV3X3", "direct")]);
+    assert_eq!(direct["results"][0]["conv3x3"], "direct", "{direct}");
+    let winograd = bench_mini(&[("DRAMA_CONV3X3", "winograd")]);
+    assert_eq!(winograd["results"][0]["conv3x3"], "winograd", "{winograd}");
+    let auto = bench_mini(&[("DRAMA_CONV3X3", "auto")]);
+    let want = if drama::kernels::caps().amx_bf16 { "direct" } else { "winograd" };
+    assert_eq!(auto["results"][0]["conv3x3"], want, "{auto}");
+}
+
 /// `bench model --model-config` times a configuration file (the mini Table 1's inference column) under
 /// the file's name, beside a named variant's absence; a file that is not a configuration is refused by name.
 #[test]

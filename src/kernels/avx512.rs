@@ -358,3 +358,23 @@ pub(super) fn ycc_quarter(rows: super::math::YccRows<'_>, x: usize, r: &mut [f32
     // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
     unsafe { ycc_quarter_avx512(rows, x, r, g, b) }
 }
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn winograd_input_tile_avx512(rows: [&[f32]; 4], c: usize, out: &mut [f32], stride: usize) {
+    super::winograd::input_tile_body(rows, c, out, stride)
+}
+
+pub(super) fn winograd_input_tile(rows: [&[f32]; 4], c: usize, out: &mut [f32], stride: usize) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { winograd_input_tile_avx512(rows, c, out, stride) }
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn winograd_output_tile_avx512(m: &[[f32; MB * NB]], i: usize, y: &mut [[f32; NB]; 4]) {
+    super::winograd::output_tile_body(m, i, y)
+}
+
+pub(super) fn winograd_output_tile(m: &[[f32; MB * NB]], i: usize, y: &mut [[f32; NB]; 4]) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { winograd_output_tile_avx512(m, i, y) }
+}

@@ -26,6 +26,7 @@ pub mod bf16;
 pub mod math;
 mod portable;
 pub mod scan;
+pub mod winograd;
 
 #[cfg(target_arch = "x86_64")]
 mod amx;

@@ -41,7 +41,7 @@ use candle_nn::{Init, VarBuilder};
 
 pub use config::{DecoderKind, FsdConfig, FusionKind, MambaConfig, ModelConfig, MscConfig};
 pub use layers::BatchNormMode;
-pub use nhwc::{ConvBackend, Precision};
+pub use nhwc::{Conv3x3, ConvBackend, Precision};
 pub use weights::{LoadedModel, parameter_count};
 
 use decoder::Decoder;
@@ -71,6 +71,8 @@ pub struct TrunkRuntime {
     pub precision: Precision,
     /// Kernel instruction set (`candle` when the candle backend runs).
     pub isa: &'static str,
+    /// How the 3×3 stride-1 convolutions run (`direct` on the candle backend and in bf16).
+    pub conv3x3: Conv3x3,
 }
 
 /// Accumulates wall-clock time per named part (for [`DramaModel::forward_timed`]).
@@ -229,8 +231,18 @@ impl DramaModel {
     /// What runs the trunks at inference.
     pub fn trunk_runtime(&self) -> TrunkRuntime {
         match &self.fast {
-            None => TrunkRuntime { conv_backend: ConvBackend::Candle, precision: Precision::Fp32, isa: "candle" },
-            Some(f) => TrunkRuntime { conv_backend: ConvBackend::Nhwc, precision: f.precision(), isa: f.isa().name() },
+            None => TrunkRuntime {
+                conv_backend: ConvBackend::Candle,
+                precision: Precision::Fp32,
+                isa: "candle",
+                conv3x3: Conv3x3::Direct,
+            },
+            Some(f) => TrunkRuntime {
+                conv_backend: ConvBackend::Nhwc,
+                precision: f.precision(),
+                isa: f.isa().name(),
+                conv3x3: f.conv3x3(),
+            },
         }
     }
 

@@ -87,7 +87,13 @@ impl ModelPlanner {
         let parameters = weights::parameter_count(&cfg)?;
         let model = model.with_conv_backend(runtime.conv_backend, runtime.precision)?;
         let rt = model.trunk_runtime();
-        tracing::info!(conv_backend = %rt.conv_backend, precision = %rt.precision, kernel = rt.isa, "model trunks");
+        tracing::info!(
+            conv_backend = %rt.conv_backend,
+            precision = %rt.precision,
+            kernel = rt.isa,
+            conv3x3 = %rt.conv3x3,
+            "model trunks"
+        );
         let desc = ModelDescription {
             variant: cfg.variant.clone(),
             parameters,
@@ -97,6 +103,7 @@ impl ModelPlanner {
             precision: rt.precision.to_string(),
             conv_backend: rt.conv_backend.to_string(),
             kernel: rt.isa.to_string(),
+            conv3x3: rt.conv3x3.to_string(),
             training,
         };
         Ok(Self { model: Arc::new(model), desc, device: Device::Cpu })

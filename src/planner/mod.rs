@@ -43,6 +43,8 @@ pub struct ModelDescription {
     pub conv_backend: String,
     /// Kernel instruction set of the trunks (`amx`, `amx-bf16x3`, `avx512-bf16`, `avx512`, `avx2`, `portable`, `candle`).
     pub kernel: String,
+    /// How the 3×3 stride-1 convolutions of the trunks run (`winograd`, `direct`).
+    pub conv3x3: String,
     /// How the weights were trained, for a shipped model (its card's note); empty otherwise.
     pub training: String,
 }
@@ -158,6 +160,7 @@ impl Planners {
         let mut planners = Self::builtin();
         let mut default = "constant-velocity".to_string();
         crate::kernels::select_f32_kernel(cfg.fp32_kernel);
+        crate::model::nhwc::select_conv3x3(cfg.conv3x3);
         if cfg.model_variant != "none" {
             let runtime = drama::Runtime { conv_backend: cfg.conv_backend, precision: cfg.precision };
             let started = std::time::Instant::now();

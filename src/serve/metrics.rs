@@ -158,7 +158,16 @@ impl Metrics {
         }
         let build_info = GaugeVec::new(
             Opts::new("drama_build_info", "Build information and the served model; always 1."),
-            &["version", "model_variant", "weights_sha256", "precision", "conv_backend", "kernel", "jpeg_simd"],
+            &[
+                "version",
+                "model_variant",
+                "weights_sha256",
+                "precision",
+                "conv_backend",
+                "kernel",
+                "conv3x3",
+                "jpeg_simd",
+            ],
         )
         .expect("valid metric");
 
@@ -231,6 +240,7 @@ impl Metrics {
                 field(|m| &m.precision),
                 field(|m| &m.conv_backend),
                 field(|m| &m.kernel),
+                field(|m| &m.conv3x3),
                 if crate::features::jpeg_simd::available() { "true" } else { "false" },
             ])
             .set(1.0);

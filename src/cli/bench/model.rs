@@ -153,6 +153,7 @@ pub fn run(
                         "conv_backend": rt.conv_backend,
                         "precision": rt.precision,
                         "isa": rt.isa,
+                        "conv3x3": rt.conv3x3,
                         "iterations": iterations,
                         "ms_per_batch_median": median_ms,
                         "ms_per_sample": median_ms / b as f64,
@@ -240,6 +241,7 @@ pub fn trunks(
             results.push(json!({
                 "setting": format!("{}-{}", rt.conv_backend, rt.precision),
                 "isa": rt.isa,
+                "conv3x3": rt.conv3x3,
                 "batch": b,
                 "ms_per_sample_median": med / b as f64,
                 "ms_per_sample_min": min / b as f64,

@@ -192,11 +192,23 @@ impl<T: Elem> Act<T> {
     /// rayon pool. `rows` spans the padded rows of interior rows `y0..y1` of image `bi`; pixel
     /// `(y, x)` starts at `((y − y0)·wp + x + pad)·cs` in it.
     pub fn par_row_chunks(&mut self, f: impl Fn(usize, usize, usize, &mut [T]) + Sync + Send) {
+        self.par_row_chunks_aligned(1, 1, f)
+    }
+
+    /// [`Self::par_row_chunks`] with every chunk starting at a multiple of `align` rows and, where
+    /// the image has them, at least `min_rows` rows long (the Winograd tiles cover two rows, and a
+    /// chunk should fill the block GEMM's 32 rows).
+    pub fn par_row_chunks_aligned(
+        &mut self,
+        align: usize,
+        min_rows: usize,
+        f: impl Fn(usize, usize, usize, &mut [T]) + Sync + Send,
+    ) {
         let (b, h, wp, cs, pad) = (self.b(), self.h(), self.wp(), self.cs(), self.pad());
         let plane = self.plane();
         let target = (4 * rayon::current_num_threads()).min(b * h).max(1);
         let per_image = target.div_ceil(b).max(1);
-        let rows = h.div_ceil(per_image).max(1);
+        let rows = h.div_ceil(per_image).max(min_rows).max(1).next_multiple_of(align.max(1));
         let mut chunks: Vec<(usize, usize, usize, &mut [T])> = Vec::new();
         let mut rest: &mut [T] = self.data.as_mut_slice();
         let mut at = 0;

@@ -6,6 +6,7 @@ use std::sync::Arc;
 use rayon::prelude::*;
 
 use super::{Act, ActPool, AlignedBuf, Elem, Precision, padded_channels};
+use crate::kernels::winograd::{self, POINTS};
 use crate::kernels::{self, Bf16, BlockA, HALF, Isa, K_ALIGN, MB, NB};
 
 /// Packed weights in the layout of the kernel they were packed for.
@@ -21,6 +22,9 @@ thread_local! {
     /// The split (bf16-pair) copy of the current layer's input, reused across layers and
     /// requests by the thread that runs them.
     static SPLIT_INPUT: RefCell<AlignedBuf<Bf16>> = RefCell::new(AlignedBuf::default());
+    /// The Winograd form's scratch of the thread that runs a chunk: one tile group's transformed
+    /// input (`16 × 32 × cin_s`) and the 16 block products of one output-channel block.
+    static WINOGRAD_SCRATCH: RefCell<(Vec<f32>, Vec<[f32; MB * NB]>)> = const { RefCell::new((Vec::new(), Vec::new())) };
 }
 
 /// Pixels per parallel chunk of the input split.
@@ -35,6 +39,10 @@ enum Rows {
     /// Gathered per block into a scratch buffer: one tap of `k·k·cin` (rounded up to 32) values
     /// per output pixel (the 7×7 stem, whose input carries a border of `pad` pixels).
     Gathered { kdim: usize },
+    /// Transformed per group of 32 output tiles of 2 × 2 pixels into Winograd's F(2×2, 3×3)
+    /// domain (3×3, stride 1, padding 1, f32 only): 16 taps, one per point of the domain, each a
+    /// block GEMM of its own ([`kernels::winograd`]).
+    Winograd,
 }
 
 /// A packed convolution (square kernel `k`, stride, symmetric padding, bias).
@@ -101,6 +109,26 @@ impl<T: Elem> PackedConv<T> {
         Self { cin, cin_s, cout, cout_s, k, stride, pad, rows, taps, panels, bias: b }
     }
 
+    /// Packs a 3×3, stride-1, padding-1 convolution in Winograd's F(2×2, 3×3) form (`weight`
+    /// `[cout, cin, 3, 3]`, `bias` `[cout]`): 2.25 times fewer multiplies than the shifted GEMMs, for
+    /// the f32 FMA kernels (on [`Isa::AmxBf16x3`] its GEMMs run on AVX-512 FMAs). Its results equal
+    /// the direct form's to f32 rounding (the transforms add and subtract, and halve the weights).
+    pub fn winograd(weight: &[f32], bias: &[f32], (cout, cin): (usize, usize)) -> Self {
+        assert!(T::PRECISION == Precision::Fp32, "the Winograd form runs on f32");
+        assert_eq!(bias.len(), cout, "conv bias size");
+        let (cin_s, cout_s) = (padded_channels(cin), padded_channels(cout));
+        let u = winograd::transform_weights(weight, (cout, cin), cin_s, cout_s);
+        let mut b = vec![0f32; cout_s];
+        b[..cout].copy_from_slice(bias);
+        let panels = Panels::Native(AlignedBuf::from_slice(&T::pack(&u, POINTS, cin_s, cout_s)));
+        Self { cin, cin_s, cout, cout_s, k: 3, stride: 1, pad: 1, rows: Rows::Winograd, taps: POINTS, panels, bias: b }
+    }
+
+    /// Whether this convolution runs in the Winograd form.
+    pub fn is_winograd(&self) -> bool {
+        matches!(self.rows, Rows::Winograd)
+    }
+
     /// Output channels.
     pub fn cout(&self) -> usize {
         self.cout
@@ -108,7 +136,7 @@ impl<T: Elem> PackedConv<T> {
 
     fn kdim(&self) -> usize {
         match self.rows {
-            Rows::Shifted => self.cin_s,
+            Rows::Shifted | Rows::Winograd => self.cin_s,
             Rows::Gathered { kdim } => kdim,
         }
     }
@@ -129,7 +157,7 @@ impl<T: Elem> PackedConv<T> {
         pool: Option<&Arc<ActPool<T>>>,
     ) -> Act<T> {
         match self.rows {
-            Rows::Shifted => assert!(x.pad() == 1 && x.cs() == self.cin_s, "conv input layout"),
+            Rows::Shifted | Rows::Winograd => assert!(x.pad() == 1 && x.cs() == self.cin_s, "conv input layout"),
             Rows::Gathered { .. } => assert!(x.pad() == self.pad && x.cs() == self.cin, "stem input layout"),
         }
         assert_eq!(x.c(), self.cin, "conv input channels");
@@ -141,6 +169,10 @@ impl<T: Elem> PackedConv<T> {
                 "residual shape differs from the output's"
             );
         }
+        if let Rows::Winograd = self.rows {
+            self.forward_winograd(isa, x, residual, relu, &mut out);
+            return out;
+        }
         let kdim = self.kdim();
         let (stride, cs_in, wp_in, plane_in) = (self.stride, x.cs(), x.wp(), x.plane());
         // Element offset of each tap relative to the input pixel of tap (0, 0); input pixel
@@ -149,7 +181,7 @@ impl<T: Elem> PackedConv<T> {
             Rows::Shifted => (0..self.k * self.k)
                 .map(|t| ((t / self.k + 1 - self.pad) * wp_in + (t % self.k + 1 - self.pad)) * cs_in)
                 .collect(),
-            Rows::Gathered { .. } => vec![0],
+            Rows::Gathered { .. } | Rows::Winograd => vec![0],
         };
         let wp_out = wo + 2;
         let n_blocks = self.cout_s / NB;
@@ -257,6 +289,75 @@ impl<T: Elem> PackedConv<T> {
             SPLIT_INPUT.with(|c| *c.borrow_mut() = buf);
         }
         out
+    }
+
+    /// The Winograd form of [`Self::forward`] into `out` (zeroed, the output's shape). Each chunk
+    /// of output rows (an even number) is cut into groups of 32 tiles of 2 × 2 pixels; a group's
+    /// 4 × 4 input tiles are transformed once, then for each block of 32 output channels the 16
+    /// points' block GEMMs run and their products are transformed back into the output, with
+    /// bias, residual and ReLU, while they are in cache.
+    fn forward_winograd(&self, isa: Isa, x: &Act<T>, residual: Option<&Act<T>>, relu: bool, out: &mut Act<T>) {
+        let (Some(xd), Panels::Native(p)) = (T::as_f32(x.data()), &self.panels) else {
+            panic!("the Winograd form runs on f32 with native panels")
+        };
+        let panels = T::as_f32(p.as_slice()).expect("f32 panels");
+        let (cs, wp, plane) = (self.cin_s, x.wp(), x.plane());
+        let (hp, wo) = (x.h() + 2, out.w());
+        let tiles_wide = wo.div_ceil(2);
+        // Rows below the input's bottom border (an odd height) read zeros; a column past the right
+        // border (an odd width) is the next row's zero left border, or the plane's zero slack.
+        let zero = vec![0f32; 4 * cs];
+        let plen = kernels::panel_len(POINTS, cs);
+        let (n_blocks, wp_out, cout_s) = (self.cout_s / NB, wo + 2, self.cout_s);
+        out.par_row_chunks_aligned(2, 2 * MB.div_ceil(tiles_wide), |bi, y0, y1, rows| {
+            let tiles: Vec<(usize, usize)> =
+                (y0 / 2..y1.div_ceil(2)).flat_map(|ty| (0..tiles_wide).map(move |tx| (ty, tx))).collect();
+            WINOGRAD_SCRATCH.with(|scratch| {
+                let (v, m) = &mut *scratch.borrow_mut();
+                // Rows of a part-filled group keep an earlier group's (finite) values; their
+                // products are never read.
+                v.resize(POINTS * MB * cs, 0.0);
+                m.resize(POINTS, [0.0; MB * NB]);
+                let mut y = [[0f32; NB]; 4];
+                for group in tiles.chunks(MB) {
+                    for (i, &(ty, tx)) in group.iter().enumerate() {
+                        let tile_rows: [&[f32]; 4] = std::array::from_fn(|r| {
+                            let row = 2 * ty + r;
+                            if row < hp {
+                                let at = bi * plane + (row * wp + 2 * tx) * cs;
+                                &xd[at..at + 4 * cs]
+                            } else {
+                                &zero[..]
+                            }
+                        });
+                        winograd::input_tile(tile_rows, cs, &mut v[i * cs..], MB * cs);
+                    }
+                    for nb in 0..n_blocks {
+                        let panel = &panels[nb * plen..(nb + 1) * plen];
+                        for (xi, mx) in m.iter_mut().enumerate() {
+                            let base = xi * MB * cs;
+                            let a = BlockA { a: v, base: [base, base + HALF * cs], lda: cs, taps: &[0], k: cs };
+                            kernels::f32_block(isa, &a, &panel[xi * cs * NB..(xi + 1) * cs * NB], mx);
+                        }
+                        for (i, &(ty, tx)) in group.iter().enumerate() {
+                            winograd::output_tile(m, i, &mut y);
+                            for (pq, yv) in y.iter().enumerate() {
+                                let (oy, ox) = (2 * ty + pq / 2, 2 * tx + pq % 2);
+                                if oy >= y1 || ox >= wo {
+                                    continue;
+                                }
+                                let o = ((oy - y0) * wp_out + ox + 1) * cout_s + nb * NB;
+                                let res = residual.map(|r| {
+                                    let at = r.pixel(bi, oy, ox) + nb * NB;
+                                    &r.data()[at..at + NB]
+                                });
+                                T::epilogue(yv, &self.bias[nb * NB..], res, relu, &mut rows[o..o + NB]);
+                            }
+                        }
+                    }
+                }
+            });
+        });
     }
 
     /// Gathers the 16 rows of one half-block of the stem: for output pixel `(y, x)`, the

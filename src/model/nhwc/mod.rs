@@ -113,6 +113,80 @@ impl FromStr for ConvBackend {
     }
 }
 
+/// How the fp32 trunks run their 3×3 stride-1 convolutions (`--conv3x3`, `DRAMA_CONV3X3`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Conv3x3 {
+    /// Winograd's form where the fp32 kernel is an FMA kernel (AVX-512, AVX2, plain Rust); the
+    /// direct form on the split AMX kernel, whose tiles are faster than the FMAs it would trade them for.
+    #[default]
+    Auto,
+    /// The shifted GEMMs over the zero-bordered input (9 taps per output block).
+    Direct,
+    /// Winograd's F(2×2, 3×3): 2.25 times fewer multiplies, on the FMA kernels (on an AMX machine
+    /// too, where it replaces the split kernel for those layers).
+    Winograd,
+}
+
+impl Conv3x3 {
+    /// The name used by flags and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Conv3x3::Auto => "auto",
+            Conv3x3::Direct => "direct",
+            Conv3x3::Winograd => "winograd",
+        }
+    }
+}
+
+impl fmt::Display for Conv3x3 {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Conv3x3 {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Conv3x3::Auto),
+            "direct" => Ok(Conv3x3::Direct),
+            "winograd" => Ok(Conv3x3::Winograd),
+            _ => Err(format!("unknown 3x3 convolution form {s:?} (expected auto, direct or winograd)")),
+        }
+    }
+}
+
+static CONV3X3: std::sync::OnceLock<Conv3x3> = std::sync::OnceLock::new();
+
+/// Fixes the form of the fp32 3×3 convolutions for this process (models built afterwards pack for
+/// it) and returns it. The first call decides; a later call asking for another logs a warning.
+pub fn select_conv3x3(want: Conv3x3) -> Conv3x3 {
+    let chosen = *CONV3X3.get_or_init(|| want);
+    if chosen != want {
+        tracing::warn!(chosen = chosen.name(), requested = want.name(), "the 3x3 convolution form was already chosen");
+    }
+    chosen
+}
+
+/// The form [`select_conv3x3`] fixed, else the one `DRAMA_CONV3X3` names, else [`Conv3x3::Auto`].
+pub fn conv3x3() -> Conv3x3 {
+    if let Some(&c) = CONV3X3.get() {
+        return c;
+    }
+    let want = std::env::var("DRAMA_CONV3X3").ok().and_then(|v| v.parse().ok()).unwrap_or_default();
+    select_conv3x3(want)
+}
+
+/// Whether fp32 trunks on kernel `isa` run their 3×3 stride-1 convolutions in the Winograd form.
+pub fn winograd_for(isa: Isa) -> bool {
+    match conv3x3() {
+        Conv3x3::Direct => false,
+        Conv3x3::Winograd => true,
+        Conv3x3::Auto => isa != Isa::AmxBf16x3,
+    }
+}
+
 /// An element type of the NHWC path, with its kernels.
 pub trait Elem: Copy + Default + PartialEq + Send + Sync + fmt::Debug + 'static {
     /// The precision this element type realises.
@@ -129,6 +203,11 @@ pub trait Elem: Copy + Default + PartialEq + Send + Sync + fmt::Debug + 'static 
     fn epilogue(acc: &[f32], bias: &[f32], res: Option<&[Self]>, relu: bool, out: &mut [Self]);
     /// `dst[i] ← src[i]` where `src[i] > dst[i]` (a max-pool step; NaN never replaces a value).
     fn max_assign(dst: &mut [Self], src: &[Self]);
+    /// The values as f32, where they are (the Winograd form runs on f32 only).
+    fn as_f32(s: &[Self]) -> Option<&[f32]> {
+        let _ = s;
+        None
+    }
     /// Splits runs of `run` values into bf16 pairs for [`kernels::split_block`]
     /// (see [`kernels::split_f32`]; a bf16 value splits into itself and zero).
     fn split(src: &[Self], run: usize, dst: &mut [Bf16]) {
@@ -165,6 +244,9 @@ impl Elem for f32 {
     }
     fn split(src: &[Self], run: usize, dst: &mut [Bf16]) {
         kernels::split_f32(src, run, dst)
+    }
+    fn as_f32(s: &[Self]) -> Option<&[f32]> {
+        Some(s)
     }
 }
 

@@ -27,7 +27,13 @@ fn round_bf16(v: &[f32]) -> Vec<f32> {
 }
 
 /// One convolution (+ bias, + residual, ReLU) on the NHWC path against candle's conv2d.
-fn check_conv<T: Elem>(isa: Isa, dims: (usize, usize, usize, usize), cout: usize, k: usize, stride: usize, pad: usize) {
+/// `winograd` packs the 3×3 stride-1 convolution in the Winograd form.
+fn check_conv<T: Elem>(
+    isa: Isa,
+    dims: (usize, usize, usize, usize),
+    (cout, k, stride, pad): (usize, usize, usize, usize),
+    winograd: bool,
+) {
     let (b, cin, h, w) = dims;
     let gather = pad > 1;
     let dev = Device::Cpu;
@@ -55,7 +61,12 @@ fn check_conv<T: Elem>(isa: Isa, dims: (usize, usize, usize, usize), cout: usize
     let want = (y + rt).unwrap().relu().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
 
     let pool = Arc::new(ActPool::new());
-    let packed = PackedConv::<T>::new(&wt, &bias, (cout, cin, k), stride, pad, gather, isa);
+    let packed = if winograd {
+        PackedConv::<T>::winograd(&wt, &bias, (cout, cin))
+    } else {
+        PackedConv::<T>::new(&wt, &bias, (cout, cin, k), stride, pad, gather, isa)
+    };
+    assert_eq!(packed.is_winograd(), winograd);
     let cs_in = if gather { cin } else { padded_channels(cin) };
     let xa = Act::<T>::from_nchw(Some(&pool), &x, dims, cs_in, if gather { pad } else { 1 });
     let ra = Act::<T>::from_nchw(Some(&pool), &res, (b, cout, ho, wo), padded_channels(cout), 1);
@@ -65,7 +76,7 @@ fn check_conv<T: Elem>(isa: Isa, dims: (usize, usize, usize, usize), cout: usize
     // bf16 rounds the output once more (half an ulp of 2^-8).
     let tol = if T::PRECISION == Precision::Bf16 { 8e-3 } else { 2e-5 };
     let e = rel_err(&got, &want);
-    assert!(e <= tol, "{isa:?} {dims:?}->{cout} k{k} s{stride} p{pad}: rel err {e}");
+    assert!(e <= tol, "{isa:?} {dims:?}->{cout} k{k} s{stride} p{pad} winograd {winograd}: rel err {e}");
     // The border and the padded channels stay zero.
     let data = out.data();
     for bi in 0..b {
@@ -115,7 +126,27 @@ fn f32_isas() -> Vec<Isa> {
 fn fp32_convolutions_match_candle() {
     for isa in f32_isas() {
         for (dims, cout, k, s, p) in conv_shapes() {
-            check_conv::<f32>(isa, dims, cout, k, s, p);
+            check_conv::<f32>(isa, dims, (cout, k, s, p), false);
+        }
+    }
+}
+
+/// The Winograd form of the 3×3 stride-1 convolutions against candle, on every fp32 kernel (the
+/// split ISA runs its GEMMs on the FMA kernel): odd sizes (a last tile row and column half
+/// outside the map), several tile groups per chunk, channel padding, cin ≠ cout, tiny maps.
+#[test]
+fn fp32_winograd_convolutions_match_candle() {
+    let shapes = [
+        (2, 64, 12, 40, 64),
+        (1, 8, 9, 7, 16),
+        (1, 32, 7, 9, 64),
+        (1, 96, 4, 6, 128),
+        (3, 32, 1, 1, 32),
+        (1, 64, 40, 70, 32),
+    ];
+    for isa in f32_isas() {
+        for (b, cin, h, w, cout) in shapes {
+            check_conv::<f32>(isa, (b, cin, h, w), (cout, 3, 1, 1), true);
         }
     }
 }
@@ -135,7 +166,7 @@ fn bf16_convolutions_match_candle_on_bf16_values() {
     }
     for isa in isas {
         for (dims, cout, k, s, p) in conv_shapes() {
-            check_conv::<Bf16>(isa, dims, cout, k, s, p);
+            check_conv::<Bf16>(isa, dims, (cout, k, s, p), false);
         }
     }
 }
@@ -245,17 +276,23 @@ fn fp32_model_equals_candle_path_every_variant() {
         assert_eq!(flat(&traj), flat(&b.trajectory), "{v}: trajectory-only pass");
         // Every fp32 kernel, not only the one this CPU picks by default.
         for isa in f32_isas() {
-            let mut m = fast.clone();
-            let msc = m.image_msc.as_ref().zip(m.lidar_msc.as_ref());
-            m.fast = Some(Arc::new(
-                FastTrunks::build_for(&m.image_encoder, &m.lidar_encoder, msc, Precision::Fp32, isa).unwrap(),
-            ));
-            let out = m.forward(&c, &l, &s).unwrap();
-            for (name, x, y) in
-                [("trajectory", &out.trajectory, &a.trajectory), ("bev", &out.bev_semantic_map, &a.bev_semantic_map)]
-            {
-                let e = rel_err(&flat(x), &flat(y));
-                assert!(e <= 1e-4, "{v} {isa:?} {name}: rel err {e}");
+            for winograd in [false, true] {
+                let mut m = fast.clone();
+                let msc = m.image_msc.as_ref().zip(m.lidar_msc.as_ref());
+                let trunks =
+                    FastTrunks::build_for(&m.image_encoder, &m.lidar_encoder, msc, Precision::Fp32, isa, winograd)
+                        .unwrap();
+                let form = if winograd { Conv3x3::Winograd } else { Conv3x3::Direct };
+                assert_eq!(trunks.conv3x3(), form);
+                m.fast = Some(Arc::new(trunks));
+                let out = m.forward(&c, &l, &s).unwrap();
+                for (name, x, y) in [
+                    ("trajectory", &out.trajectory, &a.trajectory),
+                    ("bev", &out.bev_semantic_map, &a.bev_semantic_map),
+                ] {
+                    let e = rel_err(&flat(x), &flat(y));
+                    assert!(e <= 1e-4, "{v} {isa:?} {form} {name}: rel err {e}");
+                }
             }
         }
     }
@@ -284,7 +321,7 @@ fn bf16_model_stays_close_to_fp32() {
     for isa in [Isa::Portable, Isa::Amx, Isa::Avx512Bf16] {
         let mut m = f32m.clone();
         m.fast = Some(Arc::new(
-            FastTrunks::build_for(&m.image_encoder, &m.lidar_encoder, None, Precision::Bf16, isa).unwrap(),
+            FastTrunks::build_for(&m.image_encoder, &m.lidar_encoder, None, Precision::Bf16, isa, false).unwrap(),
         ));
         assert_eq!(m.trunk_runtime().precision, Precision::Bf16);
         let out = flat(&m.forward_trajectory(&c, &l, &s).unwrap());
@@ -293,5 +330,8 @@ fn bf16_model_stays_close_to_fp32() {
             Some(r) => assert!(rel_err(&out, r) <= 1e-4, "{isa:?}: {}", rel_err(&out, r)),
         }
     }
-    assert!(FastTrunks::build_for(&f32m.image_encoder, &f32m.lidar_encoder, None, Precision::Fp32, Isa::Amx).is_err());
+    assert!(
+        FastTrunks::build_for(&f32m.image_encoder, &f32m.lidar_encoder, None, Precision::Fp32, Isa::Amx, false)
+            .is_err()
+    );
 }

@@ -25,22 +25,29 @@ pub struct FastResNet<T> {
     stem_pad: usize,
     layers: Vec<Vec<FastBlock<T>>>,
     isa: Isa,
+    winograd: bool,
     pool: Arc<ActPool<T>>,
 }
 
-fn pack<T: Elem>(c: &ConvBn, gather: bool, isa: Isa) -> Result<PackedConv<T>> {
+/// Packs one folded convolution: in the Winograd form when `winograd` and it is a 3×3, stride-1,
+/// padding-1 convolution of an fp32 trunk.
+fn pack<T: Elem>(c: &ConvBn, gather: bool, isa: Isa, winograd: bool) -> Result<PackedConv<T>> {
     let (w, b, stride, pad) = c.folded()?;
     let (cout, cin, k, _) = w.dims4()?;
     let w = w.flatten_all()?.to_vec1::<f32>()?;
     let b = b.to_vec1::<f32>()?;
+    if winograd && T::PRECISION == Precision::Fp32 && !gather && (k, stride, pad) == (3, 1, 1) {
+        return Ok(PackedConv::winograd(&w, &b, (cout, cin)));
+    }
     Ok(PackedConv::new(&w, &b, (cout, cin, k), stride, pad, gather, isa))
 }
 
 impl<T: Elem> FastResNet<T> {
-    /// Packs `trunk` (BatchNorm folded on the way if it is not already) for kernel `isa`.
-    pub fn from_resnet(trunk: &ResNet, isa: Isa) -> Result<Self> {
+    /// Packs `trunk` (BatchNorm folded on the way if it is not already) for kernel `isa`, its 3×3
+    /// stride-1 convolutions in the Winograd form when `winograd` (fp32 only).
+    pub fn from_resnet(trunk: &ResNet, isa: Isa, winograd: bool) -> Result<Self> {
         let (_, _, _, stem_pad) = trunk.stem_conv().folded()?;
-        let stem = pack(trunk.stem_conv(), true, isa)?;
+        let stem = pack(trunk.stem_conv(), true, isa, false)?;
         let layers = trunk
             .blocks()
             .iter()
@@ -50,15 +57,21 @@ impl<T: Elem> FastResNet<T> {
                     .map(|b| {
                         let (c1, c2, ds) = b.convs();
                         Ok(FastBlock {
-                            conv1: pack(c1, false, isa)?,
-                            conv2: pack(c2, false, isa)?,
-                            downsample: ds.map(|d| pack(d, false, isa)).transpose()?,
+                            conv1: pack(c1, false, isa, winograd)?,
+                            conv2: pack(c2, false, isa, winograd)?,
+                            downsample: ds.map(|d| pack(d, false, isa, false)).transpose()?,
                         })
                     })
                     .collect::<Result<Vec<_>>>()
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { stem, stem_pad, layers, isa, pool: Arc::new(ActPool::new()) })
+        let winograd = layers.iter().flatten().any(|b| b.conv2.is_winograd());
+        Ok(Self { stem, stem_pad, layers, isa, winograd, pool: Arc::new(ActPool::new()) })
+    }
+
+    /// Whether the 3×3 stride-1 convolutions run in the Winograd form.
+    pub fn winograd(&self) -> bool {
+        self.winograd
     }
 
     /// The kernel the trunk runs on.
@@ -109,10 +122,10 @@ pub struct TrunkPair<T> {
 }
 
 impl<T: Elem> TrunkPair<T> {
-    fn new(image: &ResNet, lidar: &ResNet, msc: Option<(&Msc, &Msc)>, isa: Isa) -> Result<Self> {
+    fn new(image: &ResNet, lidar: &ResNet, msc: Option<(&Msc, &Msc)>, isa: Isa, winograd: bool) -> Result<Self> {
         Ok(Self {
-            image: FastResNet::from_resnet(image, isa)?,
-            lidar: FastResNet::from_resnet(lidar, isa)?,
+            image: FastResNet::from_resnet(image, isa, winograd)?,
+            lidar: FastResNet::from_resnet(lidar, isa, winograd)?,
             msc: msc
                 .map(|(i, l)| Ok::<_, candle_core::Error>((FastMsc::from_msc(i, isa)?, FastMsc::from_msc(l, isa)?)))
                 .transpose()?,
@@ -145,24 +158,27 @@ impl FastTrunks {
             }),
         };
         let precision = if matches!(isa, Isa::Amx | Isa::Avx512Bf16) { Precision::Bf16 } else { Precision::Fp32 };
-        Self::build_for(image, lidar, msc, precision, isa)
+        let winograd = precision == Precision::Fp32 && super::winograd_for(isa);
+        Self::build_for(image, lidar, msc, precision, isa, winograd)
     }
 
     /// Packs both trunks at `precision` for kernel `isa` ([`Isa::Portable`] serves both; an ISA the
-    /// CPU lacks runs the portable kernels). A kernel of the other precision is an error.
+    /// CPU lacks runs the portable kernels), the fp32 trunks' 3×3 stride-1 convolutions in the
+    /// Winograd form when `winograd`. A kernel of the other precision is an error.
     pub fn build_for(
         image: &ResNet,
         lidar: &ResNet,
         msc: Option<(&Msc, &Msc)>,
         precision: Precision,
         isa: Isa,
+        winograd: bool,
     ) -> Result<Self> {
         match (precision, isa) {
             (Precision::Bf16, Isa::Amx | Isa::Avx512Bf16 | Isa::Portable) => {
-                Ok(Self::Bf16(TrunkPair::new(image, lidar, msc, isa)?))
+                Ok(Self::Bf16(TrunkPair::new(image, lidar, msc, isa, false)?))
             }
             (Precision::Fp32, Isa::Avx512 | Isa::Avx2 | Isa::AmxBf16x3 | Isa::Portable) => {
-                Ok(Self::F32(TrunkPair::new(image, lidar, msc, isa)?))
+                Ok(Self::F32(TrunkPair::new(image, lidar, msc, isa, winograd)?))
             }
             _ => candle_core::bail!("kernel {} does not run {precision}", isa.name()),
         }
@@ -181,6 +197,14 @@ impl FastTrunks {
         match self {
             Self::F32(p) => p.image.isa(),
             Self::Bf16(p) => p.image.isa(),
+        }
+    }
+
+    /// How the 3×3 stride-1 convolutions run.
+    pub fn conv3x3(&self) -> super::Conv3x3 {
+        match self {
+            Self::F32(p) if p.image.winograd() => super::Conv3x3::Winograd,
+            _ => super::Conv3x3::Direct,
         }
     }
 }

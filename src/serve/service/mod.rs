@@ -290,6 +290,7 @@ impl Service {
             conv_backend: model.conv_backend,
             kernel: model.kernel,
             training: model.training,
+            conv3x3: model.conv3x3,
         }
     }
 
