@@ -19,36 +19,40 @@ pub const POINTS: usize = 16;
 /// Channels handled per step of the transforms (two ymm, one zmm).
 const L: usize = 16;
 
-/// Lane-wise `a − b` and `a + b` over one step of channels.
-#[inline(always)]
-fn sub(a: &[f32; L], b: &[f32; L]) -> [f32; L] {
-    std::array::from_fn(|l| a[l] - b[l])
-}
-#[inline(always)]
-fn add(a: &[f32; L], b: &[f32; L]) -> [f32; L] {
-    std::array::from_fn(|l| a[l] + b[l])
-}
-
-/// `Bᵀ v` on four vectors: `Bᵀ = [[1, 0, −1, 0], [0, 1, 1, 0], [0, −1, 1, 0], [0, 1, 0, −1]]`.
-#[inline(always)]
-fn bt(v: [&[f32; L]; 4]) -> [[f32; L]; 4] {
-    [sub(v[0], v[2]), add(v[1], v[2]), sub(v[2], v[1]), sub(v[1], v[3])]
-}
-
 #[inline(always)]
 pub(super) fn input_tile_body(rows: [&[f32]; 4], c: usize, out: &mut [f32], stride: usize) {
     for ch in (0..c).step_by(L) {
         // d[r][q]: pixel q of tile row r, channels ch..ch + 16.
-        let d: [[&[f32; L]; 4]; 4] = std::array::from_fn(|r| {
-            std::array::from_fn(|q| rows[r][q * c + ch..q * c + ch + L].try_into().expect("16 channels"))
-        });
-        // Down the columns (Bᵀ d), then along the rows ((Bᵀ d) B).
-        let cols: [[[f32; L]; 4]; 4] = std::array::from_fn(|q| bt([d[0][q], d[1][q], d[2][q], d[3][q]]));
-        for (r, out_row) in out.chunks_mut(4 * stride).take(4).enumerate() {
-            let v = bt([&cols[0][r], &cols[1][r], &cols[2][r], &cols[3][r]]);
-            for (q, vq) in v.iter().enumerate() {
-                out_row[q * stride + ch..q * stride + ch + L].copy_from_slice(vq);
+        let mut d = [[[0f32; L]; 4]; 4];
+        for (dr, row) in d.iter_mut().zip(rows) {
+            for (q, dq) in dr.iter_mut().enumerate() {
+                dq.copy_from_slice(&row[q * c + ch..q * c + ch + L]);
             }
+        }
+        // Down the columns, Bᵀ d with Bᵀ = [[1, 0, −1, 0], [0, 1, 1, 0], [0, −1, 1, 0], [0, 1, 0, −1]] ...
+        let mut t = [[[0f32; L]; 4]; 4];
+        for q in 0..4 {
+            for l in 0..L {
+                let (d0, d1, d2, d3) = (d[0][q][l], d[1][q][l], d[2][q][l], d[3][q][l]);
+                t[0][q][l] = d0 - d2;
+                t[1][q][l] = d1 + d2;
+                t[2][q][l] = d2 - d1;
+                t[3][q][l] = d1 - d3;
+            }
+        }
+        // ... then along the rows, (Bᵀ d) B.
+        let mut v = [[0f32; L]; POINTS];
+        for r in 0..4 {
+            for l in 0..L {
+                let (t0, t1, t2, t3) = (t[r][0][l], t[r][1][l], t[r][2][l], t[r][3][l]);
+                v[4 * r][l] = t0 - t2;
+                v[4 * r + 1][l] = t1 + t2;
+                v[4 * r + 2][l] = t2 - t1;
+                v[4 * r + 3][l] = t1 - t3;
+            }
+        }
+        for (xi, vx) in v.iter().enumerate() {
+            out[xi * stride + ch..xi * stride + ch + L].copy_from_slice(vx);
         }
     }
 }
@@ -73,18 +77,20 @@ pub fn input_tile(rows: [&[f32]; 4], c: usize, out: &mut [f32], stride: usize) {
 
 #[inline(always)]
 pub(super) fn output_tile_body(m: &[[f32; super::MB * NB]], i: usize, y: &mut [[f32; NB]; 4]) {
-    let rows: [&[f32; NB]; POINTS] =
-        std::array::from_fn(|xi| m[xi][i * NB..(i + 1) * NB].try_into().expect("32 channels"));
+    assert!(m.len() == POINTS && i < super::MB);
+    let o = i * NB;
     for j in 0..NB {
-        // Aᵀ M (Aᵀ = [[1, 1, 1, 0], [0, 1, −1, −1]]) down the columns, then (Aᵀ M) A along the rows.
-        let col = |q: usize| {
-            (rows[q][j] + rows[4 + q][j] + rows[8 + q][j], rows[4 + q][j] - rows[8 + q][j] - rows[12 + q][j])
-        };
-        let (c0, c1, c2, c3) = (col(0), col(1), col(2), col(3));
-        y[0][j] = c0.0 + c1.0 + c2.0;
-        y[1][j] = c1.0 - c2.0 - c3.0;
-        y[2][j] = c0.1 + c1.1 + c2.1;
-        y[3][j] = c1.1 - c2.1 - c3.1;
+        // Down the columns, Aᵀ M with Aᵀ = [[1, 1, 1, 0], [0, 1, −1, −1]], then along the rows, (Aᵀ M) A.
+        let mut s = [[0f32; 4]; 2];
+        for q in 0..4 {
+            let (m0, m1, m2, m3) = (m[q][o + j], m[4 + q][o + j], m[8 + q][o + j], m[12 + q][o + j]);
+            s[0][q] = m0 + m1 + m2;
+            s[1][q] = m1 - m2 - m3;
+        }
+        for p in 0..2 {
+            y[2 * p][j] = s[p][0] + s[p][1] + s[p][2];
+            y[2 * p + 1][j] = s[p][1] - s[p][2] - s[p][3];
+        }
     }
 }
 

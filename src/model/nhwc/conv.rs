@@ -291,24 +291,86 @@ impl<T: Elem> PackedConv<T> {
         out
     }
 
-    /// The Winograd form of [`Self::forward`] into `out` (zeroed, the output's shape). Each chunk
-    /// of output rows (an even number) is cut into groups of 32 tiles of 2 × 2 pixels; a group's
-    /// 4 × 4 input tiles are transformed once, then for each block of 32 output channels the 16
-    /// points' block GEMMs run and their products are transformed back into the output, with
-    /// bias, residual and ReLU, while they are in cache.
+    /// The Winograd form of [`Self::forward`] into `out` (zeroed, the output's shape). The output
+    /// is cut into tiles of 2 × 2 pixels and the tiles into groups of 32 (the block GEMM's rows); a
+    /// group's 4 × 4 input tiles are transformed once, then for each block of 32 output channels the
+    /// 16 points' block GEMMs run and their products are transformed back into the output, with
+    /// bias, residual and ReLU. Maps of many tiles run in parallel over chunks of output rows (an
+    /// even number each); maps too small to fill a group per core (the last stage of a LiDAR trunk,
+    /// 8 × 8 pixels) run in parallel over the blocks of output channels instead, with groups that
+    /// span the batch.
     fn forward_winograd(&self, isa: Isa, x: &Act<T>, residual: Option<&Act<T>>, relu: bool, out: &mut Act<T>) {
         let (Some(xd), Panels::Native(p)) = (T::as_f32(x.data()), &self.panels) else {
             panic!("the Winograd form runs on f32 with native panels")
         };
-        let panels = T::as_f32(p.as_slice()).expect("f32 panels");
-        let (cs, wp, plane) = (self.cin_s, x.wp(), x.plane());
-        let (hp, wo) = (x.h() + 2, out.w());
-        let tiles_wide = wo.div_ceil(2);
-        // Rows below the input's bottom border (an odd height) read zeros; a column past the right
-        // border (an odd width) is the next row's zero left border, or the plane's zero slack.
-        let zero = vec![0f32; 4 * cs];
-        let plen = kernels::panel_len(POINTS, cs);
+        let run = WinogradRun {
+            xd,
+            panels: T::as_f32(p.as_slice()).expect("f32 panels"),
+            cs: self.cin_s,
+            wp: x.wp(),
+            plane: x.plane(),
+            hp: x.h() + 2,
+            zero: vec![0f32; 4 * self.cin_s],
+        };
+        let (ho, wo) = (out.h(), out.w());
+        let (tiles_high, tiles_wide) = (ho.div_ceil(2), wo.div_ceil(2));
         let (n_blocks, wp_out, cout_s) = (self.cout_s / NB, wo + 2, self.cout_s);
+        // Output pixels of tile (ty, tx), channel block nb, into the rows y0..y1 of image bi.
+        let emit =
+            |bi: usize, (y0, y1): (usize, usize), rows: &mut [T], (ty, tx): (usize, usize), nb, y: &[[f32; NB]; 4]| {
+                for (pq, yv) in y.iter().enumerate() {
+                    let (oy, ox) = (2 * ty + pq / 2, 2 * tx + pq % 2);
+                    if oy < y0 || oy >= y1 || ox >= wo {
+                        continue;
+                    }
+                    let o = ((oy - y0) * wp_out + ox + 1) * cout_s + nb * NB;
+                    let res = residual.map(|r| {
+                        let at = r.pixel(bi, oy, ox) + nb * NB;
+                        &r.data()[at..at + NB]
+                    });
+                    T::epilogue(yv, &self.bias[nb * NB..], res, relu, &mut rows[o..o + NB]);
+                }
+            };
+        let total = x.b() * tiles_high * tiles_wide;
+        if n_blocks > 1 && (tiles_high * tiles_wide < MB || total < rayon::current_num_threads() * MB) {
+            let tiles: Vec<(usize, usize, usize)> = (0..x.b())
+                .flat_map(|bi| (0..tiles_high).flat_map(move |ty| (0..tiles_wide).map(move |tx| (bi, ty, tx))))
+                .collect();
+            let group_len = POINTS * MB * run.cs;
+            let mut v = vec![0f32; tiles.len().div_ceil(MB) * group_len];
+            v.par_chunks_mut(group_len).zip(tiles.par_chunks(MB)).for_each(|(vg, group)| {
+                for (i, &(bi, ty, tx)) in group.iter().enumerate() {
+                    run.transform(bi, (ty, tx), &mut vg[i * run.cs..]);
+                }
+            });
+            // ys[nb][tile]: the tile's four output pixels in channel block nb.
+            let ys: Vec<Vec<[[f32; NB]; 4]>> = (0..n_blocks)
+                .into_par_iter()
+                .map(|nb| {
+                    let mut m = vec![[0f32; MB * NB]; POINTS];
+                    let mut ys = Vec::with_capacity(tiles.len());
+                    for (vg, group) in v.chunks(group_len).zip(tiles.chunks(MB)) {
+                        run.products(isa, vg, nb, &mut m);
+                        for i in 0..group.len() {
+                            let mut y = [[0f32; NB]; 4];
+                            winograd::output_tile(&m, i, &mut y);
+                            ys.push(y);
+                        }
+                    }
+                    ys
+                })
+                .collect();
+            out.par_row_chunks_aligned(2, ho, |bi, y0, y1, rows| {
+                for (t, &(tb, ty, tx)) in tiles.iter().enumerate() {
+                    if tb == bi {
+                        for (nb, y) in ys.iter().enumerate() {
+                            emit(bi, (y0, y1), rows, (ty, tx), nb, &y[t]);
+                        }
+                    }
+                }
+            });
+            return;
+        }
         out.par_row_chunks_aligned(2, 2 * MB.div_ceil(tiles_wide), |bi, y0, y1, rows| {
             let tiles: Vec<(usize, usize)> =
                 (y0 / 2..y1.div_ceil(2)).flat_map(|ty| (0..tiles_wide).map(move |tx| (ty, tx))).collect();
@@ -316,43 +378,18 @@ impl<T: Elem> PackedConv<T> {
                 let (v, m) = &mut *scratch.borrow_mut();
                 // Rows of a part-filled group keep an earlier group's (finite) values; their
                 // products are never read.
-                v.resize(POINTS * MB * cs, 0.0);
+                v.resize(POINTS * MB * run.cs, 0.0);
                 m.resize(POINTS, [0.0; MB * NB]);
                 let mut y = [[0f32; NB]; 4];
                 for group in tiles.chunks(MB) {
-                    for (i, &(ty, tx)) in group.iter().enumerate() {
-                        let tile_rows: [&[f32]; 4] = std::array::from_fn(|r| {
-                            let row = 2 * ty + r;
-                            if row < hp {
-                                let at = bi * plane + (row * wp + 2 * tx) * cs;
-                                &xd[at..at + 4 * cs]
-                            } else {
-                                &zero[..]
-                            }
-                        });
-                        winograd::input_tile(tile_rows, cs, &mut v[i * cs..], MB * cs);
+                    for (i, &tile) in group.iter().enumerate() {
+                        run.transform(bi, tile, &mut v[i * run.cs..]);
                     }
                     for nb in 0..n_blocks {
-                        let panel = &panels[nb * plen..(nb + 1) * plen];
-                        for (xi, mx) in m.iter_mut().enumerate() {
-                            let base = xi * MB * cs;
-                            let a = BlockA { a: v, base: [base, base + HALF * cs], lda: cs, taps: &[0], k: cs };
-                            kernels::f32_block(isa, &a, &panel[xi * cs * NB..(xi + 1) * cs * NB], mx);
-                        }
-                        for (i, &(ty, tx)) in group.iter().enumerate() {
+                        run.products(isa, v, nb, m);
+                        for (i, &tile) in group.iter().enumerate() {
                             winograd::output_tile(m, i, &mut y);
-                            for (pq, yv) in y.iter().enumerate() {
-                                let (oy, ox) = (2 * ty + pq / 2, 2 * tx + pq % 2);
-                                if oy >= y1 || ox >= wo {
-                                    continue;
-                                }
-                                let o = ((oy - y0) * wp_out + ox + 1) * cout_s + nb * NB;
-                                let res = residual.map(|r| {
-                                    let at = r.pixel(bi, oy, ox) + nb * NB;
-                                    &r.data()[at..at + NB]
-                                });
-                                T::epilogue(yv, &self.bias[nb * NB..], res, relu, &mut rows[o..o + NB]);
-                            }
+                            emit(bi, (y0, y1), rows, tile, nb, &y);
                         }
                     }
                 }
@@ -402,4 +439,48 @@ fn split_input<T: Elem>(x: &Act<T>) -> SplitInput {
         .zip(src.par_chunks(cs * SPLIT_CHUNK_PIXELS))
         .for_each(|(d, s)| T::split(s, cs, d));
     SplitInput(buf)
+}
+
+/// What the two schedules of the Winograd form share: the input, its layout and the panels.
+struct WinogradRun<'a> {
+    xd: &'a [f32],
+    panels: &'a [f32],
+    cs: usize,
+    wp: usize,
+    plane: usize,
+    hp: usize,
+    /// A tile row below the input's bottom border (an odd height) reads these zeros. A column past
+    /// the right border (an odd width) is the next row's zero left border, or the plane's zero slack.
+    zero: Vec<f32>,
+}
+
+impl WinogradRun<'_> {
+    /// Transforms the 4 × 4 input tile under output tile `(ty, tx)` of image `bi` into row 0 of
+    /// `dst`'s 16 points (`32·cs` apart: the group layout the block GEMMs read).
+    fn transform(&self, bi: usize, (ty, tx): (usize, usize), dst: &mut [f32]) {
+        let cs = self.cs;
+        let rows: [&[f32]; 4] = std::array::from_fn(|r| {
+            let row = 2 * ty + r;
+            if row < self.hp {
+                let at = bi * self.plane + (row * self.wp + 2 * tx) * cs;
+                &self.xd[at..at + 4 * cs]
+            } else {
+                &self.zero[..]
+            }
+        });
+        winograd::input_tile(rows, cs, dst, MB * cs);
+    }
+
+    /// The 16 points' block GEMMs of one transformed group `v` with output-channel block `nb`.
+    fn products(&self, isa: Isa, v: &[f32], nb: usize, m: &mut [[f32; MB * NB]]) {
+        let cs = self.cs;
+        let plen = kernels::panel_len(POINTS, cs);
+        let panel = &self.panels[nb * plen..(nb + 1) * plen];
+        for (xi, mx) in m.iter_mut().enumerate() {
+            let base = xi * MB * cs;
+            let a = BlockA { a: v, base: [base, base + HALF * cs], lda: cs, taps: &[0], k: cs };
+            let mx: &mut [f32; MB * NB] = mx;
+            kernels::f32_block(isa, &a, &panel[xi * cs * NB..(xi + 1) * cs * NB], mx);
+        }
+    }
 }

@@ -133,7 +133,8 @@ fn fp32_convolutions_match_candle() {
 
 /// The Winograd form of the 3×3 stride-1 convolutions against candle, on every fp32 kernel (the
 /// split ISA runs its GEMMs on the FMA kernel): odd sizes (a last tile row and column half
-/// outside the map), several tile groups per chunk, channel padding, cin ≠ cout, tiny maps.
+/// outside the map), several tile groups per chunk, channel padding, cin ≠ cout, and maps too
+/// small to fill a group (run over channel blocks, with groups that span the batch).
 #[test]
 fn fp32_winograd_convolutions_match_candle() {
     let shapes = [
@@ -143,6 +144,8 @@ fn fp32_winograd_convolutions_match_candle() {
         (1, 96, 4, 6, 128),
         (3, 32, 1, 1, 32),
         (1, 64, 40, 70, 32),
+        (3, 64, 5, 7, 64),
+        (2, 64, 16, 16, 96),
     ];
     for isa in f32_isas() {
         for (b, cin, h, w, cout) in shapes {
