@@ -127,6 +127,7 @@ avx2_build! {
     max_assign_bf16 => super::math::max_assign_bf16_body, (dst: &mut [Bf16], src: &[Bf16]);
     ycc_quarter => super::math::ycc_quarter_body,
         (rows: super::math::YccRows<'_>, x: usize, r: &mut [f32], g: &mut [f32], b: &mut [f32]);
+    softmax_scaled => super::math::softmax_scaled_body, (v: &mut [f32], scale: f32);
     winograd_input_tile => super::winograd::input_tile_body,
         (rows: [&[f32]; 4], c: usize, out: &mut [f32], stride: usize);
     winograd_output_tile => super::winograd::output_tile_body,

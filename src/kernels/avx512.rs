@@ -378,3 +378,13 @@ pub(super) fn winograd_output_tile(m: &[[f32; MB * NB]], i: usize, y: &mut [[f32
     // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
     unsafe { winograd_output_tile_avx512(m, i, y) }
 }
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+fn softmax_scaled_avx512(v: &mut [f32], scale: f32) {
+    super::math::softmax_scaled_body(v, scale)
+}
+
+pub(super) fn softmax_scaled(v: &mut [f32], scale: f32) {
+    // SAFETY: only the CPU feature is required (the body is safe, bounds-checked Rust).
+    unsafe { softmax_scaled_avx512(v, scale) }
+}

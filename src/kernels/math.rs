@@ -241,6 +241,54 @@ pub fn layer_norm(x: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
 }
 
 #[inline(always)]
+pub(super) fn softmax_scaled_body(v: &mut [f32], scale: f32) {
+    const L: usize = 16;
+    // Sixteen partial maxima and sums, so that the reductions vectorise.
+    let split = v.len() / L * L;
+    let mut m = [f32::NEG_INFINITY; L];
+    for c in v[..split].chunks_exact_mut(L) {
+        for j in 0..L {
+            c[j] *= scale;
+            m[j] = if c[j] > m[j] { c[j] } else { m[j] };
+        }
+    }
+    for (j, x) in v[split..].iter_mut().enumerate() {
+        *x *= scale;
+        m[j] = if *x > m[j] { *x } else { m[j] };
+    }
+    let mx = m.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut s = [0f32; L];
+    for c in v[..split].chunks_exact_mut(L) {
+        for j in 0..L {
+            c[j] = exp(c[j] - mx);
+            s[j] += c[j];
+        }
+    }
+    for (j, x) in v[split..].iter_mut().enumerate() {
+        *x = exp(*x - mx);
+        s[j] += *x;
+    }
+    let inv = 1.0 / s.iter().sum::<f32>();
+    for x in v.iter_mut() {
+        *x *= inv;
+    }
+}
+
+/// `v ← softmax(scale · v)` over one row of attention logits (max subtracted first, as torch does).
+pub fn softmax_scaled(v: &mut [f32], scale: f32) {
+    assert!(!v.is_empty(), "softmax of an empty row");
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx512 {
+        return super::avx512::softmax_scaled(v, scale);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::caps().avx2 {
+        return super::avx2::softmax_scaled(v, scale);
+    }
+    softmax_scaled_body(v, scale)
+}
+
+#[inline(always)]
 pub(super) fn max_assign_f32_body(dst: &mut [f32], src: &[f32]) {
     for (d, &s) in dst.iter_mut().zip(src) {
         *d = if s > *d { s } else { *d };

@@ -311,6 +311,10 @@ fn avx2_builds_equal_the_plain_loops() {
     avx2::layer_norm(&mut a, &y, &z, 1e-5);
     math::layer_norm_body(&mut b, &y, &z, 1e-5);
     assert_eq!(a, b, "layer_norm");
+    let (mut a, mut b) = (scaled.clone(), scaled.clone());
+    avx2::softmax_scaled(&mut a, 0.7);
+    math::softmax_scaled_body(&mut b, 0.7);
+    assert_eq!(a, b, "softmax_scaled");
     let mut with_nan = y.clone();
     with_nan[7] = f32::NAN;
     let (mut a, mut b) = (x.clone(), x.clone());
@@ -366,4 +370,20 @@ fn avx2_builds_equal_the_plain_loops() {
     // the intrinsics fuse the multiply-adds: equal to rounding
     assert!(max_rel(&a, &b) < 1e-5, "scan_block: {}", max_rel(&a, &b));
     assert!((0..l).all(|t| a[t * scan::LANES + 13..(t + 1) * scan::LANES].iter().all(|&v| v == 0.0)));
+}
+
+/// The softmax row kernel against a float64 softmax, on lengths with and without a tail.
+#[test]
+fn softmax_matches_a_float64_softmax() {
+    for n in [1usize, 7, 16, 320, 333] {
+        let x: Vec<f32> = values(n, 40 + n as u64).iter().map(|v| v * 9.0).collect();
+        let mut got = x.clone();
+        super::math::softmax_scaled(&mut got, 0.35);
+        let m = x.iter().map(|&v| f64::from(v) * 0.35).fold(f64::NEG_INFINITY, f64::max);
+        let e: Vec<f64> = x.iter().map(|&v| (f64::from(v) * 0.35 - m).exp()).collect();
+        let s: f64 = e.iter().sum();
+        for (g, w) in got.iter().zip(&e) {
+            assert!((f64::from(*g) - w / s).abs() < 1e-6, "n {n}: {g} vs {}", w / s);
+        }
+    }
 }

@@ -117,19 +117,20 @@ pub fn transform_weights(weight: &[f32], (cout, cin): (usize, usize), cin_s: usi
     assert!(weight.len() == cout * cin * 9 && cin_s >= cin && cout_s >= cout, "winograd weights: bad shape");
     const G: [[f64; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]];
     let mut u = vec![0f32; POINTS * cin_s * cout_s];
-    for co in 0..cout {
-        for ci in 0..cin {
+    // Input channel outer, output channel inner: the 16 rows written are contiguous in `co`.
+    for ci in 0..cin {
+        for co in 0..cout {
             let g = &weight[(co * cin + ci) * 9..][..9];
             // G g (4 × 3), then (G g) Gᵀ (4 × 4).
             let mut gg = [[0f64; 3]; 4];
             for (r, gr) in G.iter().enumerate() {
                 for c in 0..3 {
-                    gg[r][c] = (0..3).map(|k| gr[k] * f64::from(g[k * 3 + c])).sum();
+                    gg[r][c] = gr[0] * f64::from(g[c]) + gr[1] * f64::from(g[3 + c]) + gr[2] * f64::from(g[6 + c]);
                 }
             }
-            for r in 0..4 {
+            for (r, ggr) in gg.iter().enumerate() {
                 for (q, gq) in G.iter().enumerate() {
-                    let v: f64 = (0..3).map(|k| gg[r][k] * gq[k]).sum();
+                    let v = ggr[0] * gq[0] + ggr[1] * gq[1] + ggr[2] * gq[2];
                     u[((4 * r + q) * cin_s + ci) * cout_s + co] = v as f32;
                 }
             }

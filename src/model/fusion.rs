@@ -9,7 +9,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::model::config::{FusionKind, ModelConfig};
-use crate::model::layers::{Conv2d, LayerNorm, Linear, attention, dropout, layer_norm, resize_bilinear};
+use crate::model::layers::{Conv2d, HostNorm, LayerNorm, Linear, attention, dropout, layer_norm, resize_bilinear};
 use crate::model::mamba2::Mamba2;
 use crate::model::nhwc::PackedLinear;
 
@@ -33,8 +33,21 @@ struct GptBlock {
     attn: GptSelfAttention,
     mlp0: Linear,
     mlp2: Linear,
-    /// key, query, value, proj, mlp0, mlp2 packed for the block kernels (inference only).
-    packed: Option<Arc<[PackedLinear; 6]>>,
+    /// The block's inference parameters for the block kernels and the host pass.
+    packed: Option<Arc<GptPacked>>,
+}
+
+/// A GPT block packed for inference: query, key and value as one `[3C, C]` layer (one GEMM, the
+/// rows `[q | k | v]` that [`crate::model::nhwc::self_attention`] reads), the output projection, the
+/// MLP and both norms as host values.
+#[derive(Debug)]
+struct GptPacked {
+    qkv: PackedLinear,
+    proj: PackedLinear,
+    mlp0: PackedLinear,
+    mlp2: PackedLinear,
+    ln1: HostNorm,
+    ln2: HostNorm,
 }
 
 impl GptBlock {
@@ -63,35 +76,74 @@ impl GptBlock {
             None => None,
             Some(p) => {
                 let a = &self.attn;
+                let c = a.query.weight().dim(1)?;
+                let (mut w, mut bias) = (Vec::with_capacity(3 * c * c), Vec::with_capacity(3 * c));
+                for l in [&a.query, &a.key, &a.value] {
+                    w.extend(l.weight().flatten_all()?.to_vec1::<f32>()?);
+                    match l.bias() {
+                        Some(b) => bias.extend(b.to_vec1::<f32>()?),
+                        None => bias.extend(std::iter::repeat_n(0f32, c)),
+                    }
+                }
                 let f = |l: &Linear| PackedLinear::from_linear(l, p);
-                Some(Arc::new([f(&a.key)?, f(&a.query)?, f(&a.value)?, f(&a.proj)?, f(&self.mlp0)?, f(&self.mlp2)?]))
+                Some(Arc::new(GptPacked {
+                    qkv: PackedLinear::new(&w, (3 * c, c), Some(&bias), p),
+                    proj: f(&a.proj)?,
+                    mlp0: f(&self.mlp0)?,
+                    mlp2: f(&self.mlp2)?,
+                    ln1: self.ln1.host_params()?,
+                    ln2: self.ln2.host_params()?,
+                }))
             }
         };
         Ok(())
     }
 
+    /// The block at inference on host rows `x` `[b·t, C]` (packed only), in place.
+    fn forward_host(&self, x: &mut [f32], b: usize, t: usize) -> Result<()> {
+        use rayon::prelude::*;
+        let Some(p) = &self.packed else { candle_core::bail!("GPT block is not packed for the host pass") };
+        let (rows, c) = (b * t, x.len() / (b * t).max(1));
+        let norm = |x: &[f32], (w, bias, eps): &HostNorm| {
+            let mut h = x.to_vec();
+            h.par_chunks_mut(c).for_each(|row| crate::kernels::math::layer_norm(row, w, bias, *eps));
+            h
+        };
+        let add = |x: &mut [f32], y: &[f32]| x.par_iter_mut().zip(y).for_each(|(a, &v)| *a += v);
+        let qkv = p.qkv.forward(&norm(x, &p.ln1), rows);
+        let y = crate::model::nhwc::self_attention(&qkv, b, t, c, self.attn.n_head);
+        add(x, &p.proj.forward(&y, rows));
+        let mut h = p.mlp0.forward(&norm(x, &p.ln2), rows);
+        h.par_iter_mut().for_each(|v| *v = v.max(0.0));
+        add(x, &p.mlp2.forward(&h, rows));
+        Ok(())
+    }
+
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let a = &self.attn;
-        // Eval runs the packed layers when there are any; training always the candle ones.
-        let packed = if train { None } else { self.packed.as_deref() };
-        let lin = |i: usize, l: &Linear, t: &Tensor| match packed {
-            Some(p) => p[i].forward_tensor(t),
-            None => l.forward(t),
-        };
         let h = self.ln1.forward_t(x, train)?;
+        // Eval runs the packed layers when there are any; training always the candle ones.
+        if let (Some(p), false) = (&self.packed, train) {
+            let c = x.dim(2)?;
+            let qkv = p.qkv.forward_tensor(&h)?;
+            let (q, k, v) = (qkv.narrow(2, 0, c)?, qkv.narrow(2, c, c)?, qkv.narrow(2, 2 * c, c)?);
+            let x = (x + p.proj.forward_tensor(&attention(&q, &k, &v, a.n_head, None, 0.0, false)?)?)?;
+            let h = self.ln2.forward_t(&x, false)?;
+            return x + p.mlp2.forward_tensor(&p.mlp0.forward_tensor(&h)?.relu()?)?;
+        }
         let y = attention(
-            &lin(1, &a.query, &h)?,
-            &lin(0, &a.key, &h)?,
-            &lin(2, &a.value, &h)?,
+            &a.query.forward(&h)?,
+            &a.key.forward(&h)?,
+            &a.value.forward(&h)?,
             a.n_head,
             None,
             a.attn_pdrop,
             train,
         )?;
-        let y = dropout(&lin(3, &a.proj, &y)?, a.resid_pdrop, train)?;
+        let y = dropout(&a.proj.forward(&y)?, a.resid_pdrop, train)?;
         let x = (x + y)?;
         let h = self.ln2.forward_t(&x, train)?;
-        let h = lin(5, &self.mlp2, &lin(4, &self.mlp0, &h)?.relu()?)?;
+        let h = self.mlp2.forward(&self.mlp0.forward(&h)?.relu()?)?;
         x + dropout(&h, a.resid_pdrop, train)?
     }
 }
@@ -118,8 +170,7 @@ enum Mixer {
 /// split, map channels back, upsample bilinearly and add as residuals.
 #[derive(Clone, Debug)]
 pub struct FusionStage {
-    /// The stage's inference parameters as host buffers, when the mixer is Mamba and packed
-    /// (see [`FusionStage::mix_host`]).
+    /// The stage's inference parameters as host buffers, once packed (see [`FusionStage::mix_host`]).
     host: Option<Arc<HostStage>>,
     pos_emb: Tensor, // [1, T, C]
     mixer: Mixer,
@@ -161,13 +212,13 @@ impl FusionStage {
         })
     }
 
-    /// Packs the mixer's projections for the block kernels (`None`: candle's matmul); with a
-    /// Mamba mixer also the rest of the stage, for [`FusionStage::mix_host`].
+    /// Packs the mixer's projections for the block kernels (`None`: candle's matmul), and the rest of
+    /// the stage, for [`FusionStage::mix_host`].
     pub fn pack_mixer(&mut self, precision: Option<crate::model::Precision>) -> Result<()> {
         self.host = None;
         match &mut self.mixer {
             Mixer::Mamba(m) => m.pack_projections(precision)?,
-            Mixer::Gpt(blocks) => return blocks.iter_mut().try_for_each(|b| b.pack(precision)),
+            Mixer::Gpt(blocks) => blocks.iter_mut().try_for_each(|b| b.pack(precision))?,
         }
         if let Some(p) = precision {
             self.host = Some(Arc::new(HostStage {
@@ -180,13 +231,13 @@ impl FusionStage {
         Ok(())
     }
 
-    /// [`FusionStage::mix`] at inference on host buffers, for a packed Mamba stage (`None`
-    /// otherwise): `img` is the pooled image map `[B, iv, ih, C]` and `lidar` the pooled LiDAR
+    /// [`FusionStage::mix`] at inference on host buffers, for a packed stage (`None` otherwise):
+    /// `img` is the pooled image map `[B, iv, ih, C]` and `lidar` the pooled LiDAR
     /// map `[B, lv, lh, Cl]`, both NHWC; the residuals come back in the same layouts. NHWC rows
     /// are the tokens in TransFuser's order (row-major), so no permutes are needed.
     pub fn mix_host(&self, img: &[f32], lidar: &[f32], b: usize) -> Result<Option<(Vec<f32>, Vec<f32>)>> {
         use rayon::prelude::*;
-        let (Some(hs), Mixer::Mamba(m)) = (&self.host, &self.mixer) else { return Ok(None) };
+        let Some(hs) = &self.host else { return Ok(None) };
         let (ti, tl) = (self.img_anchors.0 * self.img_anchors.1, self.lidar_anchors.0 * self.lidar_anchors.1);
         let (c, cl, t) = (hs.lidar_to_img.out_dim(), hs.img_to_lidar.out_dim(), ti + tl);
         if img.len() != b * ti * c || lidar.len() != b * tl * cl {
@@ -206,7 +257,15 @@ impl FusionStage {
                 *o = v + p;
             }
         });
-        let mut x = m.forward_host(&x, b, t)?;
+        let mut x = match &self.mixer {
+            Mixer::Mamba(m) => m.forward_host(&x, b, t)?,
+            Mixer::Gpt(blocks) => {
+                for blk in blocks {
+                    blk.forward_host(&mut x, b, t)?;
+                }
+                x
+            }
+        };
         let (w, bias, eps) = &hs.ln_f;
         x.par_chunks_mut(c).for_each(|row| crate::kernels::math::layer_norm(row, w, bias, *eps));
         let (mut img_out, mut lidar_tok) = (Vec::with_capacity(b * ti * c), Vec::with_capacity(b * tl * c));

@@ -432,7 +432,7 @@ impl DramaModel {
             };
             let (img_pooled, lid_pooled) = (nhwc::avg_pool_to(&img, iv, ih), nhwc::avg_pool_to(&lid, lv, lh));
             laps.lap("fusion_pool");
-            // A Mamba stage runs on the host buffers; a GPT stage goes through candle.
+            // A packed stage (Mamba or GPT) runs on the host buffers; an unpacked one through candle.
             let (img_out, lid_out) = match self.fusion[i].mix_host(&img_pooled, &lid_pooled, b)? {
                 Some(out) => out,
                 None => {

@@ -16,6 +16,7 @@
 //! ([`ConvBackend::Candle`]) remains for training and for bisecting.
 
 mod act;
+mod attention;
 mod conv;
 mod linear;
 mod msc;
@@ -28,6 +29,7 @@ mod tests;
 use std::{fmt, str::FromStr};
 
 pub use act::{Act, ActPool, AlignedBuf};
+pub use attention::self_attention;
 pub use conv::PackedConv;
 pub use linear::PackedLinear;
 pub use msc::FastMsc;

@@ -338,3 +338,19 @@ fn bf16_model_stays_close_to_fp32() {
             .is_err()
     );
 }
+
+/// The host self-attention (GPT fusion at inference) against candle's attention, on a sequence
+/// that is not a whole number of blocks and heads narrower than a block.
+#[test]
+fn host_self_attention_matches_candle_attention() {
+    let dev = Device::Cpu;
+    for (b, t, d, heads) in [(2, 45, 64, 4), (1, 70, 96, 2)] {
+        let qkv = uniform(b * t * 3 * d, 50 + t as u64, -2.0, 2.0);
+        let all = Tensor::from_vec(qkv.clone(), (b, t, 3 * d), &dev).unwrap();
+        let part = |i: usize| all.narrow(2, i * d, d).unwrap().contiguous().unwrap();
+        let want = crate::model::layers::attention(&part(0), &part(1), &part(2), heads, None, 0.0, false).unwrap();
+        let got = self_attention(&qkv, b, t, d, heads);
+        let e = rel_err(&got, &flat(&want));
+        assert!(e <= 1e-5, "b{b} t{t} d{d} h{heads}: rel err {e}");
+    }
+}
