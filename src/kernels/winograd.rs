@@ -143,14 +143,27 @@ pub fn transform_weights(weight: &[f32], (cout, cin): (usize, usize), cin_s: usi
 mod tests {
     use super::*;
 
+    /// Uniform values in [−1, 1) from a xorshift generator.
+    struct Values(u64);
+
+    impl Values {
+        fn next(&mut self) -> f32 {
+            let s = &mut self.0;
+            *s ^= *s << 13;
+            *s ^= *s >> 7;
+            *s ^= *s << 17;
+            ((*s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        }
+    }
+
     /// The transforms against the direct 3 × 3 correlation of one tile, in f64.
     #[test]
     fn a_tile_through_the_transforms_is_the_direct_convolution() {
-        let mut r = crate::model::weights::Prng::new(7);
+        let mut r = Values(0x9E37_79B9_7F4A_7C15);
         let c = 16;
         let (cin, cout) = (3, 32);
-        let d: Vec<f32> = (0..16 * c).map(|_| (r.uniform() * 2.0 - 1.0) as f32).collect();
-        let g: Vec<f32> = (0..cout * cin * 9).map(|_| (r.uniform() - 0.5) as f32).collect();
+        let d: Vec<f32> = (0..16 * c).map(|_| r.next()).collect();
+        let g: Vec<f32> = (0..cout * cin * 9).map(|_| 0.5 * r.next()).collect();
         let rows: [&[f32]; 4] = std::array::from_fn(|k| &d[k * 4 * c..(k + 1) * 4 * c]);
         let mut v = vec![0f32; POINTS * c];
         input_tile(rows, c, &mut v, c);
@@ -185,17 +198,16 @@ mod tests {
     /// The builds this CPU runs (AVX-512, AVX2) compute exactly what the plain loops compute.
     #[test]
     fn the_isa_builds_equal_the_plain_loops() {
-        let mut r = crate::model::weights::Prng::new(11);
+        let mut r = Values(0x2545_F491_4F6C_DD1D);
         let c = 96;
-        let d: Vec<f32> = (0..16 * c).map(|_| (r.uniform() * 2.0 - 1.0) as f32).collect();
+        let d: Vec<f32> = (0..16 * c).map(|_| r.next()).collect();
         let rows: [&[f32]; 4] = std::array::from_fn(|k| &d[k * 4 * c..(k + 1) * 4 * c]);
         let stride = c + 7;
         let (mut a, mut b) = (vec![0f32; POINTS * stride], vec![0f32; POINTS * stride]);
         input_tile(rows, c, &mut a, stride);
         input_tile_body(rows, c, &mut b, stride);
         assert_eq!(a, b, "input_tile");
-        let m: Vec<[f32; super::super::MB * NB]> =
-            (0..POINTS).map(|_| std::array::from_fn(|_| (r.uniform() * 2.0 - 1.0) as f32)).collect();
+        let m: Vec<[f32; super::super::MB * NB]> = (0..POINTS).map(|_| std::array::from_fn(|_| r.next())).collect();
         for i in [0, 13, 31] {
             let (mut ya, mut yb) = ([[0f32; NB]; 4], [[0f32; NB]; 4]);
             output_tile(&m, i, &mut ya);
