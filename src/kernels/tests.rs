@@ -260,71 +260,140 @@ fn split_kernel_keeps_fp32_accuracy() {
     }
 }
 
+/// One instruction set's builds of the plain loops (and its scan), as function pointers.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::type_complexity)]
+struct Builds {
+    name: &'static str,
+    epilogue_f32: fn(&[f32], &[f32], Option<&[f32]>, bool, &mut [f32]),
+    epilogue_bf16: fn(&[f32], &[f32], Option<&[Bf16]>, bool, &mut [Bf16]),
+    silu_inplace: fn(&mut [f32]),
+    mul_silu: fn(&mut [f32], &[f32]),
+    dt_decay: fn(&[f32], &[f32], &[f32], &mut [f32], &mut [f32]),
+    mul_acc: fn(&mut [f32], &[f32], &[f32]),
+    gate_rms_norm: fn(&mut [f32], &[f32], &[f32], f32),
+    layer_norm: fn(&mut [f32], &[f32], &[f32], f32),
+    softmax_scaled: fn(&mut [f32], f32),
+    max_assign_f32: fn(&mut [f32], &[f32]),
+    max_assign_bf16: fn(&mut [Bf16], &[Bf16]),
+    ycc_quarter: fn(super::math::YccRows<'_>, usize, &mut [f32], &mut [f32], &mut [f32]),
+    scan_block: fn(&super::scan::ScanBlock<'_>, usize, &mut [f32], &mut [f32]),
+}
+
 /// The AVX2 builds of the plain loops compute exactly what the plain build computes (the same
 /// operations in the same order, with the features on), and the AVX2 scan the same to rounding, on
 /// CPUs with AVX2 whatever else they have.
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn avx2_builds_equal_the_plain_loops() {
-    use super::{avx2, math, scan};
+    use super::avx2 as b;
     if !caps().avx2 {
         eprintln!("no AVX2 on this CPU: its builds are not exercised");
         return;
     }
+    check_builds(&Builds {
+        name: "avx2",
+        epilogue_f32: b::epilogue_f32,
+        epilogue_bf16: b::epilogue_bf16,
+        silu_inplace: b::silu_inplace,
+        mul_silu: b::mul_silu,
+        dt_decay: b::dt_decay,
+        mul_acc: b::mul_acc,
+        gate_rms_norm: b::gate_rms_norm,
+        layer_norm: b::layer_norm,
+        softmax_scaled: b::softmax_scaled,
+        max_assign_f32: b::max_assign_f32,
+        max_assign_bf16: b::max_assign_bf16,
+        ycc_quarter: b::ycc_quarter,
+        scan_block: b::scan_block,
+    });
+}
+
+/// The same for the AVX-512 builds, on CPUs with AVX-512 (F, BW, VL).
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn avx512_builds_equal_the_plain_loops() {
+    use super::avx512 as b;
+    if !caps().avx512 {
+        eprintln!("no AVX-512 on this CPU: its builds are not exercised");
+        return;
+    }
+    check_builds(&Builds {
+        name: "avx512",
+        epilogue_f32: b::epilogue_f32,
+        epilogue_bf16: b::epilogue_bf16,
+        silu_inplace: b::silu_inplace,
+        mul_silu: b::mul_silu,
+        dt_decay: b::dt_decay,
+        mul_acc: b::mul_acc,
+        gate_rms_norm: b::gate_rms_norm,
+        layer_norm: b::layer_norm,
+        softmax_scaled: b::softmax_scaled,
+        max_assign_f32: b::max_assign_f32,
+        max_assign_bf16: b::max_assign_bf16,
+        ycc_quarter: b::ycc_quarter,
+        scan_block: b::scan_block,
+    });
+}
+
+#[cfg(target_arch = "x86_64")]
+fn check_builds(k: &Builds) {
+    use super::{math, scan};
+    let isa = k.name;
     let n = 203;
     let (x, y, z) = (values(n, 3), values(n, 4), values(n, 5));
     let to_bf16 = |v: &[f32]| v.iter().map(|&f| Bf16::from_f32(f)).collect::<Vec<_>>();
     for (res, relu) in [(None, false), (Some(&z[..]), true)] {
         let (mut a, mut b) = (vec![0f32; n], vec![0f32; n]);
-        avx2::epilogue_f32(&x, &y, res, relu, &mut a);
+        (k.epilogue_f32)(&x, &y, res, relu, &mut a);
         portable::epilogue_f32_body(&x, &y, res, relu, &mut b);
-        assert_eq!(a, b, "epilogue_f32");
+        assert_eq!(a, b, "{isa} epilogue_f32");
         let res16 = res.map(to_bf16);
         let (mut a, mut b) = (vec![Bf16::default(); n], vec![Bf16::default(); n]);
-        avx2::epilogue_bf16(&x, &y, res16.as_deref(), relu, &mut a);
+        (k.epilogue_bf16)(&x, &y, res16.as_deref(), relu, &mut a);
         portable::epilogue_bf16_body(&x, &y, res16.as_deref(), relu, &mut b);
-        assert_eq!(a, b, "epilogue_bf16");
+        assert_eq!(a, b, "{isa} epilogue_bf16");
     }
     let scaled: Vec<f32> = x.iter().map(|v| v * 30.0).collect();
     let (mut a, mut b) = (scaled.clone(), scaled.clone());
-    avx2::silu_inplace(&mut a);
+    (k.silu_inplace)(&mut a);
     math::silu_inplace_body(&mut b);
-    assert_eq!(a, b, "silu");
+    assert_eq!(a, b, "{isa} silu");
     let (mut a, mut b) = (y.clone(), y.clone());
-    avx2::mul_silu(&mut a, &scaled);
+    (k.mul_silu)(&mut a, &scaled);
     math::mul_silu_body(&mut b, &scaled);
-    assert_eq!(a, b, "mul_silu");
+    assert_eq!(a, b, "{isa} mul_silu");
     let neg: Vec<f32> = z.iter().map(|v| -0.1 - v.abs()).collect();
     let (mut dt_a, mut dec_a, mut dt_b, mut dec_b) = (vec![0f32; n], vec![0f32; n], vec![0f32; n], vec![0f32; n]);
-    avx2::dt_decay(&scaled, &y, &neg, &mut dt_a, &mut dec_a);
+    (k.dt_decay)(&scaled, &y, &neg, &mut dt_a, &mut dec_a);
     math::dt_decay_body(&scaled, &y, &neg, &mut dt_b, &mut dec_b);
-    assert_eq!((dt_a, dec_a), (dt_b, dec_b), "dt_decay");
+    assert_eq!((dt_a, dec_a), (dt_b, dec_b), "{isa} dt_decay");
     let (mut a, mut b) = (z.clone(), z.clone());
-    avx2::mul_acc(&mut a, &x, &y);
+    (k.mul_acc)(&mut a, &x, &y);
     math::mul_acc_body(&mut b, &x, &y);
-    assert_eq!(a, b, "mul_acc");
+    assert_eq!(a, b, "{isa} mul_acc");
     let (mut a, mut b) = (x.clone(), x.clone());
-    avx2::gate_rms_norm(&mut a, &y, &z, 1e-5);
+    (k.gate_rms_norm)(&mut a, &y, &z, 1e-5);
     math::gate_rms_norm_body(&mut b, &y, &z, 1e-5);
-    assert_eq!(a, b, "gate_rms_norm");
+    assert_eq!(a, b, "{isa} gate_rms_norm");
     let (mut a, mut b) = (x.clone(), x.clone());
-    avx2::layer_norm(&mut a, &y, &z, 1e-5);
+    (k.layer_norm)(&mut a, &y, &z, 1e-5);
     math::layer_norm_body(&mut b, &y, &z, 1e-5);
-    assert_eq!(a, b, "layer_norm");
+    assert_eq!(a, b, "{isa} layer_norm");
     let (mut a, mut b) = (scaled.clone(), scaled.clone());
-    avx2::softmax_scaled(&mut a, 0.7);
+    (k.softmax_scaled)(&mut a, 0.7);
     math::softmax_scaled_body(&mut b, 0.7);
-    assert_eq!(a, b, "softmax_scaled");
+    assert_eq!(a, b, "{isa} softmax_scaled");
     let mut with_nan = y.clone();
     with_nan[7] = f32::NAN;
     let (mut a, mut b) = (x.clone(), x.clone());
-    avx2::max_assign_f32(&mut a, &with_nan);
+    (k.max_assign_f32)(&mut a, &with_nan);
     math::max_assign_f32_body(&mut b, &with_nan);
-    assert_eq!(a, b, "max_assign_f32");
+    assert_eq!(a, b, "{isa} max_assign_f32");
     let (mut a, mut b) = (to_bf16(&x), to_bf16(&x));
-    avx2::max_assign_bf16(&mut a, &to_bf16(&with_nan));
+    (k.max_assign_bf16)(&mut a, &to_bf16(&with_nan));
     math::max_assign_bf16_body(&mut b, &to_bf16(&with_nan));
-    assert_eq!(a, b, "max_assign_bf16");
+    assert_eq!(a, b, "{isa} max_assign_bf16");
 
     let bytes =
         |seed: u64, len: usize| values(len, seed).iter().map(|v| ((v + 1.0) * 127.5) as u8).collect::<Vec<u8>>();
@@ -335,11 +404,11 @@ fn avx2_builds_equal_the_plain_loops() {
         ([vec![0f32; 272], vec![0f32; 272], vec![0f32; 272]], [vec![0f32; 272], vec![0f32; 272], vec![0f32; 272]]);
     {
         let [r, g, bl] = &mut a;
-        avx2::ycc_quarter(rows, 417, r, g, bl);
+        (k.ycc_quarter)(rows, 417, r, g, bl);
         let [r, g, bl] = &mut b;
         math::ycc_quarter_body(rows, 417, r, g, bl);
     }
-    assert_eq!(a, b, "ycc_quarter");
+    assert_eq!(a, b, "{isa} ycc_quarter");
 
     let (l, states, heads) = (29usize, 10usize, 2usize);
     let stride = scan::LANES + 2 * states + 3;
@@ -365,10 +434,10 @@ fn avx2_builds_equal_the_plain_loops() {
     }
     let (mut state, mut a, mut b) =
         (vec![0f32; states * scan::LANES], vec![0f32; l * scan::LANES], vec![0f32; l * scan::LANES]);
-    avx2::scan_block(&blk, l, &mut state, &mut a);
+    (k.scan_block)(&blk, l, &mut state, &mut a);
     scan::scan_block_body(&blk, l, &mut state, &mut b);
     // the intrinsics fuse the multiply-adds: equal to rounding
-    assert!(max_rel(&a, &b) < 1e-5, "scan_block: {}", max_rel(&a, &b));
+    assert!(max_rel(&a, &b) < 1e-5, "{isa} scan_block: {}", max_rel(&a, &b));
     assert!((0..l).all(|t| a[t * scan::LANES + 13..(t + 1) * scan::LANES].iter().all(|&v| v == 0.0)));
 }
 
