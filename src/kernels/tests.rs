@@ -280,60 +280,51 @@ struct Builds {
     scan_block: fn(&super::scan::ScanBlock<'_>, usize, &mut [f32], &mut [f32]),
 }
 
+/// The [`Builds`] of ISA module `$m` (`avx2`, `avx512`): the same functions under the same names.
+#[cfg(target_arch = "x86_64")]
+macro_rules! builds {
+    ($m:ident) => {
+        Builds {
+            name: stringify!($m),
+            epilogue_f32: super::$m::epilogue_f32,
+            epilogue_bf16: super::$m::epilogue_bf16,
+            silu_inplace: super::$m::silu_inplace,
+            mul_silu: super::$m::mul_silu,
+            dt_decay: super::$m::dt_decay,
+            mul_acc: super::$m::mul_acc,
+            gate_rms_norm: super::$m::gate_rms_norm,
+            layer_norm: super::$m::layer_norm,
+            softmax_scaled: super::$m::softmax_scaled,
+            max_assign_f32: super::$m::max_assign_f32,
+            max_assign_bf16: super::$m::max_assign_bf16,
+            ycc_quarter: super::$m::ycc_quarter,
+            scan_block: super::$m::scan_block,
+        }
+    };
+}
+
 /// The AVX2 builds of the plain loops compute exactly what the plain build computes (the same
 /// operations in the same order, with the features on), and the AVX2 scan the same to rounding, on
 /// CPUs with AVX2 whatever else they have.
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn avx2_builds_equal_the_plain_loops() {
-    use super::avx2 as b;
     if !caps().avx2 {
         eprintln!("no AVX2 on this CPU: its builds are not exercised");
         return;
     }
-    check_builds(&Builds {
-        name: "avx2",
-        epilogue_f32: b::epilogue_f32,
-        epilogue_bf16: b::epilogue_bf16,
-        silu_inplace: b::silu_inplace,
-        mul_silu: b::mul_silu,
-        dt_decay: b::dt_decay,
-        mul_acc: b::mul_acc,
-        gate_rms_norm: b::gate_rms_norm,
-        layer_norm: b::layer_norm,
-        softmax_scaled: b::softmax_scaled,
-        max_assign_f32: b::max_assign_f32,
-        max_assign_bf16: b::max_assign_bf16,
-        ycc_quarter: b::ycc_quarter,
-        scan_block: b::scan_block,
-    });
+    check_builds(&builds!(avx2));
 }
 
 /// The same for the AVX-512 builds, on CPUs with AVX-512 (F, BW, VL).
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn avx512_builds_equal_the_plain_loops() {
-    use super::avx512 as b;
     if !caps().avx512 {
         eprintln!("no AVX-512 on this CPU: its builds are not exercised");
         return;
     }
-    check_builds(&Builds {
-        name: "avx512",
-        epilogue_f32: b::epilogue_f32,
-        epilogue_bf16: b::epilogue_bf16,
-        silu_inplace: b::silu_inplace,
-        mul_silu: b::mul_silu,
-        dt_decay: b::dt_decay,
-        mul_acc: b::mul_acc,
-        gate_rms_norm: b::gate_rms_norm,
-        layer_norm: b::layer_norm,
-        softmax_scaled: b::softmax_scaled,
-        max_assign_f32: b::max_assign_f32,
-        max_assign_bf16: b::max_assign_bf16,
-        ycc_quarter: b::ycc_quarter,
-        scan_block: b::scan_block,
-    });
+    check_builds(&builds!(avx512));
 }
 
 #[cfg(target_arch = "x86_64")]
