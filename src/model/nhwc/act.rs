@@ -195,9 +195,9 @@ impl<T: Elem> Act<T> {
         self.par_row_chunks_aligned(1, 1, f)
     }
 
-    /// [`Self::par_row_chunks`] with every chunk starting at a multiple of `align` rows and, where
-    /// the image has them, at least `min_rows` rows long (the Winograd tiles cover two rows, and a
-    /// chunk should fill the block GEMM's 32 rows).
+    /// [`Self::par_row_chunks`] with every chunk starting at a multiple of `align` rows and, but for
+    /// the last of each image, a multiple of `align` and at least `min_rows` rows long (the Winograd
+    /// tiles cover two rows, and a chunk should fill the block GEMM's 32 rows).
     pub fn par_row_chunks_aligned(
         &mut self,
         align: usize,

@@ -9,8 +9,9 @@ use super::{PackedLinear, Precision};
 
 /// `softmax(q·kᵀ / √hd)·v` per batch and head for rows `qkv` `[b·t, 3d]` holding the queries at
 /// columns `0..d`, the keys at `d..2d` and the values at `2d..3d` (head `h` at `h·hd..(h + 1)·hd` of
-/// each); returns `[b·t, d]`. In f32 whatever the projections ran at: the attention decides which
-/// tokens mix, and it is a small share of the work.
+/// each); returns `[b·t, d]`. On the fp32 kernel (FMAs, or the split AMX kernel where the CPU has AMX)
+/// whatever the projections ran at: the attention decides which tokens mix, and it is a small share
+/// of the work.
 pub fn self_attention(qkv: &[f32], b: usize, t: usize, d: usize, n_head: usize) -> Vec<f32> {
     assert!(n_head > 0 && d.is_multiple_of(n_head), "attention: {d} channels over {n_head} heads");
     assert_eq!(qkv.len(), b * t * 3 * d, "attention: qkv rows");

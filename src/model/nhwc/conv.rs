@@ -111,8 +111,9 @@ impl<T: Elem> PackedConv<T> {
 
     /// Packs a 3×3, stride-1, padding-1 convolution in Winograd's F(2×2, 3×3) form (`weight`
     /// `[cout, cin, 3, 3]`, `bias` `[cout]`): 2.25 times fewer multiplies than the shifted GEMMs, for
-    /// the f32 FMA kernels (on [`Isa::AmxBf16x3`] its GEMMs run on AVX-512 FMAs). Its results equal
-    /// the direct form's to f32 rounding (the transforms add and subtract, and halve the weights).
+    /// the f32 FMA kernels (on [`Isa::AmxBf16x3`] its GEMMs run on AVX-512 FMAs). Its results are close
+    /// to the direct form's: the transforms only add, subtract and halve, but they cancel and grow the
+    /// weights up to 2.25 times, so the error is a few times f32 rounding (tested to 2e-5 relative).
     pub fn winograd(weight: &[f32], bias: &[f32], (cout, cin): (usize, usize)) -> Self {
         assert!(T::PRECISION == Precision::Fp32, "the Winograd form runs on f32");
         assert_eq!(bias.len(), cout, "conv bias size");
@@ -295,8 +296,8 @@ impl<T: Elem> PackedConv<T> {
     /// is cut into tiles of 2 × 2 pixels and the tiles into groups of 32 (the block GEMM's rows); a
     /// group's 4 × 4 input tiles are transformed once, then for each block of 32 output channels the
     /// 16 points' block GEMMs run and their products are transformed back into the output, with
-    /// bias, residual and ReLU. Maps of many tiles run in parallel over chunks of output rows (an
-    /// even number each); maps too small to fill a group per core (the last stage of a LiDAR trunk,
+    /// bias, residual and ReLU. Maps of many tiles run in parallel over chunks of output rows (each
+    /// starting on an even row); maps too small to fill a group per core (the last stage of a LiDAR trunk,
     /// 8 × 8 pixels) run in parallel over the blocks of output channels instead, with groups that
     /// span the batch.
     fn forward_winograd(&self, isa: Isa, x: &Act<T>, residual: Option<&Act<T>>, relu: bool, out: &mut Act<T>) {
@@ -376,8 +377,8 @@ impl<T: Elem> PackedConv<T> {
                 (y0 / 2..y1.div_ceil(2)).flat_map(|ty| (0..tiles_wide).map(move |tx| (ty, tx))).collect();
             WINOGRAD_SCRATCH.with(|scratch| {
                 let (v, m) = &mut *scratch.borrow_mut();
-                // Rows of a part-filled group keep an earlier group's (finite) values; their
-                // products are never read.
+                // Rows of a part-filled group keep an earlier group's values; the GEMM's rows are
+                // independent and those rows' products are never read.
                 v.resize(POINTS * MB * run.cs, 0.0);
                 m.resize(POINTS, [0.0; MB * NB]);
                 let mut y = [[0f32; NB]; 4];

@@ -176,7 +176,13 @@ pub fn conv3x3() -> Conv3x3 {
     if let Some(&c) = CONV3X3.get() {
         return c;
     }
-    let want = std::env::var("DRAMA_CONV3X3").ok().and_then(|v| v.parse().ok()).unwrap_or_default();
+    let want = match std::env::var("DRAMA_CONV3X3") {
+        Ok(v) => v.parse().unwrap_or_else(|e: String| {
+            tracing::warn!("DRAMA_CONV3X3: {e}; using auto");
+            Conv3x3::Auto
+        }),
+        Err(_) => Conv3x3::Auto,
+    };
     select_conv3x3(want)
 }
 
