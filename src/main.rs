@@ -407,6 +407,12 @@ struct TrainCli {
     /// Initial weights (official names) instead of the seeded initialisation.
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Feature state dropout: the probability of masking each BEV token, instead of the config's.
+    #[arg(long)]
+    bev_dropout: Option<f32>,
+    /// Feature state dropout: the probability of masking the status token, instead of the config's.
+    #[arg(long)]
+    status_dropout: Option<f32>,
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
@@ -560,6 +566,7 @@ fn eval(
 fn train(t: TrainCli) -> anyhow::Result<ExitCode> {
     use drama::cli::train as cli;
     let model = cli::model_config(&t.variant, t.model_config.as_deref())?;
+    let model = cli::with_fsd_rates(model, t.bev_dropout, t.status_dropout)?;
     let mut config = drama::train::TrainConfig::new(model, t.epochs, t.batch_size, t.seed);
     config.steps_per_epoch = t.steps_per_epoch;
     config.optimizer.lr = t.lr;

@@ -137,9 +137,16 @@ fn synth_train_resume_loss_and_eval_through_the_binary() {
         ["--model-config", &p("small.json"), "--data", &p("data"), "--val", &p("data"), "--batch-size", "2", "--quiet"];
     let run = p("run");
     let mut args = vec!["train", "--out", &run, "--epochs", "2", "--steps-per-epoch", "1", "--lr", "1e-3"];
+    args.extend(["--status-dropout", "0"]);
     args.extend(common);
     let t = drama(&args);
     assert_eq!(t["epochs"], 2);
+    // The FSD override is the run's configuration, so a resume keeps it.
+    let run_cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("run/model-config.json")).unwrap()).unwrap();
+    assert_eq!(run_cfg["fsd"]["status_dropout"], 0.0);
+    let bev = run_cfg["fsd"]["bev_dropout"].as_f64().unwrap();
+    assert!((bev - f64::from(cfg.fsd.as_ref().unwrap().bev_dropout)).abs() < 1e-6, "{run_cfg}");
     assert_eq!(t["steps"], 2);
     assert!(t["last"]["val_pdms"].as_f64().is_some_and(|v| (0.0..=1.0).contains(&v)));
     let mut resume = vec!["train", "--out", &run, "--resume", "--epochs", "3"];

@@ -131,6 +131,30 @@ pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
 
 /// The model configuration of a variant, or of a JSON file (as `drama model info` prints under `config`,
 /// or a run's `model-config.json`).
+/// `cfg` with its feature state dropout rates replaced where `bev` / `status` are given (the recipe
+/// knobs of `drama train --bev-dropout / --status-dropout`). Each rate lies in [0, 1); a configuration
+/// without FSD (TransFuser, T+MF, T+MT) has no rates to set, which is an error rather than a silent
+/// switch to another variant.
+pub fn with_fsd_rates(mut cfg: ModelConfig, bev: Option<f32>, status: Option<f32>) -> Result<ModelConfig> {
+    if bev.is_none() && status.is_none() {
+        return Ok(cfg);
+    }
+    for (name, p) in [("--bev-dropout", bev), ("--status-dropout", status)] {
+        if let Some(p) = p {
+            anyhow::ensure!((0.0..1.0).contains(&p), "{name} must lie in [0, 1), got {p}");
+        }
+    }
+    let Some(fsd) = cfg.fsd.as_mut() else {
+        anyhow::bail!(
+            "--bev-dropout / --status-dropout: the {} configuration has no feature state dropout (its `fsd` is null)",
+            cfg.variant
+        );
+    };
+    fsd.bev_dropout = bev.unwrap_or(fsd.bev_dropout);
+    fsd.status_dropout = status.unwrap_or(fsd.status_dropout);
+    Ok(cfg)
+}
+
 pub fn model_config(variant: &str, file: Option<&Path>) -> Result<ModelConfig> {
     match file {
         Some(p) => {
@@ -144,5 +168,26 @@ pub fn model_config(variant: &str, file: Option<&Path>) -> Result<ModelConfig> {
             Ok(cfg)
         }
         None => Ok(ModelConfig::variant(variant)?),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fsd_rates_replace_the_configs_and_are_checked() {
+        let drama = ModelConfig::variant("drama").unwrap();
+        let same = with_fsd_rates(drama.clone(), None, None).unwrap();
+        assert_eq!(same, drama);
+        let cfg = with_fsd_rates(drama.clone(), None, Some(0.0)).unwrap();
+        let fsd = cfg.fsd.unwrap();
+        assert_eq!((fsd.bev_dropout, fsd.status_dropout), (drama.fsd.as_ref().unwrap().bev_dropout, 0.0));
+        let cfg = with_fsd_rates(drama.clone(), Some(0.25), None).unwrap();
+        assert_eq!(cfg.fsd.unwrap().bev_dropout, 0.25);
+        let err = with_fsd_rates(drama, Some(1.0), None).unwrap_err().to_string();
+        assert!(err.contains("--bev-dropout"), "{err}");
+        let err = with_fsd_rates(ModelConfig::variant("transfuser").unwrap(), None, Some(0.0)).unwrap_err();
+        assert!(err.to_string().contains("no feature state dropout"), "{err}");
     }
 }
