@@ -141,7 +141,7 @@ fn synth_train_resume_loss_and_eval_through_the_binary() {
     args.extend(common);
     let t = drama(&args);
     assert_eq!(t["epochs"], 2);
-    // The FSD override is the run's configuration, so a resume keeps it.
+    // The FSD override is recorded in the run's configuration, which a resume reads.
     let run_cfg: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("run/model-config.json")).unwrap()).unwrap();
     assert_eq!(run_cfg["fsd"]["status_dropout"], 0.0);

@@ -129,8 +129,6 @@ pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
     }))
 }
 
-/// The model configuration of a variant, or of a JSON file (as `drama model info` prints under `config`,
-/// or a run's `model-config.json`).
 /// `cfg` with its feature state dropout rates replaced where `bev` / `status` are given (the recipe
 /// knobs of `drama train --bev-dropout / --status-dropout`). Each rate lies in [0, 1); a configuration
 /// without FSD (TransFuser, T+MF, T+MT) has no rates to set, which is an error rather than a silent
@@ -155,6 +153,8 @@ pub fn with_fsd_rates(mut cfg: ModelConfig, bev: Option<f32>, status: Option<f32
     Ok(cfg)
 }
 
+/// The model configuration of a variant, or of a JSON file (as `drama model info` prints under `config`,
+/// or a run's `model-config.json`).
 pub fn model_config(variant: &str, file: Option<&Path>) -> Result<ModelConfig> {
     match file {
         Some(p) => {
