@@ -413,9 +413,24 @@ struct TrainCli {
     /// Feature state dropout: the probability of masking the status token, instead of the config's.
     #[arg(long)]
     status_dropout: Option<f32>,
+    /// Train only the decoder side (decoder, embeddings, trajectory and agent heads) on fused features
+    /// that the frozen trunks compute once per sample; needs --init to mean anything.
+    #[arg(long)]
+    freeze_trunks: bool,
+    /// What the trajectory term of the objective measures: l1 (NAVSIM's) or l2 (squared error); the
+    /// reported terms are NAVSIM's either way.
+    #[arg(long, value_enum, default_value = "l1")]
+    trajectory_loss: TrajLossArg,
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
+}
+
+/// `drama train --trajectory-loss`.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum TrajLossArg {
+    L1,
+    L2,
 }
 
 /// Which network, with which weights.
@@ -572,6 +587,11 @@ fn train(t: TrainCli) -> anyhow::Result<ExitCode> {
     config.optimizer.lr = t.lr;
     config.optimizer.weight_decay = t.weight_decay;
     config.t_max = t.t_max;
+    config.freeze_trunks = t.freeze_trunks;
+    config.trajectory_loss = match t.trajectory_loss {
+        TrajLossArg::L1 => drama::train::loss::TrajectoryLoss::L1,
+        TrajLossArg::L2 => drama::train::loss::TrajectoryLoss::L2,
+    };
     let args = cli::TrainArgs {
         out: t.out,
         resume: t.resume,

@@ -158,6 +158,28 @@ fn synth_train_resume_loss_and_eval_through_the_binary() {
     assert_eq!(csv.lines().count(), 4, "{csv}");
     assert!(tiny_skia::Pixmap::load_png(dir.join("run/curves.png")).is_ok());
 
+    // A decoder-side fine-tune of those weights with frozen trunks: the trunks' tensors stay bit for bit,
+    // the decoder's move, and the run records the mode.
+    let frozen = p("frozen");
+    let mut args = vec!["train", "--out", &frozen, "--epochs", "1", "--lr", "1e-3", "--freeze-trunks"];
+    let init = p("run/model.safetensors");
+    args.extend(["--init", &init]);
+    args.extend(common);
+    let f = drama(&args);
+    assert!(f["parameters"].as_u64().unwrap() < t["parameters"].as_u64().unwrap(), "{f}");
+    let run_train: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("frozen/config.json")).unwrap()).unwrap();
+    assert_eq!(run_train["freeze_trunks"], true);
+    let before = candle_core::safetensors::load(dir.join("run/model.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let after =
+        candle_core::safetensors::load(dir.join("frozen/model.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let same = |k: &str| {
+        let d = (&before[k] - &after[k]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        d == 0.0
+    };
+    assert!(same("_backbone.image_encoder.conv1.weight") && same("_backbone.image_encoder.bn1.running_mean"));
+    assert!(!same("_trajectory_head._mlp.2.weight"), "the trajectory head trained");
+
     // A sample file is a loss input and target; the trained weights load for it.
     let l = drama(&[
         "model",

@@ -84,6 +84,9 @@ pub fn run(args: &TrainArgs) -> Result<serde_json::Value> {
     } else {
         Trainer::create(args.config.clone(), &args.out, args.init.as_deref())?
     };
+    if args.progress && trainer.config().freeze_trunks {
+        eprintln!("frozen trunks: computing the fused features of {} training samples once", train.len());
+    }
     let tty = std::io::stderr().is_terminal();
     let t0 = std::time::Instant::now();
     let show = |r: &StepReport| {

@@ -36,7 +36,7 @@ pub mod weights;
 
 use std::{sync::Arc, time::Instant};
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 pub use config::{DecoderKind, FsdConfig, FusionKind, MambaConfig, ModelConfig, MscConfig};
@@ -455,6 +455,66 @@ impl DramaModel {
         Tensor::from_vec(lid.to_nchw(), (b, lid.c(), lid.h(), lid.w()), dev)
     }
 
+    /// The trunks and the fusion: the fused LiDAR feature `[B, C, H/32, W/32]` that the FPN and the
+    /// decoder read.
+    fn fused(&self, camera: &Tensor, lidar: &Tensor, train: bool, laps: &mut Laps) -> Result<Tensor> {
+        match (&self.fast, train) {
+            (Some(fast), false) => match fast.as_ref() {
+                FastTrunks::F32(p) => self.trunks_nhwc(p, camera, lidar, laps),
+                FastTrunks::Bf16(p) => self.trunks_nhwc(p, camera, lidar, laps),
+            },
+            _ => self.trunks_candle(camera, lidar, train, laps),
+        }
+    }
+
+    /// The decoder over the fused feature's tokens and the status token: the query outputs
+    /// `[B, 1 + boxes, D]` (the trajectory query first).
+    fn decode(&self, lid: &Tensor, status: &Tensor, train: bool) -> Result<Tensor> {
+        let b = lid.dim(0)?;
+        let d = self.cfg.tf_d_model;
+        let bev = self.bev_downscale.forward(lid)?.flatten_from(2)?.transpose(1, 2)?; // [B, 64, D]
+        let st = self.status_encoding.forward(status)?.unsqueeze(1)?; // [B, 1, D]
+        let keyval = Tensor::cat(&[bev, st], 1)?.broadcast_add(&self.keyval_embedding)?;
+        let query = self.query_embedding.unsqueeze(0)?.broadcast_as((b, self.cfg.n_queries(), d))?.contiguous()?;
+        let mask = self.decoder.fsd_mask(b, self.cfg.n_bev_tokens(), train, lid.device())?;
+        self.decoder.forward(&query, &keyval, mask.as_ref(), train)
+    }
+
+    /// Inference of the trunks and the fusion alone (eval mode, on the backend
+    /// [`DramaModel::set_conv_backend`] chose): the fused feature `[B, C, H/32, W/32]` that
+    /// [`DramaModel::forward_from_fused`] takes. Training with frozen trunks computes it once per sample.
+    pub fn forward_fused(&self, camera: &Tensor, lidar: &Tensor) -> Result<Tensor> {
+        let status = Tensor::zeros((camera.dim(0)?, self.cfg.status_dim), DType::F32, camera.device())?;
+        self.check_inputs(camera, lidar, &status)?;
+        let mut laps = Laps { clock: Instant::now(), parts: None };
+        self.fused(camera, lidar, false, &mut laps)
+    }
+
+    /// The decoder side from a fused feature ([`DramaModel::forward_fused`]) and the status, in training
+    /// (`train`: dropout and FSD masks) or eval mode: the trajectory `[B, 8, 3]`, the agent states
+    /// `[B, 30, 5]` and the agent logits `[B, 30]`. The BEV semantic head reads the trunks' side and is
+    /// not computed.
+    pub fn forward_from_fused(&self, fused: &Tensor, status: &Tensor, train: bool) -> Result<(Tensor, Tensor, Tensor)> {
+        let c = &self.cfg;
+        let (b, ch, h, w) = fused.dims4()?;
+        let (bs, sd) = status.dims2()?;
+        let want = c.n_bev_tokens();
+        if ch != c.resnet_channels[3] || h * w != want {
+            candle_core::bail!(
+                "the fused feature must be [B, {}, H, W] with H·W = {want}, got {:?}",
+                c.resnet_channels[3],
+                fused.dims()
+            )
+        }
+        if sd != c.status_dim || bs != b {
+            candle_core::bail!("status_feature must be [{b}, {}], got {:?}", c.status_dim, status.dims())
+        }
+        let q = self.decode(fused, status, train)?;
+        let trajectory = self.trajectory_head.forward(&q.narrow(1, 0, 1)?)?;
+        let (agent_states, agent_labels) = self.agent_head.forward(&q.narrow(1, 1, c.num_bounding_boxes)?)?;
+        Ok((trajectory, agent_states, agent_labels))
+    }
+
     #[allow(clippy::type_complexity)]
     fn forward_impl(
         &self,
@@ -466,27 +526,14 @@ impl DramaModel {
         laps: &mut Laps,
     ) -> Result<(Tensor, Option<(Tensor, Tensor, Tensor)>)> {
         self.check_inputs(camera, lidar, status)?;
-        let b = camera.dim(0)?;
-        let lid = match (&self.fast, train) {
-            (Some(fast), false) => match fast.as_ref() {
-                FastTrunks::F32(p) => self.trunks_nhwc(p, camera, lidar, laps)?,
-                FastTrunks::Bf16(p) => self.trunks_nhwc(p, camera, lidar, laps)?,
-            },
-            _ => self.trunks_candle(camera, lidar, train, laps)?,
-        };
+        let lid = self.fused(camera, lidar, train, laps)?;
         // The fused feature is the LiDAR map (transformer_decoder_join).
         let bev_up = match outputs {
             Outputs::All => Some(self.fpn.forward(&lid)?),
             Outputs::Trajectory => None,
         };
         laps.lap("fpn");
-        let d = self.cfg.tf_d_model;
-        let bev = self.bev_downscale.forward(&lid)?.flatten_from(2)?.transpose(1, 2)?; // [B, 64, D]
-        let st = self.status_encoding.forward(status)?.unsqueeze(1)?; // [B, 1, D]
-        let keyval = Tensor::cat(&[bev, st], 1)?.broadcast_add(&self.keyval_embedding)?;
-        let query = self.query_embedding.unsqueeze(0)?.broadcast_as((b, self.cfg.n_queries(), d))?.contiguous()?;
-        let mask = self.decoder.fsd_mask(b, self.cfg.n_bev_tokens(), train, camera.device())?;
-        let q = self.decoder.forward(&query, &keyval, mask.as_ref(), train)?;
+        let q = self.decode(&lid, status, train)?;
         laps.lap("decoder");
         let trajectory = self.trajectory_head.forward(&q.narrow(1, 0, 1)?)?;
         let rest = match bev_up {

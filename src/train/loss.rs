@@ -31,6 +31,37 @@ impl Default for LossWeights {
     }
 }
 
+/// What the trajectory term of a training objective measures. NAVSIM's loss, and so `drama model loss`
+/// and every reported term, is L1; a run may differentiate the squared error instead.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrajectoryLoss {
+    /// Mean absolute error (official): its minimiser is the conditional median.
+    #[default]
+    L1,
+    /// Mean squared error (`F.mse_loss`): its minimiser is the conditional mean, and each sample's pull
+    /// grows with its error.
+    L2,
+}
+
+/// The objective a training step differentiates: `terms.total` with its L1 trajectory term replaced by
+/// `kind`'s at the same weight (`L1` returns the total as it is).
+pub fn objective(
+    terms: &LossTerms,
+    trajectory: &Tensor,
+    target: &Tensor,
+    w: &LossWeights,
+    kind: TrajectoryLoss,
+) -> Result<Tensor> {
+    match kind {
+        TrajectoryLoss::L1 => Ok(terms.total.clone()),
+        TrajectoryLoss::L2 => {
+            let mse = trajectory.sub(&target.to_dtype(DType::F32)?)?.sqr()?.mean_all()?;
+            terms.total.sub(&terms.trajectory.affine(w.trajectory, 0.0)?)? + mse.affine(w.trajectory, 0.0)?
+        }
+    }
+}
+
 /// The loss terms (scalar tensors): each unweighted, as the official code computes it, and the
 /// weighted total that training differentiates.
 #[derive(Clone, Debug)]
@@ -93,12 +124,13 @@ fn bce_cost(x: f32, y: f32) -> f32 {
     (1.0 - y) * x + m + ((-m).exp() + (-x - m).exp()).ln()
 }
 
-/// For each sample, the ground-truth slot matched to each predicted slot (`col[b][p]`), from the
+/// For each sample, the ground-truth slot matched to each predicted slot (`col[b][p]`) given the predicted
+/// boxes `[B, N, 5]` and logits `[B, N]`, from the
 /// matching cost `w_class·BCE(logit_p, valid_g) + w_box·valid_g·(|Δx| + |Δy|)` evaluated in f32 like
 /// the official code.
-pub fn match_agents(pred: &ModelOutput, t: &Targets, w: &LossWeights) -> Result<Vec<Vec<usize>>> {
-    let ps: Vec<Vec<Vec<f32>>> = pred.agent_states.to_dtype(DType::F32)?.to_vec3()?;
-    let pl: Vec<Vec<f32>> = pred.agent_labels.to_dtype(DType::F32)?.to_vec2()?;
+pub fn match_agents(states: &Tensor, logits: &Tensor, t: &Targets, w: &LossWeights) -> Result<Vec<Vec<usize>>> {
+    let ps: Vec<Vec<Vec<f32>>> = states.to_dtype(DType::F32)?.to_vec3()?;
+    let pl: Vec<Vec<f32>> = logits.to_dtype(DType::F32)?.to_vec2()?;
     let gs: Vec<Vec<Vec<f32>>> = t.agent_states.to_dtype(DType::F32)?.to_vec3()?;
     let gv: Vec<Vec<f32>> = t.agent_labels.to_dtype(DType::F32)?.to_vec2()?;
     let (wc, wb) = (w.agent_class as f32, w.agent_box as f32);
@@ -123,9 +155,9 @@ pub fn match_agents(pred: &ModelOutput, t: &Targets, w: &LossWeights) -> Result<
 }
 
 /// The agent terms `(class, box)` given a matching.
-fn agent_loss(pred: &ModelOutput, t: &Targets, matching: &[Vec<usize>]) -> Result<(Tensor, Tensor)> {
-    let dev = pred.agent_states.device();
-    let (b, n, k) = pred.agent_states.dims3()?;
+fn agent_loss(states: &Tensor, logits: &Tensor, t: &Targets, matching: &[Vec<usize>]) -> Result<(Tensor, Tensor)> {
+    let dev = states.device();
+    let (b, n, k) = states.dims3()?;
     // Gather the ground truth into the predicted slot order (constants: no gradient needed).
     let flat: Vec<u32> =
         matching.iter().enumerate().flat_map(|(bi, m)| m.iter().map(move |&g| (bi * n + g) as u32)).collect();
@@ -135,9 +167,9 @@ fn agent_loss(pred: &ModelOutput, t: &Targets, matching: &[Vec<usize>]) -> Resul
     let gt_valid = t.agent_labels.to_dtype(DType::F32)?.reshape(b * n)?.index_select(&idx, 0)?.reshape((b, n))?;
     let num_gt = t.agent_labels.to_dtype(DType::F32)?.sum_all()?.to_scalar::<f32>()?;
     let num_gt = if num_gt > 0.0 { num_gt } else { num_gt + 1.0 };
-    let l1 = (pred.agent_states.sub(&gt_states)?.abs()?.sum(D::Minus1)? * &gt_valid)?.sum_all()?;
+    let l1 = (states.sub(&gt_states)?.abs()?.sum(D::Minus1)? * &gt_valid)?.sum_all()?;
     let box_loss = (l1 / f64::from(num_gt))?;
-    let class_loss = bce_with_logits(&pred.agent_labels, &gt_valid)?.mean_all()?;
+    let class_loss = bce_with_logits(logits, &gt_valid)?.mean_all()?;
     Ok((class_loss, box_loss))
 }
 
@@ -230,14 +262,50 @@ impl candle_core::CustomOp1 for BevCrossEntropy {
 /// The full loss of one batch: the matching, then the four terms and their weighted sum.
 pub fn transfuser_loss(pred: &ModelOutput, t: &Targets, w: &LossWeights) -> Result<LossTerms> {
     check_shapes(pred, t)?;
-    let trajectory = pred.trajectory.sub(&t.trajectory.to_dtype(DType::F32)?)?.abs()?.mean_all()?;
-    let matching = match_agents(pred, t, w)?;
-    let (agent_class, agent_box) = agent_loss(pred, t, &matching)?;
+    let d = decoder_terms(&pred.trajectory, &pred.agent_states, &pred.agent_labels, t, w)?;
     let bev_semantic = bev_cross_entropy(&pred.bev_semantic_map, &t.bev_semantic_map)?;
-    let total = (((trajectory.affine(w.trajectory, 0.0)? + agent_class.affine(w.agent_class, 0.0)?)?
-        + agent_box.affine(w.agent_box, 0.0)?)?
-        + bev_semantic.affine(w.bev_semantic, 0.0)?)?;
-    Ok(LossTerms { trajectory, agent_class, agent_box, bev_semantic, total })
+    let total = (d.total + bev_semantic.affine(w.bev_semantic, 0.0)?)?;
+    Ok(LossTerms { bev_semantic, total, ..d })
+}
+
+/// The loss of the decoder side alone (trajectory and agents), for training with frozen trunks: the BEV
+/// semantic head reads only the trunks, so its term is a constant there, reported as 0 and left out of
+/// `total`. `t.bev_semantic_map` is not read.
+pub fn decoder_loss(
+    trajectory: &Tensor,
+    agent_states: &Tensor,
+    agent_labels: &Tensor,
+    t: &Targets,
+    w: &LossWeights,
+) -> Result<LossTerms> {
+    let pairs = [
+        ("trajectory", trajectory.dims(), t.trajectory.dims()),
+        ("agent_states", agent_states.dims(), t.agent_states.dims()),
+        ("agent_labels", agent_labels.dims(), t.agent_labels.dims()),
+    ];
+    for (name, want, got) in pairs {
+        if want != got {
+            bail!("target {name} has shape {got:?}, the network predicts {want:?}");
+        }
+    }
+    decoder_terms(trajectory, agent_states, agent_labels, t, w)
+}
+
+/// Trajectory and agent terms, their weighted sum as `total` and a zero BEV term (shapes checked).
+fn decoder_terms(
+    trajectory: &Tensor,
+    agent_states: &Tensor,
+    agent_labels: &Tensor,
+    t: &Targets,
+    w: &LossWeights,
+) -> Result<LossTerms> {
+    let traj = trajectory.sub(&t.trajectory.to_dtype(DType::F32)?)?.abs()?.mean_all()?;
+    let matching = match_agents(agent_states, agent_labels, t, w)?;
+    let (agent_class, agent_box) = agent_loss(agent_states, agent_labels, t, &matching)?;
+    let total = ((traj.affine(w.trajectory, 0.0)? + agent_class.affine(w.agent_class, 0.0)?)?
+        + agent_box.affine(w.agent_box, 0.0)?)?;
+    let bev_semantic = total.zeros_like()?;
+    Ok(LossTerms { trajectory: traj, agent_class, agent_box, bev_semantic, total })
 }
 
 #[cfg(test)]
@@ -381,6 +449,43 @@ mod tests {
         // The analytic gradient of one trajectory element: d total / d x = 10 · sign(x − t) / 48.
         let g = grads.get(vars[0].as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert!((g[0].abs() - 10.0 / 48.0).abs() < 1e-5, "{}", g[0]);
+    }
+
+    /// The L2 objective swaps the trajectory term for the squared error at the same weight and keeps the
+    /// rest; its gradient is 10 · 2 (x − t) / 48. The decoder-side loss equals the full one without the
+    /// BEV term.
+    #[test]
+    fn objectives_and_the_decoder_side_loss() {
+        let (pred, t) = example(6, 2, 4, &[2, 4]);
+        let w = LossWeights::default();
+        let x = candle_core::Var::from_tensor(&pred.trajectory).unwrap();
+        let p = ModelOutput { trajectory: x.as_tensor().clone(), ..pred.clone() };
+        let terms = transfuser_loss(&p, &t, &w).unwrap();
+        let v = terms.values().unwrap();
+        let l1 = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L1).unwrap();
+        assert_eq!(l1.to_scalar::<f32>().unwrap(), terms.total.to_scalar::<f32>().unwrap());
+        let l2 = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L2).unwrap();
+        let pt: Vec<f32> = pred.trajectory.flatten_all().unwrap().to_vec1().unwrap();
+        let tt: Vec<f32> = t.trajectory.flatten_all().unwrap().to_vec1().unwrap();
+        let mse = pt.iter().zip(&tt).map(|(a, b)| f64::from(a - b).powi(2)).sum::<f64>() / 48.0;
+        let want = v[4] - 10.0 * v[0] + 10.0 * mse;
+        let got = f64::from(l2.to_scalar::<f32>().unwrap());
+        assert!((got - want).abs() < 1e-4 * want.abs(), "{got} vs {want}");
+        let g = l2.backward().unwrap().get(x.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for k in [0, 7, 47] {
+            let a = 10.0 * 2.0 * (pt[k] - tt[k]) / 48.0;
+            assert!((g[k] - a).abs() < 1e-5 * a.abs().max(1.0), "{k}: {} vs {a}", g[k]);
+        }
+        let d =
+            decoder_loss(&pred.trajectory, &pred.agent_states, &pred.agent_labels, &t, &w).unwrap().values().unwrap();
+        assert_eq!(d[3], 0.0);
+        for k in 0..3 {
+            assert!((d[k] - v[k]).abs() < 1e-6, "term {k}");
+        }
+        assert!((d[4] - (v[4] - 10.0 * v[3])).abs() < 1e-4 * v[4], "{} vs {}", d[4], v[4] - 10.0 * v[3]);
+        let short = pred.trajectory.narrow(1, 0, 4).unwrap();
+        let err = decoder_loss(&short, &pred.agent_states, &pred.agent_labels, &t, &w).unwrap_err();
+        assert!(err.to_string().contains("target trajectory"), "{err}");
     }
 
     /// The BEV op's value and gradient equal candle's `cross_entropy` on the transposed logits.

@@ -152,3 +152,62 @@ fn loss_falls_checkpoints_serve_and_resume_is_the_same_run() {
     assert!(tiny_skia::Pixmap::decode_png(&png).is_ok());
     let _ = DType::F32;
 }
+
+/// Frozen trunks: the fused features equal the full network's path, a run moves only the decoder side
+/// (trunks, fusion, FPN, BEV semantic head and their BatchNorm statistics stay bit for bit), the
+/// decoder's loss falls, and the resumed run keeps the same trainable set.
+#[test]
+fn frozen_trunks_train_the_decoder_side_alone() {
+    let data = tmp("frozen-data");
+    let cfg = ModelConfig::small("drama").unwrap();
+    let set = samples(&data, &cfg, 4);
+
+    // The split forward is the forward: fused feature, then the decoder side, in eval mode.
+    let init = weights::init(&cfg, 5).unwrap();
+    let model = weights::model_from_tensors(&cfg, &init, BatchNormMode::Unfolded, &Device::Cpu).unwrap();
+    let b = load_batch(&[set[0].path.as_path(), set[1].path.as_path()], &Device::Cpu).unwrap();
+    let whole = model.forward(&b.camera, &b.lidar, &b.status).unwrap();
+    let fused = model.forward_fused(&b.camera, &b.lidar).unwrap();
+    let (traj, states, logits) = model.forward_from_fused(&fused, &b.status, false).unwrap();
+    for (x, y) in [(&whole.trajectory, &traj), (&whole.agent_states, &states), (&whole.agent_labels, &logits)] {
+        assert_eq!(crate::model::layers::max_abs_diff(x, y).unwrap(), 0.0);
+    }
+    assert!(model.forward_from_fused(&b.camera, &b.status, false).is_err(), "a camera tensor is no fused feature");
+
+    let mut c = config(4);
+    c.freeze_trunks = true;
+    c.optimizer.lr = 3e-3;
+    let dir = tmp("frozen-run");
+    let mut t = Trainer::create(c.clone(), &dir, None).unwrap();
+    let mut full = config(4);
+    full.freeze_trunks = false;
+    let all = Trainer::create(full, &tmp("frozen-full"), None).unwrap().parameter_count();
+    assert!(t.parameter_count() < all / 2, "{} of {all} parameters train", t.parameter_count());
+    t.run(&set, &set[..2], |_| {}).unwrap();
+    let m = t.metrics();
+    assert!(
+        m[3].train[0] < m[0].train[0],
+        "trajectory loss falls: {:?}",
+        m.iter().map(|e| e.train[0]).collect::<Vec<_>>()
+    );
+    assert_eq!(m[0].train[3], 0.0, "the BEV semantic term is left out");
+    assert!(m[0].val.unwrap()[3] > 0.0, "validation still reports it");
+
+    let after = weights::read_tensors(dir.join("model.safetensors")).unwrap();
+    let (mut fixed, mut moved) = (0, 0);
+    for (k, v) in &after {
+        let d = crate::model::layers::max_abs_diff(v, &init[k]).unwrap();
+        if k.starts_with("_backbone.") || k.starts_with("_bev_semantic_head.") {
+            assert_eq!(d, 0.0, "{k} is frozen");
+            fixed += 1;
+        } else if d > 0.0 {
+            moved += 1;
+        }
+    }
+    assert!(fixed > 0 && moved > 0, "{fixed} fixed, {moved} moved");
+    let trained = t.parameter_count();
+    drop(t);
+    let resumed = Trainer::resume(&dir, Some(5)).unwrap();
+    assert!(resumed.config().freeze_trunks);
+    assert_eq!(resumed.parameter_count(), trained);
+}

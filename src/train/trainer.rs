@@ -11,17 +11,18 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use candle_core::{DType, Device, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 use crate::model::weights::{self, Prng};
-use crate::model::{DramaModel, ModelConfig, ModelOutput, rng};
+use crate::model::{ConvBackend, DramaModel, ModelConfig, ModelOutput, Precision, rng};
 use crate::render::chart;
 use crate::scene::context::Trajectory;
 use crate::train::data::{Batch, Sample, load_batch};
-use crate::train::loss::{LossWeights, transfuser_loss};
+use crate::train::loss::{LossWeights, TrajectoryLoss, decoder_loss, objective, transfuser_loss};
 use crate::train::optim::{AdamW, AdamWConfig, cosine_lr};
+use crate::train::targets::Targets;
 
 /// Everything that defines a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -42,6 +43,16 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Loss weights.
     pub loss_weights: LossWeights,
+    /// Train the decoder side only (BEV downscale, status encoding, embeddings, decoder, trajectory and
+    /// agent heads). The trunks, the fusion, the FPN and the BEV semantic head stay as initialised, and
+    /// the fused features they produce are computed once per training sample in inference mode, which
+    /// makes a step far cheaper than a full one. The BEV semantic term is then constant and left out.
+    #[serde(default)]
+    pub freeze_trunks: bool,
+    /// What the trajectory term of the differentiated objective measures (official: L1). The reported
+    /// terms are always NAVSIM's.
+    #[serde(default)]
+    pub trajectory_loss: TrajectoryLoss,
 }
 
 impl TrainConfig {
@@ -56,6 +67,8 @@ impl TrainConfig {
             t_max: 128,
             seed,
             loss_weights: LossWeights::default(),
+            freeze_trunks: false,
+            trajectory_loss: TrajectoryLoss::L1,
         }
     }
 }
@@ -147,7 +160,7 @@ impl Trainer {
         };
         let varmap = weights::to_varmap(&tensors, &Device::Cpu)?;
         let model = DramaModel::new(&cfg.model, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
-        let opt = AdamW::new(trainable(&varmap)?, cfg.optimizer)?;
+        let opt = AdamW::new(trainable(&varmap, cfg.freeze_trunks)?, cfg.optimizer)?;
         let state = RunState { epochs_done: 0, step: 0, mask_rng: cfg.seed ^ 0x6d61_736b, metrics: Vec::new() };
         let t = Self { cfg, dir: dir.to_path_buf(), varmap, model, opt, state };
         std::fs::write(dir.join("config.json"), serde_json::to_vec_pretty(&t.cfg)?)?;
@@ -168,7 +181,7 @@ impl Trainer {
         let mut varmap = weights::to_varmap(&weights::init(&cfg.model, cfg.seed)?, &Device::Cpu)?;
         varmap.load(dir.join("model.safetensors")).context("restoring the weights")?;
         let model = DramaModel::new(&cfg.model, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
-        let mut opt = AdamW::new(trainable(&varmap)?, cfg.optimizer)?;
+        let mut opt = AdamW::new(trainable(&varmap, cfg.freeze_trunks)?, cfg.optimizer)?;
         opt.load(&dir.join("optimizer.safetensors"))?;
         if opt.step != state.step {
             bail!("optimizer.safetensors is at step {}, state.json at {}", opt.step, state.step);
@@ -203,6 +216,7 @@ impl Trainer {
             bail!("the training set is empty");
         }
         let dev = Device::Cpu;
+        let cache = if self.cfg.freeze_trunks { Some(self.fused_features(train)?) } else { None };
         rng::seed(self.state.mask_rng);
         while self.state.epochs_done < self.cfg.epochs {
             let epoch = self.state.epochs_done;
@@ -217,11 +231,21 @@ impl Trainer {
             let steps = batches.len();
             let (mut sums, mut seen) = ([0.0; 5], 0usize);
             for (i, idx) in batches.iter().enumerate() {
-                let paths: Vec<&Path> = idx.iter().map(|&k| train[k].path.as_path()).collect();
-                let b = load_batch(&paths, &dev)?;
-                let out = self.model.forward_t(&b.camera, &b.lidar, &b.status, true)?;
-                let terms = transfuser_loss(&out, &b.targets, &self.cfg.loss_weights)?;
-                let grads = terms.total.backward()?;
+                let w = &self.cfg.loss_weights;
+                let (terms, traj, target) = match &cache {
+                    Some(cache) => {
+                        let b = Fused::batch(cache, idx)?;
+                        let (traj, states, logits) = self.model.forward_from_fused(&b.fused, &b.status, true)?;
+                        (decoder_loss(&traj, &states, &logits, &b.targets, w)?, traj, b.targets.trajectory)
+                    }
+                    None => {
+                        let paths: Vec<&Path> = idx.iter().map(|&k| train[k].path.as_path()).collect();
+                        let b = load_batch(&paths, &dev)?;
+                        let out = self.model.forward_t(&b.camera, &b.lidar, &b.status, true)?;
+                        (transfuser_loss(&out, &b.targets, w)?, out.trajectory, b.targets.trajectory)
+                    }
+                };
+                let grads = objective(&terms, &traj, &target, w, self.cfg.trajectory_loss)?.backward()?;
                 self.opt.step(&grads)?;
                 let v = terms.values()?;
                 if !v[4].is_finite() {
@@ -260,6 +284,32 @@ impl Trainer {
             self.save()?;
         }
         Ok(())
+    }
+
+    /// The fused feature of every training sample, from the trunks in inference mode on the packed NHWC
+    /// backend (a copy of the model: the trainer's own keeps the candle path, whose decoder changes).
+    fn fused_features(&self, train: &[Sample]) -> Result<Vec<Fused>> {
+        let fast = self.model.clone().with_conv_backend(ConvBackend::Nhwc, Precision::Fp32)?;
+        let mut out = Vec::with_capacity(train.len());
+        for chunk in train.chunks(self.cfg.batch_size.max(8)) {
+            let paths: Vec<&Path> = chunk.iter().map(|s| s.path.as_path()).collect();
+            let b = load_batch(&paths, &Device::Cpu)?;
+            let fused = fast.forward_fused(&b.camera, &b.lidar)?;
+            for i in 0..chunk.len() {
+                let one = |t: &Tensor| t.narrow(0, i, 1)?.contiguous();
+                out.push(Fused {
+                    fused: one(&fused)?,
+                    status: one(&b.status)?,
+                    targets: Targets {
+                        trajectory: one(&b.targets.trajectory)?,
+                        agent_states: one(&b.targets.agent_states)?,
+                        agent_labels: one(&b.targets.agent_labels)?,
+                        bev_semantic_map: Tensor::zeros((1, 0, 0), DType::U32, &Device::Cpu)?,
+                    },
+                });
+            }
+        }
+        Ok(out)
     }
 
     /// Validation loss (inference mode) and the mean PDMS of the planned trajectories.
@@ -329,12 +379,44 @@ impl Trainer {
     }
 }
 
-/// The variables AdamW updates: everything but BatchNorm's buffers.
-fn trainable(varmap: &VarMap) -> Result<Vec<(String, Var)>> {
+/// One training sample with frozen trunks: its fused feature `[1, C, h, w]`, status and decoder targets
+/// (the BEV map left empty).
+struct Fused {
+    fused: Tensor,
+    status: Tensor,
+    targets: Targets,
+}
+
+impl Fused {
+    /// The samples `idx` of `cache` stacked along the batch.
+    fn batch(cache: &[Fused], idx: &[usize]) -> Result<Fused> {
+        let cat = |f: &dyn Fn(&Fused) -> &Tensor| -> Result<Tensor> {
+            Ok(Tensor::cat(&idx.iter().map(|&k| f(&cache[k])).collect::<Vec<_>>(), 0)?)
+        };
+        Ok(Fused {
+            fused: cat(&|c| &c.fused)?,
+            status: cat(&|c| &c.status)?,
+            targets: Targets {
+                trajectory: cat(&|c| &c.targets.trajectory)?,
+                agent_states: cat(&|c| &c.targets.agent_states)?,
+                agent_labels: cat(&|c| &c.targets.agent_labels)?,
+                bev_semantic_map: Tensor::zeros((idx.len(), 0, 0), DType::U32, &Device::Cpu)?,
+            },
+        })
+    }
+}
+
+/// Names of the parts that frozen trunks keep fixed: the trunks, fusion and FPN, and the BEV semantic head.
+const FROZEN_PREFIXES: [&str; 2] = ["_backbone.", "_bev_semantic_head."];
+
+/// The variables AdamW updates: everything but BatchNorm's buffers, and with `freeze_trunks` only the
+/// decoder side.
+fn trainable(varmap: &VarMap, freeze_trunks: bool) -> Result<Vec<(String, Var)>> {
     let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("variable map poisoned"))?;
     Ok(data
         .iter()
         .filter(|(k, _)| !TRAINABLE_EXCLUDED.iter().any(|x| k.ends_with(x)))
+        .filter(|(k, _)| !freeze_trunks || !FROZEN_PREFIXES.iter().any(|p| k.starts_with(p)))
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect())
 }

@@ -1,0 +1,52 @@
+"""Linear probes of what the decoder reads: ridge regressions from the fused BEV feature, from the status and
+from both to the expert's trajectory, fitted on one file of `cargo run --release --example fused_features` and
+scored on another. Prints, per input and ridge strength, the correlation of the probe's final `y` with the
+expert's (held out and in training) and the mean |final y| on the held-out scenes whose expert ends more than
+2 m to the side. Needs numpy only.
+
+    python tools/probe_fused.py TRAIN.f32 VAL.f32 FUSED_WIDTH
+"""
+
+import sys
+
+import numpy as np
+
+
+def load(path, fused):
+    a = np.fromfile(path, dtype=np.float32).reshape(-1, fused + 8 + 24)
+    return a[:, :fused], a[:, fused:fused + 8], a[:, fused + 8:].reshape(-1, 8, 3)
+
+
+def ridge(x, y, xv, lam):
+    mu, sd = x.mean(0), x.std(0) + 1e-6
+    z = np.hstack([(x - mu) / sd, np.ones((len(x), 1))])
+    zv = np.hstack([(xv - mu) / sd, np.ones((len(xv), 1))])
+    w = np.linalg.solve(z.T @ z + lam * np.eye(z.shape[1]), z.T @ y.reshape(len(y), -1))
+    return (zv @ w).reshape(-1, 8, 3), (z @ w).reshape(-1, 8, 3)
+
+
+def main():
+    train, val, fused = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    f, s, y = load(train, fused)
+    fv, sv, yv = load(val, fused)
+    lateral = np.abs(yv[:, -1, 1]) > 2
+    inputs = {
+        "status": (s, sv, [1.0]),
+        "acceleration": (s[:, 6:8], sv[:, 6:8], [1.0]),
+        "command": (s[:, 0:4], sv[:, 0:4], [1.0]),
+        "fused": (f, fv, [1e2, 1e3, 1e4]),
+        "fused+status": (np.hstack([f, s]), np.hstack([fv, sv]), [1e2, 1e3, 1e4]),
+    }
+    print(f"{len(y)} training rows, {len(yv)} held out, {lateral.sum()} of them lateral "
+          f"(expert mean |final y| {np.abs(yv[lateral, -1, 1]).mean():.2f} m)")
+    for name, (x, xv, lams) in inputs.items():
+        for lam in lams:
+            p, pt = ridge(x, y, xv, lam)
+            c = np.corrcoef(p[:, -1, 1], yv[:, -1, 1])[0, 1]
+            ct = np.corrcoef(pt[:, -1, 1], y[:, -1, 1])[0, 1]
+            print(f"{name:13s} ridge {lam:8.0f}: final-y corr held out {c:.2f}, training {ct:.2f}; "
+                  f"lateral mean |y| {np.abs(p[lateral, -1, 1]).mean():.2f} m")
+
+
+if __name__ == "__main__":
+    main()
