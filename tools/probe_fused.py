@@ -2,7 +2,7 @@
 from both to the expert's trajectory, fitted on one file of `cargo run --release --example fused_features` and
 scored on another. Prints, per input and ridge strength, the correlation of the probe's final `y` with the
 expert's (held out and in training) and the mean |final y| on the held-out scenes whose expert ends more than
-2 m to the side. Needs numpy only.
+2 m to the side, and the mean error of the final `x` on all held-out scenes. Needs numpy only.
 
     python tools/probe_fused.py TRAIN.f32 VAL.f32 FUSED_WIDTH
 """
@@ -45,7 +45,8 @@ def main():
             c = np.corrcoef(p[:, -1, 1], yv[:, -1, 1])[0, 1]
             ct = np.corrcoef(pt[:, -1, 1], y[:, -1, 1])[0, 1]
             print(f"{name:13s} ridge {lam:8.0f}: final-y corr held out {c:.2f}, training {ct:.2f}; "
-                  f"lateral mean |y| {np.abs(p[lateral, -1, 1]).mean():.2f} m")
+                  f"lateral mean |y| {np.abs(p[lateral, -1, 1]).mean():.2f} m; "
+                  f"final-x error {np.abs(p[:, -1, 0] - yv[:, -1, 0]).mean():.2f} m")
 
 
 if __name__ == "__main__":
