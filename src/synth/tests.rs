@@ -101,3 +101,20 @@ fn navsim_cases_render_and_their_command_follows_the_route() {
     let straight: Vec<Pose> = (0..60).map(|i| [i as f64, 0.0, 0.0]).collect();
     assert_eq!(command_from_route(&straight), DrivingCommand::Straight);
 }
+
+/// The ego's state at t = 0 is a driver's already following IDM: cruising at the speed it may drive holds
+/// it, a free road from standstill accelerates, a stopped car close ahead brakes at the limit, a far one
+/// hardly matters; and across generated scenes some egos brake while the typical one cruises.
+#[test]
+fn the_egos_acceleration_follows_idm_toward_its_lead() {
+    use super::world::idm_acceleration;
+    assert!(idm_acceleration(10.0, 10.0, None).abs() < 1e-12);
+    assert!((idm_acceleration(0.0, 10.0, None) - 1.5).abs() < 1e-12);
+    assert_eq!(idm_acceleration(12.0, 13.4, Some((15.0, 0.0))), -3.0);
+    let far = idm_acceleration(10.0, 13.4, Some((200.0, 10.0))) - idm_acceleration(10.0, 13.4, None);
+    assert!(far.abs() < 0.05, "{far}");
+    assert!(idm_acceleration(8.0, 13.4, Some((30.0, 4.0))) < idm_acceleration(8.0, 13.4, Some((30.0, 8.0))));
+    let a: Vec<f64> = (0..60).map(|s| generate(s).ego_acceleration[0]).collect();
+    assert!(a.iter().filter(|&&x| x < -1.0).count() >= 3, "{a:?}");
+    assert!(a.iter().all(|x| (-3.2..=1.7).contains(x)), "{a:?}");
+}

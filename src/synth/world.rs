@@ -311,6 +311,25 @@ const VEHICLE_COLOURS: [[u8; 3]; 8] = [
     [150, 80, 30],
 ];
 
+/// From the ego's rear axle to its front bumper (m): NAVSIM's Pacifica, 1.461 m + half its 4.049 m.
+const EGO_FRONT: f64 = 3.49;
+
+/// IDM's acceleration (PDM-Closed's constants: 1.5 m/s² up, 3 m/s² comfortable braking, 1.5 s headway,
+/// 1 m minimum gap) at speed `v` toward `desired`, behind a vehicle `gap` metres ahead at speed `v_lead`;
+/// clipped to [−3, 1.5].
+pub(super) fn idm_acceleration(v: f64, desired: f64, lead: Option<(f64, f64)>) -> f64 {
+    const A: f64 = 1.5;
+    const B: f64 = 3.0;
+    const HEADWAY: f64 = 1.5;
+    const MIN_GAP: f64 = 1.0;
+    let free = 1.0 - (v / desired.max(0.1)).powi(4);
+    let interaction = lead.map_or(0.0, |(gap, v_lead)| {
+        let wanted = (MIN_GAP + v * HEADWAY + v * (v - v_lead) / (2.0 * (A * B).sqrt())).max(0.0);
+        (wanted / gap.max(0.5)).powi(2)
+    });
+    (A * (free - interaction)).clamp(-B, A)
+}
+
 /// A generated scene from `seed`.
 pub fn generate(seed: u64) -> World {
     let mut rng = scene_rng(seed);
@@ -448,7 +467,7 @@ pub fn generate(seed: u64) -> World {
     };
     let kappa0 = wrap(route_path.at(1.0, 0.0)[2] - route_path.at(-1.0, 0.0)[2]) / 2.0;
     let ego_velocity = [v_ego, 0.0];
-    let ego_acceleration = [0.6 * (rng.uniform() - 0.5), v_ego * v_ego * kappa0];
+    let accel_noise = 0.3 * (rng.uniform() - 0.5);
 
     // Traffic on the main road's lanes (both directions) and, at junctions, on the crossing road.
     let mut movers: Vec<Mover> = Vec::new();
@@ -490,6 +509,19 @@ pub fn generate(seed: u64) -> World {
             }
         }
     }
+    // The ego's longitudinal acceleration is what a driver would be doing already: following IDM toward
+    // the speed it may drive, braking for the vehicle ahead on its lane (its state at t = 0 says so, as a
+    // real log's does), with a little noise.
+    let ego_d = -(ego_lane as f64 + 0.5) * LANE_WIDTH;
+    let lead = movers
+        .iter()
+        .filter(|m| m.path_idx == 0 && m.dir > 0.0 && m.kind == AgentType::Vehicle && (m.d - ego_d).abs() < 0.5)
+        .map(|m| (m.s - m.size[0] / 2.0 - EGO_FRONT, m.v))
+        .filter(|&(gap, _)| gap > -1.0)
+        .min_by(|a, b| a.0.total_cmp(&b.0));
+    let desired = curve_speed.map_or(limit, |c| c.min(limit));
+    let ego_acceleration = [idm_acceleration(v_ego, desired, lead) + accel_noise, v_ego * v_ego * kappa0];
+
     // Pedestrians on the main road's walkways and a few crossing ahead.
     let main = &paths[0];
     let edge_r = -(fwd as f64) * LANE_WIDTH;
