@@ -63,7 +63,7 @@ pub fn objective(
 }
 
 /// The loss terms (scalar tensors): each unweighted, as the official code computes it, and the
-/// weighted total that training differentiates.
+/// weighted total that training differentiates (unless [`objective`] swaps its trajectory term).
 #[derive(Clone, Debug)]
 pub struct LossTerms {
     /// Mean L1 over every trajectory element.
@@ -89,22 +89,28 @@ impl LossTerms {
 
 /// Checks that the targets fit the predictions, naming the first tensor that does not.
 fn check_shapes(pred: &ModelOutput, t: &Targets) -> Result<()> {
-    let pairs = [
-        ("trajectory", pred.trajectory.dims(), t.trajectory.dims().to_vec()),
-        ("agent_states", pred.agent_states.dims(), t.agent_states.dims().to_vec()),
-        ("agent_labels", pred.agent_labels.dims(), t.agent_labels.dims().to_vec()),
-    ];
-    for (name, want, got) in pairs {
-        if want != got.as_slice() {
-            bail!("target {name} has shape {got:?}, the network predicts {want:?}");
-        }
-    }
+    check_decoder_shapes(&pred.trajectory, &pred.agent_states, &pred.agent_labels, t)?;
     let (b, _, h, w) = pred.bev_semantic_map.dims4()?;
     if t.bev_semantic_map.dims() != [b, h, w] {
         bail!(
             "target bev_semantic_map has shape {:?}, the network predicts [{b}, {h}, {w}] pixels",
             t.bev_semantic_map.dims()
         );
+    }
+    Ok(())
+}
+
+/// The same for the decoder side's three outputs.
+fn check_decoder_shapes(trajectory: &Tensor, states: &Tensor, logits: &Tensor, t: &Targets) -> Result<()> {
+    let pairs = [
+        ("trajectory", trajectory.dims(), t.trajectory.dims()),
+        ("agent_states", states.dims(), t.agent_states.dims()),
+        ("agent_labels", logits.dims(), t.agent_labels.dims()),
+    ];
+    for (name, want, got) in pairs {
+        if want != got {
+            bail!("target {name} has shape {got:?}, the network predicts {want:?}");
+        }
     }
     Ok(())
 }
@@ -262,7 +268,7 @@ impl candle_core::CustomOp1 for BevCrossEntropy {
 /// The full loss of one batch: the matching, then the four terms and their weighted sum.
 pub fn transfuser_loss(pred: &ModelOutput, t: &Targets, w: &LossWeights) -> Result<LossTerms> {
     check_shapes(pred, t)?;
-    let d = decoder_terms(&pred.trajectory, &pred.agent_states, &pred.agent_labels, t, w)?;
+    let d = decoder_loss(&pred.trajectory, &pred.agent_states, &pred.agent_labels, t, w)?;
     let bev_semantic = bev_cross_entropy(&pred.bev_semantic_map, &t.bev_semantic_map)?;
     let total = (d.total + bev_semantic.affine(w.bev_semantic, 0.0)?)?;
     Ok(LossTerms { bev_semantic, total, ..d })
@@ -278,27 +284,7 @@ pub fn decoder_loss(
     t: &Targets,
     w: &LossWeights,
 ) -> Result<LossTerms> {
-    let pairs = [
-        ("trajectory", trajectory.dims(), t.trajectory.dims()),
-        ("agent_states", agent_states.dims(), t.agent_states.dims()),
-        ("agent_labels", agent_labels.dims(), t.agent_labels.dims()),
-    ];
-    for (name, want, got) in pairs {
-        if want != got {
-            bail!("target {name} has shape {got:?}, the network predicts {want:?}");
-        }
-    }
-    decoder_terms(trajectory, agent_states, agent_labels, t, w)
-}
-
-/// Trajectory and agent terms, their weighted sum as `total` and a zero BEV term (shapes checked).
-fn decoder_terms(
-    trajectory: &Tensor,
-    agent_states: &Tensor,
-    agent_labels: &Tensor,
-    t: &Targets,
-    w: &LossWeights,
-) -> Result<LossTerms> {
+    check_decoder_shapes(trajectory, agent_states, agent_labels, t)?;
     let traj = trajectory.sub(&t.trajectory.to_dtype(DType::F32)?)?.abs()?.mean_all()?;
     let matching = match_agents(agent_states, agent_labels, t, w)?;
     let (agent_class, agent_box) = agent_loss(agent_states, agent_labels, t, &matching)?;
