@@ -2,6 +2,8 @@
 //! state dropout, BatchNorm batch statistics with the running ones updated), TransFuser's loss, AdamW with
 //! the cosine schedule per epoch; after each epoch the validation loss and PDMS, a checkpoint, the metrics
 //! and a plot in the run directory. A run resumes from its directory exactly where its last epoch ended.
+//! With [`TrainConfig::freeze_trunks`] the steps run the decoder side alone on fused features computed
+//! once, and [`TrainConfig::trajectory_loss`] picks the trajectory term the steps differentiate.
 //!
 //! The run directory holds `config.json` (this run's [`TrainConfig`]), `model.safetensors` (the weights with
 //! the official names, servable as they are), `model-config.json`, `optimizer.safetensors`, `state.json`,
