@@ -420,17 +420,10 @@ struct TrainCli {
     /// What the trajectory term of the objective measures: l1 (NAVSIM's) or l2 (squared error); the
     /// reported terms are NAVSIM's either way.
     #[arg(long, value_enum, default_value = "l1")]
-    trajectory_loss: TrajLossArg,
+    trajectory_loss: drama::train::loss::TrajectoryLoss,
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
-}
-
-/// `drama train --trajectory-loss`.
-#[derive(Clone, Copy, clap::ValueEnum)]
-enum TrajLossArg {
-    L1,
-    L2,
 }
 
 /// Which network, with which weights.
@@ -588,10 +581,7 @@ fn train(t: TrainCli) -> anyhow::Result<ExitCode> {
     config.optimizer.weight_decay = t.weight_decay;
     config.t_max = t.t_max;
     config.freeze_trunks = t.freeze_trunks;
-    config.trajectory_loss = match t.trajectory_loss {
-        TrajLossArg::L1 => drama::train::loss::TrajectoryLoss::L1,
-        TrajLossArg::L2 => drama::train::loss::TrajectoryLoss::L2,
-    };
+    config.trajectory_loss = t.trajectory_loss;
     let args = cli::TrainArgs {
         out: t.out,
         resume: t.resume,

@@ -311,23 +311,22 @@ const VEHICLE_COLOURS: [[u8; 3]; 8] = [
     [150, 80, 30],
 ];
 
-/// From the ego's rear axle to its front bumper (m): NAVSIM's Pacifica, 1.461 m + half its 4.049 m.
+/// Where the gap to the lead vehicle is measured from, ahead of the ego's rear axle (m). NAVSIM's front
+/// bumper is at [`crate::pdm::FRONT_LENGTH`] (4.049 m); 3.49 m came from a mistaken sum, and the README's
+/// figures for this generator were made with it, so it changes with the next regeneration of those sets.
 const EGO_FRONT: f64 = 3.49;
 
-/// IDM's acceleration (PDM-Closed's constants: 1.5 m/s² up, 3 m/s² comfortable braking, 1.5 s headway,
-/// 1 m minimum gap) at speed `v` toward `desired`, behind a vehicle `gap` metres ahead at speed `v_lead`;
-/// clipped to [−3, 1.5].
+/// IDM's acceleration with PDM-Closed's constants ([`crate::pdm::closed::generator`]: 1.5 m/s² up, 3 m/s²
+/// braking, 1.5 s headway, 1 m minimum gap) at speed `v` toward `desired`, behind a vehicle `gap` metres
+/// ahead at speed `v_lead`; clipped to [−3, 1.5].
 pub(super) fn idm_acceleration(v: f64, desired: f64, lead: Option<(f64, f64)>) -> f64 {
-    const A: f64 = 1.5;
-    const B: f64 = 3.0;
-    const HEADWAY: f64 = 1.5;
-    const MIN_GAP: f64 = 1.0;
+    use crate::pdm::closed::generator::{ACCEL_MAX, DECEL_MAX, HEADWAY, MIN_GAP};
     let free = 1.0 - (v / desired.max(0.1)).powi(4);
     let interaction = lead.map_or(0.0, |(gap, v_lead)| {
-        let wanted = (MIN_GAP + v * HEADWAY + v * (v - v_lead) / (2.0 * (A * B).sqrt())).max(0.0);
+        let wanted = (MIN_GAP + v * HEADWAY + v * (v - v_lead) / (2.0 * (ACCEL_MAX * DECEL_MAX).sqrt())).max(0.0);
         (wanted / gap.max(0.5)).powi(2)
     });
-    (A * (free - interaction)).clamp(-B, A)
+    (ACCEL_MAX * (free - interaction)).clamp(-DECEL_MAX, ACCEL_MAX)
 }
 
 /// A generated scene from `seed`.

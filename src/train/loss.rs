@@ -33,7 +33,7 @@ impl Default for LossWeights {
 
 /// What the trajectory term of a training objective measures. NAVSIM's loss, and so `drama model loss`
 /// and every reported term, is L1; a run may differentiate the squared error instead.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum TrajectoryLoss {
     /// Mean absolute error (official): its minimiser is the conditional median.
