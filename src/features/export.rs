@@ -128,17 +128,12 @@ mod tests {
         }
     }
 
-    fn scratch(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("drama-features-{}-{name}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d
-    }
-
     #[test]
     fn safetensors_has_navsims_names_shapes_and_values() {
         let (a, mut b) = (features(2, 1.0), features(2, 0.5));
         b.degraded.push("cam_l0 missing: zero-filled".into());
-        let path = scratch("st").join("f.safetensors");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f.safetensors");
         write_safetensors(&[&a, &b], &path).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
@@ -161,8 +156,8 @@ mod tests {
     #[test]
     fn pngs_round_trip() {
         let f = features(2, 1.0);
-        let dir = scratch("png");
-        let paths = write_pngs(&f, &dir).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let paths = write_pngs(&f, dir.path()).unwrap();
         assert_eq!(paths.len(), 3);
         let dec = png::Decoder::new(io::BufReader::new(std::fs::File::open(&paths[0]).unwrap()));
         let mut r = dec.read_info().unwrap();

@@ -2,6 +2,7 @@
 //! ([`world`]) and sensors rendered from them ([`sensors`]), so that what the network sees is the scene it
 //! is scored on. A NAVSIM case's scene can be rendered the same way ([`world_from_scene`]).
 
+mod furniture;
 pub mod sensors;
 pub mod world;
 
@@ -45,7 +46,8 @@ pub fn command_from_route(local: &[Pose]) -> DrivingCommand {
 }
 
 /// The world of a scene given only its scoring part (a NAVSIM case): drivable polygons as road, walkways,
-/// lane polygons' edges as painted lines, the agents at t = 0 as boxes. Nothing else (no buildings).
+/// lane polygons' edges as painted lines, the agents at t = 0 as boxes, and lamp posts along the drivable
+/// area's outer edge. Nothing else (no buildings).
 pub fn world_from_scene(scene: &ScoringScene) -> World {
     let e = &scene.ego;
     let (s, c) = (-e.heading).sin_cos();
@@ -78,7 +80,7 @@ pub fn world_from_scene(scene: &ScoringScene) -> World {
             markings.push(Marking { points: closed, yellow: false, dashed: false });
         }
     }
-    let solids = scene
+    let mut solids: Vec<Solid> = scene
         .agents
         .iter()
         .filter_map(|a| {
@@ -102,6 +104,7 @@ pub fn world_from_scene(scene: &ScoringScene) -> World {
             })
         })
         .collect();
+    solids.extend(furniture::posts_on_boundaries(&rings));
     let route: Vec<Pose> = scene
         .route
         .centerline

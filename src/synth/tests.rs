@@ -118,3 +118,70 @@ fn the_egos_acceleration_follows_idm_toward_its_lead() {
     assert!(a.iter().filter(|&&x| x < -1.0).count() >= 3, "{a:?}");
     assert!(a.iter().all(|x| (-3.2..=1.7).contains(x)), "{a:?}");
 }
+
+/// The distance from `p` to the nearest edge of `ring`.
+fn distance_to_ring(ring: &[[f64; 2]], p: [f64; 2]) -> f64 {
+    (0..ring.len())
+        .map(|i| {
+            let (a, b) = (ring[i], ring[(i + 1) % ring.len()]);
+            let (ab, ap) = ([b[0] - a[0], b[1] - a[1]], [p[0] - a[0], p[1] - a[1]]);
+            let t = ((ab[0] * ap[0] + ab[1] * ap[1]) / (ab[0] * ab[0] + ab[1] * ab[1]).max(1e-12)).clamp(0.0, 1.0);
+            (ap[0] - t * ab[0]).hypot(ap[1] - t * ab[1])
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// Lamp posts stand 0.6 m outside the drivable edge, along curves and junction arms too, never on the road;
+/// hedges and barriers stay off it as well; the LiDAR's above-ground points show the posts; and a NAVSIM
+/// case gets posts along its drivable area's outer edge.
+#[test]
+fn street_furniture_lines_the_road_off_the_drivable_area() {
+    use crate::pdm::geometry::covers_point;
+    let (mut with_posts, mut curves, mut hedged, mut near_posts, mut seen_posts) = (0, 0, 0, 0, 0);
+    for seed in 0..30 {
+        let w = generate(seed);
+        let road: Vec<&Vec<[f64; 2]>> =
+            w.surfaces.iter().filter(|(s, _)| *s == Surface::Road).map(|(_, r)| r).collect();
+        let off_road = |p: [f64; 2]| !road.iter().any(|r| covers_point(r, p));
+        let posts: Vec<&Solid> = w.solids.iter().filter(|s| s.length == 0.35 && s.width == 0.35).collect();
+        for p in &posts {
+            assert!(off_road([p.x, p.y]), "seed {seed}: a post on the road at ({}, {})", p.x, p.y);
+            let d = road.iter().map(|r| distance_to_ring(r, [p.x, p.y])).fold(f64::INFINITY, f64::min);
+            assert!((d - 0.6).abs() < 0.05, "seed {seed}: a post {d} m from the road at ({}, {})", p.x, p.y);
+        }
+        let rows: Vec<&Solid> = w.solids.iter().filter(|s| s.length == 3.0 && s.height < 2.0).collect();
+        for h in &rows {
+            assert!(off_road([h.x, h.y]), "seed {seed}: a hedge on the road at ({}, {})", h.x, h.y);
+        }
+        hedged += usize::from(!rows.is_empty());
+        if posts.len() >= 3 {
+            with_posts += 1;
+            curves += usize::from(w.layout == "curve");
+            let pc = lidar(&w);
+            let f: Vec<f32> = pc.data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            // Within the raster's ±32 m; some stand behind parked cars or traffic.
+            let near: Vec<&&Solid> = posts.iter().filter(|p| p.x.abs() < 30.0 && p.y.abs() < 30.0).collect();
+            near_posts += near.len();
+            seen_posts += near
+                .iter()
+                .filter(|p| f.chunks_exact(4).any(|q| q[2] > 0.2 && (q[0] as f64 - p.x).hypot(q[1] as f64 - p.y) < 0.3))
+                .count();
+        }
+    }
+    assert!(seen_posts * 4 >= near_posts * 3, "the LiDAR sees {seen_posts} of {near_posts} posts within 30 m");
+    assert!(with_posts >= 15 && curves >= 3 && hedged >= 5, "{with_posts} {curves} {hedged}");
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/pdms/cases");
+    let mut cases_with_posts = 0;
+    for e in std::fs::read_dir(&dir).unwrap().flatten() {
+        let w = world_from_scene(&crate::pdm::case::load_case(e.path()).unwrap().scene);
+        let road: Vec<&Vec<[f64; 2]>> =
+            w.surfaces.iter().filter(|(s, _)| *s == Surface::Road).map(|(_, r)| r).collect();
+        let posts: Vec<&Solid> = w.solids.iter().filter(|s| s.length == 0.35 && s.width == 0.35).collect();
+        for p in &posts {
+            assert!(!road.iter().any(|r| covers_point(r, [p.x, p.y])), "{}: a post on the road", e.path().display());
+            assert!(p.x.hypot(p.y) <= 61.0);
+        }
+        cases_with_posts += usize::from(posts.len() >= 3);
+    }
+    assert!(cases_with_posts >= 3, "{cases_with_posts}");
+}

@@ -1,6 +1,7 @@
 //! Procedural driving scenes, deterministic from a seed: straight roads and curves with lanes both ways,
 //! four-way intersections with a left, straight or right route, vehicles following their lanes (and each
-//! other), parked and stopped vehicles, pedestrians on walkways and crossing, cones, and buildings.
+//! other), parked and stopped vehicles, pedestrians on walkways and crossing, cones, buildings, and street
+//! furniture (lamp posts, hedges, barriers) along the roads.
 //!
 //! Geometry is laid out in the ego frame (rear axle at the origin, heading 0, x forward, y left) and then
 //! moved to a random global pose, so the scoring part exercises the frame transforms as logged scenes do.
@@ -8,7 +9,7 @@
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
-use super::scene_rng;
+use super::{furniture, scene_rng};
 use crate::pdm::principal_value as wrap;
 use crate::scene::context::{
     AGENT_KEYFRAMES, Agent, AgentKeyframe, AgentType, EgoState, MapLayer, MapPolygon, Pose, Route, ScoringScene,
@@ -311,10 +312,9 @@ const VEHICLE_COLOURS: [[u8; 3]; 8] = [
     [150, 80, 30],
 ];
 
-/// Where the gap to the lead vehicle is measured from, ahead of the ego's rear axle (m). NAVSIM's front
-/// bumper is at [`crate::pdm::FRONT_LENGTH`] (4.049 m); 3.49 m came from a mistaken sum, and the README's
-/// figures for this generator were made with it, so it changes with the next regeneration of those sets.
-const EGO_FRONT: f64 = 3.49;
+/// Where the gap to the lead vehicle is measured from, ahead of the ego's rear axle (m): NAVSIM's front
+/// bumper.
+const EGO_FRONT: f64 = crate::pdm::FRONT_LENGTH;
 
 /// IDM's acceleration with PDM-Closed's constants ([`crate::pdm::closed::generator`]: 1.5 m/s² up, 3 m/s²
 /// braking, 1.5 s headway, 1 m minimum gap) at speed `v` toward `desired`, behind a vehicle `gap` metres
@@ -343,7 +343,9 @@ pub fn generate(seed: u64) -> World {
     let mut mb = MapBuilder::default();
     // The divider of the ego's road passes (0, c) with heading 0, so that the ego's lane centre is the origin.
     let c = (ego_lane as f64 + 0.5) * LANE_WIDTH;
-    let (layout, route_path, route_lanes, command);
+    let (layout, route_path, route_lanes, command, walkways);
+    // The crossing road at a junction: its path, its drivable edges (offsets) and its arms' ends (s).
+    let mut crossing: Option<(Path, [f64; 2], [f64; 2])> = None;
     let mut curve_speed: Option<f64> = None;
     if layout_roll < 0.45 {
         // A straight road or a curve of radius 25..400 m starting 0..40 m ahead (or already under way).
@@ -355,7 +357,8 @@ pub fn generate(seed: u64) -> World {
         let kappa = move |s: f64| if curved && s >= start && s < start + length { sign / radius } else { 0.0 };
         let p = Path::integrate([0.0, c, 0.0], -40.0, 130.0, kappa);
         let road = Road { name: "main".into(), fwd, back, sa: p.s0, sb: p.end(), path: p.clone() };
-        mb.road(&road, rng.uniform() < 0.8);
+        walkways = rng.uniform() < 0.8;
+        mb.road(&road, walkways);
         paths.push(p);
         let ego_d = road.lane_offset(true, ego_lane);
         route_path = Path {
@@ -385,6 +388,7 @@ pub fn generate(seed: u64) -> World {
         let cross = Path::straight([xc, -100.0], FRAC_PI_2, 200.0);
         let cross = Path { s0: -100.0, ..cross };
         let walk = rng.uniform() < 0.8;
+        walkways = walk;
         let r_near = Road { name: "main".into(), fwd, back, sa: -40.0, sb: xc - half_x, path: main.clone() };
         let r_far = Road { name: "main_far".into(), fwd, back, sa: xc + half_x, sb: 160.0, path: main.clone() };
         // Along `cross` the arc length is y + 0 (s = y), so the crossing arms end at the main road's edges.
@@ -410,6 +414,12 @@ pub fn generate(seed: u64) -> World {
         mb.surfaces.push((Surface::Road, square));
         paths.push(main.clone());
         paths.push(cross.clone());
+        let arm = if walk { WALKWAY_WIDTH + 1.0 } else { 1.0 };
+        crossing = Some((
+            cross.clone(),
+            [c_lo.right_edge() - SHOULDER, c_lo.left_edge() + SHOULDER],
+            [y_lo - SHOULDER - arm, y_hi + if back > 0 { SHOULDER } else { 0.0 } + arm],
+        ));
         let entry = [xc - half_x, 0.0];
         let turn = rng.below(3); // 0 left, 1 straight, 2 right
         let mut poses: Vec<Pose> =
@@ -661,6 +671,20 @@ pub fn generate(seed: u64) -> World {
         let q = to_g([p[0], p[1]]);
         [q[0], q[1], wrap(p[2] + g[2])]
     };
+    // Street furniture, drawn after everything else so that the scene's other draws stay as they were.
+    for (edge, side) in [(outer_r, -1.0), (outer_l, 1.0)] {
+        let at = |s: f64, d: f64| main.at(s, d);
+        solids.extend(furniture::along_side(&at, -25.0, 85.0, edge, side, walkways, &mut rng, &free));
+    }
+    if let Some((cross, edges, [lo, hi])) = &crossing {
+        let at = |s: f64, d: f64| cross.at(s, d);
+        let anywhere = |_: f64, _: f64| true;
+        for (sa, sb) in [(-60.0, *lo), (*hi, 60.0)] {
+            for (edge, side) in [(edges[0], -1.0), (edges[1], 1.0)] {
+                solids.extend(furniture::along_side(&at, sa, sb, edge, side, walkways, &mut rng, &anywhere));
+            }
+        }
+    }
     let polygons = mb
         .polygons
         .iter()

@@ -1,7 +1,7 @@
 //! The training loop on a tiny configuration: the loss falls, checkpoints serve, a resumed run is the
 //! same run.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
@@ -13,11 +13,18 @@ use crate::train::targets::{TargetConfig, scene_targets};
 use crate::train::trainer::curves_png;
 use crate::train::{TrainConfig, Trainer};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("drama-train-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A scratch directory, removed when the test ends.
+struct Scratch(tempfile::TempDir);
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        self.0.path()
+    }
+}
+
+fn tmp(name: &str) -> Scratch {
+    Scratch(tempfile::Builder::new().prefix(&format!("drama-train-{name}-")).tempdir().unwrap())
 }
 
 /// `n` samples of the dense synthetic scene with random sensors, the expert driving straight at a
