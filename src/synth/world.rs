@@ -23,7 +23,8 @@ const WALKWAY_WIDTH: f64 = 3.0;
 /// Drivable shoulder beyond the outer lanes (part of the roadblock), m.
 const SHOULDER: f64 = 1.0;
 
-/// A box in the ego frame at t = 0 that the sensors see: an agent, a parked car or a building.
+/// A box in the ego frame at t = 0 that the sensors see: an agent, a parked car, a building or street
+/// furniture.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Solid {
     /// Centre (m, ego frame).
@@ -73,7 +74,7 @@ pub struct World {
     pub surfaces: Vec<(Surface, Vec<[f64; 2]>)>,
     /// Road markings in the ego frame.
     pub markings: Vec<Marking>,
-    /// Boxes the sensors see at t = 0 (agents and buildings), ego frame.
+    /// Boxes the sensors see at t = 0 (agents, buildings, street furniture), ego frame.
     pub solids: Vec<Solid>,
     /// The ego's speed (m/s) and acceleration (m/s², ego frame).
     pub ego_velocity: [f64; 2],
