@@ -7,7 +7,7 @@
 //! annotates no lamp posts either).
 
 use super::Rng;
-use super::world::Solid;
+use super::world::{Solid, WALKWAY_WIDTH};
 use crate::pdm::geometry::covers_point;
 use crate::scene::context::{MapLayer, Pose};
 
@@ -57,7 +57,7 @@ pub(super) fn along_side(
             (0.9, 0.4, [170, 170, 165])
         };
         // Behind the walkway (clear of the buildings 1 m beyond it), or behind the posts where there is none.
-        let setback = if walkway { 3.1 } else { 1.2 };
+        let setback = if walkway { WALKWAY_WIDTH + 0.1 } else { 1.2 };
         let d = edge + side * (setback + width / 2.0);
         let mut s = sa;
         while s + SEGMENT <= sb {

@@ -19,7 +19,7 @@ use crate::scene::sensors::DrivingCommand;
 /// Lane width (m).
 pub const LANE_WIDTH: f64 = 3.5;
 /// Walkway width (m).
-const WALKWAY_WIDTH: f64 = 3.0;
+pub(super) const WALKWAY_WIDTH: f64 = 3.0;
 /// Drivable shoulder beyond the outer lanes (part of the roadblock), m.
 const SHOULDER: f64 = 1.0;
 
