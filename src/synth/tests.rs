@@ -119,24 +119,12 @@ fn the_egos_acceleration_follows_idm_toward_its_lead() {
     assert!(a.iter().all(|x| (-3.2..=1.7).contains(x)), "{a:?}");
 }
 
-/// The distance from `p` to the nearest edge of `ring`.
-fn distance_to_ring(ring: &[[f64; 2]], p: [f64; 2]) -> f64 {
-    (0..ring.len())
-        .map(|i| {
-            let (a, b) = (ring[i], ring[(i + 1) % ring.len()]);
-            let (ab, ap) = ([b[0] - a[0], b[1] - a[1]], [p[0] - a[0], p[1] - a[1]]);
-            let t = ((ab[0] * ap[0] + ab[1] * ap[1]) / (ab[0] * ab[0] + ab[1] * ab[1]).max(1e-12)).clamp(0.0, 1.0);
-            (ap[0] - t * ab[0]).hypot(ap[1] - t * ab[1])
-        })
-        .fold(f64::INFINITY, f64::min)
-}
-
 /// Lamp posts stand 0.6 m outside the drivable edge, along curves and junction arms too, never on the road;
 /// hedges and barriers stay off it as well; the LiDAR's above-ground points show the posts; and a NAVSIM
 /// case gets posts along its drivable area's outer edge.
 #[test]
 fn street_furniture_lines_the_road_off_the_drivable_area() {
-    use crate::pdm::geometry::covers_point;
+    use crate::pdm::geometry::{covers_point, point_polygon_distance};
     let (mut with_posts, mut curves, mut hedged, mut near_posts, mut seen_posts) = (0, 0, 0, 0, 0);
     for seed in 0..30 {
         let w = generate(seed);
@@ -146,7 +134,7 @@ fn street_furniture_lines_the_road_off_the_drivable_area() {
         let posts: Vec<&Solid> = w.solids.iter().filter(|s| s.length == 0.35 && s.width == 0.35).collect();
         for p in &posts {
             assert!(off_road([p.x, p.y]), "seed {seed}: a post on the road at ({}, {})", p.x, p.y);
-            let d = road.iter().map(|r| distance_to_ring(r, [p.x, p.y])).fold(f64::INFINITY, f64::min);
+            let d = road.iter().map(|r| point_polygon_distance([p.x, p.y], r)).fold(f64::INFINITY, f64::min);
             assert!((d - 0.6).abs() < 0.05, "seed {seed}: a post {d} m from the road at ({}, {})", p.x, p.y);
         }
         let rows: Vec<&Solid> = w.solids.iter().filter(|s| s.length == 3.0 && s.height < 2.0).collect();
