@@ -421,6 +421,10 @@ struct TrainCli {
     /// reported terms are NAVSIM's either way.
     #[arg(long, value_enum, default_value = "l1")]
     trajectory_loss: drama::train::loss::TrajectoryLoss,
+    /// The quantile of the expert's `x` the trajectory term aims at, in (0, 1): 0.5 is NAVSIM's L1; below
+    /// it a plan ahead of the expert costs more than one behind it (pinball loss on `x`; needs l1).
+    #[arg(long, default_value_t = 0.5)]
+    x_quantile: f64,
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
@@ -582,6 +586,7 @@ fn train(t: TrainCli) -> anyhow::Result<ExitCode> {
     config.t_max = t.t_max;
     config.freeze_trunks = t.freeze_trunks;
     config.trajectory_loss = t.trajectory_loss;
+    config.x_quantile = t.x_quantile;
     let args = cli::TrainArgs {
         out: t.out,
         resume: t.resume,

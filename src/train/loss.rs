@@ -46,19 +46,41 @@ pub enum TrajectoryLoss {
 
 /// The objective a training step differentiates: `terms.total` with its L1 trajectory term replaced by
 /// `kind`'s at the same weight (`L1` returns the total as it is).
+///
+/// `x_quantile` (τ in (0, 1)) makes the longitudinal values risk-averse: with L1, each `x` error `e` (target
+/// minus prediction) costs the pinball loss `2·max(τ·e, (τ − 1)·e)` instead of `|e|`, whose minimiser is
+/// the τ-quantile of the expert's `x` rather than its median. At τ < 0.5 a plan ahead of the expert costs
+/// more than one behind it, as it does in the PDM Score, where a plan 10 % too fast loses more
+/// (time-to-collision, collisions) than one 10 % too slow (progress). τ = 0.5 is L1 exactly.
 pub fn objective(
     terms: &LossTerms,
     trajectory: &Tensor,
     target: &Tensor,
     w: &LossWeights,
     kind: TrajectoryLoss,
+    x_quantile: f64,
 ) -> Result<Tensor> {
+    if !(x_quantile > 0.0 && x_quantile < 1.0) {
+        bail!("the x quantile must lie in (0, 1), got {x_quantile}")
+    }
+    let median = x_quantile == 0.5;
     match kind {
-        TrajectoryLoss::L1 => Ok(terms.total.clone()),
-        TrajectoryLoss::L2 => {
+        TrajectoryLoss::L1 if median => Ok(terms.total.clone()),
+        TrajectoryLoss::L1 => {
+            let err = target.to_dtype(DType::F32)?.sub(trajectory)?;
+            let n = err.elem_count() as f64;
+            let x = err.narrow(D::Minus1, 0, 1)?;
+            // 2·max(τe, (τ−1)e) = 2τe + 2·relu(−e).
+            let pinball = (x.affine(2.0 * x_quantile, 0.0)? + x.neg()?.relu()?.affine(2.0, 0.0)?)?.sum_all()?;
+            let rest = err.narrow(D::Minus1, 1, err.dim(D::Minus1)? - 1)?.abs()?.sum_all()?;
+            let term = (pinball + rest)?.affine(1.0 / n, 0.0)?;
+            terms.total.sub(&terms.trajectory.affine(w.trajectory, 0.0)?)? + term.affine(w.trajectory, 0.0)?
+        }
+        TrajectoryLoss::L2 if median => {
             let mse = trajectory.sub(&target.to_dtype(DType::F32)?)?.sqr()?.mean_all()?;
             terms.total.sub(&terms.trajectory.affine(w.trajectory, 0.0)?)? + mse.affine(w.trajectory, 0.0)?
         }
+        TrajectoryLoss::L2 => bail!("an x quantile other than 0.5 needs the L1 trajectory loss"),
     }
 }
 
@@ -448,9 +470,9 @@ mod tests {
         let p = ModelOutput { trajectory: x.as_tensor().clone(), ..pred.clone() };
         let terms = transfuser_loss(&p, &t, &w).unwrap();
         let v = terms.values().unwrap();
-        let l1 = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L1).unwrap();
+        let l1 = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L1, 0.5).unwrap();
         assert_eq!(l1.to_scalar::<f32>().unwrap(), terms.total.to_scalar::<f32>().unwrap());
-        let l2 = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L2).unwrap();
+        let l2 = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L2, 0.5).unwrap();
         let pt: Vec<f32> = pred.trajectory.flatten_all().unwrap().to_vec1().unwrap();
         let tt: Vec<f32> = t.trajectory.flatten_all().unwrap().to_vec1().unwrap();
         let mse = pt.iter().zip(&tt).map(|(a, b)| f64::from(a - b).powi(2)).sum::<f64>() / 48.0;
@@ -472,6 +494,52 @@ mod tests {
         let short = pred.trajectory.narrow(1, 0, 4).unwrap();
         let err = decoder_loss(&short, &pred.agent_states, &pred.agent_labels, &t, &w).unwrap_err();
         assert!(err.to_string().contains("target trajectory"), "{err}");
+    }
+
+    /// The x-quantile objective: at τ each `x` error `e = t − x` costs `2·max(τe, (τ−1)e)` and every other
+    /// value `|e|`, so its value and gradient follow by hand; τ = 0.5 is L1 exactly; a quantile outside
+    /// (0, 1), or one with L2, is refused.
+    #[test]
+    fn the_x_quantile_objective_weighs_a_plan_ahead_of_the_expert_more() {
+        let (pred, t) = example(6, 2, 4, &[2, 4]);
+        let w = LossWeights::default();
+        let x = candle_core::Var::from_tensor(&pred.trajectory).unwrap();
+        let p = ModelOutput { trajectory: x.as_tensor().clone(), ..pred.clone() };
+        let terms = transfuser_loss(&p, &t, &w).unwrap();
+        let v = terms.values().unwrap();
+        let pt: Vec<f32> = pred.trajectory.flatten_all().unwrap().to_vec1().unwrap();
+        let tt: Vec<f32> = t.trajectory.flatten_all().unwrap().to_vec1().unwrap();
+        let median = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L1, 0.5).unwrap();
+        assert_eq!(median.to_scalar::<f32>().unwrap(), terms.total.to_scalar::<f32>().unwrap());
+        let tau = 0.2;
+        let q = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L1, tau).unwrap();
+        let cost = |k: usize| {
+            let e = f64::from(tt[k] - pt[k]);
+            if k % 3 == 0 { 2.0 * (tau * e).max((tau - 1.0) * e) } else { e.abs() }
+        };
+        let want = v[4] - 10.0 * v[0] + 10.0 * (0..48).map(cost).sum::<f64>() / 48.0;
+        let got = f64::from(q.to_scalar::<f32>().unwrap());
+        assert!((got - want).abs() < 1e-4 * want.abs(), "{got} vs {want}");
+        assert!(got != v[4], "the quantile must change the objective");
+        let g = q.backward().unwrap().get(x.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (mut ahead, mut behind) = (0, 0);
+        for k in 0..48 {
+            let e = f64::from(tt[k] - pt[k]);
+            // d/dx of the cost: ahead of the expert (e < 0) 2(1 − τ), behind it −2τ; elsewhere sign(x − t).
+            let a = 10.0 / 48.0
+                * if k % 3 == 0 { if e < 0.0 { 2.0 * (1.0 - tau) } else { -2.0 * tau } } else { -e.signum() };
+            assert!((f64::from(g[k]) - a).abs() < 1e-5, "{k}: {} vs {a}", g[k]);
+            if k % 3 == 0 {
+                if e < 0.0 { ahead += 1 } else { behind += 1 }
+            }
+        }
+        assert!(ahead > 0 && behind > 0, "the example must have x errors of both signs");
+        for bad in [0.0, 1.0, -0.1, f64::NAN] {
+            let err = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L1, bad).unwrap_err();
+            assert!(err.to_string().contains("quantile"), "{err}");
+        }
+        let err = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L2, tau).unwrap_err();
+        assert!(err.to_string().contains("L1"), "{err}");
     }
 
     /// The BEV op's value and gradient equal candle's `cross_entropy` on the transposed logits.

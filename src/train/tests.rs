@@ -9,6 +9,7 @@ use candle_core::{DType, Device, Tensor};
 use crate::model::weights::Prng;
 use crate::model::{BatchNormMode, ModelConfig, weights};
 use crate::train::data::{SAMPLE_SUFFIX, Sample, load_batch, sample_files, write_sample};
+use crate::train::loss::TrajectoryLoss;
 use crate::train::targets::{TargetConfig, scene_targets};
 use crate::train::trainer::curves_png;
 use crate::train::{TrainConfig, Trainer};
@@ -184,6 +185,13 @@ fn frozen_trunks_train_the_decoder_side_alone() {
     let mut c = config(4);
     c.freeze_trunks = true;
     c.optimizer.lr = 3e-3;
+    // The run differentiates the risk-averse x quantile; the reported terms stay NAVSIM's L1.
+    c.x_quantile = 0.3;
+    for (q, loss, why) in [(1.0, TrajectoryLoss::L1, "quantile"), (0.3, TrajectoryLoss::L2, "L1")] {
+        let bad = TrainConfig { x_quantile: q, trajectory_loss: loss, ..c.clone() };
+        let err = Trainer::create(bad, &tmp("bad-quantile"), None).err().expect("refused");
+        assert!(err.to_string().contains(why), "{err}");
+    }
     let dir = tmp("frozen-run");
     let mut t = Trainer::create(c.clone(), &dir, None).unwrap();
     let mut full = config(4);
@@ -216,5 +224,6 @@ fn frozen_trunks_train_the_decoder_side_alone() {
     drop(t);
     let resumed = Trainer::resume(&dir, Some(5)).unwrap();
     assert!(resumed.config().freeze_trunks);
+    assert_eq!(resumed.config().x_quantile, 0.3);
     assert_eq!(resumed.parameter_count(), trained);
 }

@@ -55,6 +55,14 @@ pub struct TrainConfig {
     /// terms are always NAVSIM's.
     #[serde(default)]
     pub trajectory_loss: TrajectoryLoss,
+    /// The quantile of the expert's `x` that the trajectory term aims at (see [`objective`]): 0.5, the
+    /// median, is NAVSIM's L1; below it a plan ahead of the expert costs more than one behind it.
+    #[serde(default = "median")]
+    pub x_quantile: f64,
+}
+
+fn median() -> f64 {
+    0.5
 }
 
 impl TrainConfig {
@@ -71,6 +79,7 @@ impl TrainConfig {
             loss_weights: LossWeights::default(),
             freeze_trunks: false,
             trajectory_loss: TrajectoryLoss::L1,
+            x_quantile: 0.5,
         }
     }
 }
@@ -147,6 +156,12 @@ impl Trainer {
         cfg.model.validate()?;
         if cfg.batch_size == 0 || cfg.epochs == 0 {
             bail!("batch size and epochs must be at least 1");
+        }
+        if !(cfg.x_quantile > 0.0 && cfg.x_quantile < 1.0) {
+            bail!("the x quantile must lie in (0, 1), got {}", cfg.x_quantile);
+        }
+        if cfg.x_quantile != 0.5 && cfg.trajectory_loss != TrajectoryLoss::L1 {
+            bail!("an x quantile other than 0.5 needs the L1 trajectory loss");
         }
         if dir.join("state.json").exists() {
             bail!("{} already holds a run: resume it, or pick another directory", dir.display());
@@ -247,7 +262,8 @@ impl Trainer {
                         (transfuser_loss(&out, &b.targets, w)?, out.trajectory, b.targets.trajectory)
                     }
                 };
-                let grads = objective(&terms, &traj, &target, w, self.cfg.trajectory_loss)?.backward()?;
+                let grads =
+                    objective(&terms, &traj, &target, w, self.cfg.trajectory_loss, self.cfg.x_quantile)?.backward()?;
                 self.opt.step(&grads)?;
                 let v = terms.values()?;
                 if !v[4].is_finite() {
