@@ -38,10 +38,10 @@ async fn the_default_server_runs_the_shipped_model_and_describes_it() {
     running.wait().await.unwrap();
 }
 
-/// Held-out scenes (split seed 5; training used 1 and 4, validation 2, the README's test split 3): the shipped
-/// model plans the first eight of them without an at-fault collision and inside the drivable area, and over 40
-/// its mean PDMS beats constant velocity's on the same scenes (0.571 against 0.537 when it was shipped). A
-/// retrained model must pass the same check.
+/// Held-out scenes (split seed 5; training used 1, 4, 6 and 9, validation 2 and 8, the README's test split 3):
+/// the shipped model plans the first eight of them without an at-fault collision and inside the drivable area,
+/// and over 40 its mean PDMS beats constant velocity's on the same scenes (0.651 against 0.540 for the model
+/// shipped on 2026-12-17). A retrained model must pass the same check.
 #[test]
 fn the_shipped_model_plans_held_out_scenes_without_collision() {
     let dir = std::env::temp_dir().join(format!("drama-shipped-{}", std::process::id()));
