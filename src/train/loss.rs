@@ -459,17 +459,23 @@ mod tests {
         assert!((g[0].abs() - 10.0 / 48.0).abs() < 1e-5, "{}", g[0]);
     }
 
-    /// The L2 objective swaps the trajectory term for the squared error at the same weight and keeps the
-    /// rest; its gradient is 10 · 2 (x − t) / 48. The decoder-side loss equals the full one without the
-    /// BEV term.
-    #[test]
-    fn objectives_and_the_decoder_side_loss() {
+    /// An example whose trajectory is a variable, with its loss terms and their values, for the objectives.
+    fn objective_case() -> (ModelOutput, Targets, LossWeights, candle_core::Var, ModelOutput, LossTerms, [f64; 5]) {
         let (pred, t) = example(6, 2, 4, &[2, 4]);
         let w = LossWeights::default();
         let x = candle_core::Var::from_tensor(&pred.trajectory).unwrap();
         let p = ModelOutput { trajectory: x.as_tensor().clone(), ..pred.clone() };
         let terms = transfuser_loss(&p, &t, &w).unwrap();
         let v = terms.values().unwrap();
+        (pred, t, w, x, p, terms, v)
+    }
+
+    /// The L2 objective swaps the trajectory term for the squared error at the same weight and keeps the
+    /// rest; its gradient is 10 · 2 (x − t) / 48. The decoder-side loss equals the full one without the
+    /// BEV term.
+    #[test]
+    fn objectives_and_the_decoder_side_loss() {
+        let (pred, t, w, x, p, terms, v) = objective_case();
         let l1 = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L1, 0.5).unwrap();
         assert_eq!(l1.to_scalar::<f32>().unwrap(), terms.total.to_scalar::<f32>().unwrap());
         let l2 = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L2, 0.5).unwrap();
@@ -501,12 +507,7 @@ mod tests {
     /// (0, 1), or one with L2, is refused.
     #[test]
     fn the_x_quantile_objective_weighs_a_plan_ahead_of_the_expert_more() {
-        let (pred, t) = example(6, 2, 4, &[2, 4]);
-        let w = LossWeights::default();
-        let x = candle_core::Var::from_tensor(&pred.trajectory).unwrap();
-        let p = ModelOutput { trajectory: x.as_tensor().clone(), ..pred.clone() };
-        let terms = transfuser_loss(&p, &t, &w).unwrap();
-        let v = terms.values().unwrap();
+        let (pred, t, w, x, p, terms, v) = objective_case();
         let pt: Vec<f32> = pred.trajectory.flatten_all().unwrap().to_vec1().unwrap();
         let tt: Vec<f32> = t.trajectory.flatten_all().unwrap().to_vec1().unwrap();
         let median = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L1, 0.5).unwrap();
