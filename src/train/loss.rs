@@ -516,7 +516,7 @@ mod tests {
         let q = objective(&terms, &p.trajectory, &t.trajectory, &w, TrajectoryLoss::L1, tau).unwrap();
         let cost = |k: usize| {
             let e = f64::from(tt[k] - pt[k]);
-            if k % 3 == 0 { 2.0 * (tau * e).max((tau - 1.0) * e) } else { e.abs() }
+            if k.is_multiple_of(3) { 2.0 * (tau * e).max((tau - 1.0) * e) } else { e.abs() }
         };
         let want = v[4] - 10.0 * v[0] + 10.0 * (0..48).map(cost).sum::<f64>() / 48.0;
         let got = f64::from(q.to_scalar::<f32>().unwrap());
@@ -528,9 +528,9 @@ mod tests {
             let e = f64::from(tt[k] - pt[k]);
             // d/dx of the cost: ahead of the expert (e < 0) 2(1 − τ), behind it −2τ; elsewhere sign(x − t).
             let a = 10.0 / 48.0
-                * if k % 3 == 0 { if e < 0.0 { 2.0 * (1.0 - tau) } else { -2.0 * tau } } else { -e.signum() };
+                * if k.is_multiple_of(3) { if e < 0.0 { 2.0 * (1.0 - tau) } else { -2.0 * tau } } else { -e.signum() };
             assert!((f64::from(g[k]) - a).abs() < 1e-5, "{k}: {} vs {a}", g[k]);
-            if k % 3 == 0 {
+            if k.is_multiple_of(3) {
                 if e < 0.0 { ahead += 1 } else { behind += 1 }
             }
         }
