@@ -60,9 +60,7 @@ pub fn objective(
     kind: TrajectoryLoss,
     x_quantile: f64,
 ) -> Result<Tensor> {
-    if !(x_quantile > 0.0 && x_quantile < 1.0) {
-        bail!("the x quantile must lie in (0, 1), got {x_quantile}")
-    }
+    check_objective(kind, x_quantile)?;
     let median = x_quantile == 0.5;
     match kind {
         TrajectoryLoss::L1 if median => Ok(terms.total.clone()),
@@ -80,8 +78,20 @@ pub fn objective(
             let mse = trajectory.sub(&target.to_dtype(DType::F32)?)?.sqr()?.mean_all()?;
             terms.total.sub(&terms.trajectory.affine(w.trajectory, 0.0)?)? + mse.affine(w.trajectory, 0.0)?
         }
-        TrajectoryLoss::L2 => bail!("an x quantile other than 0.5 needs the L1 trajectory loss"),
+        TrajectoryLoss::L2 => unreachable!("check_objective refuses a quantile with L2"),
     }
+}
+
+/// Refuses an objective [`objective`] cannot build: an x quantile outside (0, 1), or one other than 0.5
+/// with L2. A run checks this when it is created, before any step.
+pub fn check_objective(kind: TrajectoryLoss, x_quantile: f64) -> Result<()> {
+    if !(x_quantile > 0.0 && x_quantile < 1.0) {
+        bail!("the x quantile must lie in (0, 1), got {x_quantile}")
+    }
+    if x_quantile != 0.5 && kind != TrajectoryLoss::L1 {
+        bail!("an x quantile other than 0.5 needs the L1 trajectory loss")
+    }
+    Ok(())
 }
 
 /// The loss terms (scalar tensors): each unweighted, as the official code computes it, and the

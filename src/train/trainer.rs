@@ -22,7 +22,7 @@ use crate::model::{ConvBackend, DramaModel, ModelConfig, ModelOutput, Precision,
 use crate::render::chart;
 use crate::scene::context::Trajectory;
 use crate::train::data::{Batch, Sample, load_batch};
-use crate::train::loss::{LossWeights, TrajectoryLoss, decoder_loss, objective, transfuser_loss};
+use crate::train::loss::{LossWeights, TrajectoryLoss, check_objective, decoder_loss, objective, transfuser_loss};
 use crate::train::optim::{AdamW, AdamWConfig, cosine_lr};
 use crate::train::targets::Targets;
 
@@ -157,12 +157,7 @@ impl Trainer {
         if cfg.batch_size == 0 || cfg.epochs == 0 {
             bail!("batch size and epochs must be at least 1");
         }
-        if !(cfg.x_quantile > 0.0 && cfg.x_quantile < 1.0) {
-            bail!("the x quantile must lie in (0, 1), got {}", cfg.x_quantile);
-        }
-        if cfg.x_quantile != 0.5 && cfg.trajectory_loss != TrajectoryLoss::L1 {
-            bail!("an x quantile other than 0.5 needs the L1 trajectory loss");
-        }
+        check_objective(cfg.trajectory_loss, cfg.x_quantile)?;
         if dir.join("state.json").exists() {
             bail!("{} already holds a run: resume it, or pick another directory", dir.display());
         }
