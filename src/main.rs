@@ -425,6 +425,10 @@ struct TrainCli {
     /// it a plan ahead of the expert costs more than one behind it (pinball loss on `x`; needs l1).
     #[arg(long, default_value_t = 0.5)]
     x_quantile: f64,
+    /// Loss weights `trajectory,agent_class,agent_box,bev_semantic` (official: 10,10,1,10). With
+    /// --freeze-trunks the BEV semantic term is left out whatever its weight.
+    #[arg(long, default_value = "10,10,1,10")]
+    loss_weights: drama::train::LossWeights,
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
@@ -587,6 +591,7 @@ fn train(t: TrainCli) -> anyhow::Result<ExitCode> {
     config.freeze_trunks = t.freeze_trunks;
     config.trajectory_loss = t.trajectory_loss;
     config.x_quantile = t.x_quantile;
+    config.loss_weights = t.loss_weights;
     let args = cli::TrainArgs {
         out: t.out,
         resume: t.resume,

@@ -162,6 +162,7 @@ fn synth_train_resume_loss_and_eval_through_the_binary() {
     // the decoder's move, and the run records the mode.
     let frozen = p("frozen");
     let mut args = vec!["train", "--out", &frozen, "--epochs", "1", "--lr", "1e-3", "--freeze-trunks"];
+    args.extend(["--loss-weights", "10,0,0.5,10"]);
     let init = p("run/model.safetensors");
     args.extend(["--init", &init]);
     args.extend(common);
@@ -170,6 +171,9 @@ fn synth_train_resume_loss_and_eval_through_the_binary() {
     let run_train: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("frozen/config.json")).unwrap()).unwrap();
     assert_eq!(run_train["freeze_trunks"], true);
+    let w = &run_train["loss_weights"];
+    assert_eq!((w["trajectory"].as_f64(), w["agent_class"].as_f64()), (Some(10.0), Some(0.0)), "{run_train}");
+    assert_eq!(w["agent_box"].as_f64(), Some(0.5), "{run_train}");
     let before = candle_core::safetensors::load(dir.join("run/model.safetensors"), &candle_core::Device::Cpu).unwrap();
     let after =
         candle_core::safetensors::load(dir.join("frozen/model.safetensors"), &candle_core::Device::Cpu).unwrap();

@@ -31,6 +31,34 @@ impl Default for LossWeights {
     }
 }
 
+impl std::str::FromStr for LossWeights {
+    type Err = String;
+
+    /// Four comma-separated weights in the order trajectory, agent_class, agent_box, bev_semantic
+    /// (`10,10,1,10` is the official recipe). Each is finite and non-negative, and the trajectory's is
+    /// positive: a run that does not learn to plan is no run of this planner.
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+        if parts.len() != 4 {
+            return Err(format!(
+                "expected 4 comma-separated weights (trajectory,agent_class,agent_box,bev_semantic), got {s:?}"
+            ));
+        }
+        let names = ["trajectory", "agent_class", "agent_box", "bev_semantic"];
+        let mut w = [0.0; 4];
+        for ((v, part), name) in w.iter_mut().zip(&parts).zip(names) {
+            *v = part.parse::<f64>().map_err(|e| format!("{name} weight {part:?}: {e}"))?;
+            if !v.is_finite() || *v < 0.0 {
+                return Err(format!("{name} weight must be finite and non-negative, got {part}"));
+            }
+        }
+        if w[0] == 0.0 {
+            return Err("the trajectory weight must be positive".into());
+        }
+        Ok(Self { trajectory: w[0], agent_class: w[1], agent_box: w[2], bev_semantic: w[3] })
+    }
+}
+
 /// What the trajectory term of a training objective measures. NAVSIM's loss, and so `drama model loss`
 /// and every reported term, is L1; a run may differentiate the squared error instead.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
@@ -328,6 +356,23 @@ pub fn decoder_loss(
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn loss_weights_parse_in_order_and_refuse_bad_values() {
+        let w: LossWeights = "10, 0,0.5,10".parse().unwrap();
+        assert_eq!(w, LossWeights { trajectory: 10.0, agent_class: 0.0, agent_box: 0.5, bev_semantic: 10.0 });
+        assert_eq!("10,10,1,10".parse::<LossWeights>().unwrap(), LossWeights::default());
+        for (bad, says) in [
+            ("10,10,1", "expected 4"),
+            ("10,x,1,10", "agent_class weight"),
+            ("10,10,-1,10", "agent_box weight must be finite"),
+            ("10,10,1,inf", "bev_semantic weight must be finite"),
+            ("0,10,1,10", "trajectory weight must be positive"),
+        ] {
+            let e = bad.parse::<LossWeights>().unwrap_err();
+            assert!(e.contains(says), "{bad}: {e}");
+        }
+    }
     use candle_core::Device;
 
     use super::*;
