@@ -417,6 +417,10 @@ struct TrainCli {
     /// that the frozen trunks compute once per sample; needs --init to mean anything.
     #[arg(long)]
     freeze_trunks: bool,
+    /// With --init: take only the trunks, fusion, FPN and BEV semantic head from it and start the decoder
+    /// side from the seeded initialisation (--seed).
+    #[arg(long, requires = "init")]
+    seed_decoder: bool,
     /// What the trajectory term of the objective measures: l1 (NAVSIM's) or l2 (squared error); the
     /// reported terms are NAVSIM's either way.
     #[arg(long, value_enum, default_value = "l1")]
@@ -589,6 +593,7 @@ fn train(t: TrainCli) -> anyhow::Result<ExitCode> {
     config.optimizer.weight_decay = t.weight_decay;
     config.t_max = t.t_max;
     config.freeze_trunks = t.freeze_trunks;
+    config.seed_decoder = t.seed_decoder;
     config.trajectory_loss = t.trajectory_loss;
     config.x_quantile = t.x_quantile;
     config.loss_weights = t.loss_weights;

@@ -222,6 +222,25 @@ fn frozen_trunks_train_the_decoder_side_alone() {
     assert!(fixed > 0 && moved > 0, "{fixed} fixed, {moved} moved");
     let trained = t.parameter_count();
     drop(t);
+
+    // A fresh decoder side on those trunks: the trunks from the file, the rest as the seed makes it. At
+    // lr 0 an epoch changes nothing, so the saved weights show what the run started from.
+    let mut reseeded = TrainConfig { seed_decoder: true, seed: 77, epochs: 1, ..c.clone() };
+    reseeded.optimizer.lr = 0.0;
+    let err = Trainer::create(reseeded.clone(), &tmp("seed-decoder-alone"), None).err().expect("refused");
+    assert!(err.to_string().contains("--init"), "{err}");
+    let fresh_dir = tmp("seed-decoder");
+    let mut fresh = Trainer::create(reseeded, &fresh_dir, Some(&dir.join("model.safetensors"))).unwrap();
+    fresh.run(&set[..2], &[], |_| {}).unwrap();
+    let seeded = weights::init(&c.model, 77).unwrap();
+    let (mut from_file, mut from_seed) = (0, 0);
+    for (k, v) in &weights::read_tensors(fresh_dir.join("model.safetensors")).unwrap() {
+        let frozen_side = k.starts_with("_backbone.") || k.starts_with("_bev_semantic_head.");
+        let want = if frozen_side { &after[k] } else { &seeded[k] };
+        assert_eq!(crate::model::layers::max_abs_diff(v, want).unwrap(), 0.0, "{k}");
+        *(if frozen_side { &mut from_file } else { &mut from_seed }) += 1;
+    }
+    assert!(from_file > 0 && from_seed > 0, "{from_file} from the file, {from_seed} seeded");
     let resumed = Trainer::resume(&dir, Some(5)).unwrap();
     assert!(resumed.config().freeze_trunks);
     assert_eq!(resumed.config().x_quantile, 0.3);

@@ -59,6 +59,13 @@ pub struct TrainConfig {
     /// median, is NAVSIM's L1; below it a plan ahead of the expert costs more than one behind it.
     #[serde(default = "median")]
     pub x_quantile: f64,
+    /// With initial weights: take only the frozen side (trunks, fusion, FPN, BEV semantic head) from
+    /// them and start the decoder side from the seeded initialisation, as if it had never trained. A
+    /// decoder trained with the status masked half the time (official FSD) has learned to plan without
+    /// it; retraining that decoder with the status always present keeps its lateral output near zero,
+    /// where a fresh one learns to follow a curve (README, "Plans that follow the road").
+    #[serde(default)]
+    pub seed_decoder: bool,
 }
 
 fn median() -> f64 {
@@ -80,6 +87,7 @@ impl TrainConfig {
             freeze_trunks: false,
             trajectory_loss: TrajectoryLoss::L1,
             x_quantile: 0.5,
+            seed_decoder: false,
         }
     }
 }
@@ -162,10 +170,20 @@ impl Trainer {
             bail!("{} already holds a run: resume it, or pick another directory", dir.display());
         }
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        if cfg.seed_decoder && init.is_none() {
+            bail!("seeding the decoder side needs initial weights for the rest (--init)");
+        }
         let tensors = match init {
             Some(p) => {
-                let t = weights::read_tensors(p)?;
+                let mut t = weights::read_tensors(p)?;
                 weights::check_tensors(&cfg.model, &t).with_context(|| format!("initial weights {}", p.display()))?;
+                if cfg.seed_decoder {
+                    for (k, v) in weights::init(&cfg.model, cfg.seed)? {
+                        if !is_frozen_side(&k) {
+                            t.insert(k, v);
+                        }
+                    }
+                }
                 t
             }
             None => weights::init(&cfg.model, cfg.seed)?,
@@ -422,6 +440,11 @@ impl Fused {
 /// Names of the parts that frozen trunks keep fixed: the trunks, fusion and FPN, and the BEV semantic head.
 const FROZEN_PREFIXES: [&str; 2] = ["_backbone.", "_bev_semantic_head."];
 
+/// Whether tensor `name` belongs to the side that `freeze_trunks` keeps fixed.
+fn is_frozen_side(name: &str) -> bool {
+    FROZEN_PREFIXES.iter().any(|p| name.starts_with(p))
+}
+
 /// The variables AdamW updates: everything but BatchNorm's buffers, and with `freeze_trunks` only the
 /// decoder side.
 fn trainable(varmap: &VarMap, freeze_trunks: bool) -> Result<Vec<(String, Var)>> {
@@ -429,7 +452,7 @@ fn trainable(varmap: &VarMap, freeze_trunks: bool) -> Result<Vec<(String, Var)>>
     Ok(data
         .iter()
         .filter(|(k, _)| !TRAINABLE_EXCLUDED.iter().any(|x| k.ends_with(x)))
-        .filter(|(k, _)| !freeze_trunks || !FROZEN_PREFIXES.iter().any(|p| k.starts_with(p)))
+        .filter(|(k, _)| !freeze_trunks || !is_frozen_side(k))
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect())
 }
