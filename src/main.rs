@@ -161,7 +161,7 @@ enum Command {
         /// Print one JSON object (`scenes`, `nc`, `dac`, `ep`, `ttc`, `comfort`, `pdms`) instead of the table.
         #[arg(long)]
         json: bool,
-        /// Also write each scene's sub-scores to this JSON file.
+        /// Also write each scene's status, plan and sub-scores to this JSON file.
         #[arg(long)]
         per_scene: Option<PathBuf>,
         #[command(flatten)]
@@ -571,8 +571,7 @@ fn eval(
     use drama::cli::eval as cli;
     let (name, table, rows) = cli::evaluate(cfg, planner, data)?;
     if let Some(p) = per_scene {
-        let v: Vec<serde_json::Value> =
-            rows.iter().map(|(n, r)| serde_json::json!({"scene": n, "result": r})).collect();
+        let v: Vec<serde_json::Value> = rows.iter().map(|r| r.to_json()).collect();
         std::fs::write(&p, serde_json::to_vec_pretty(&v)?)?;
     }
     if json {

@@ -11,6 +11,8 @@ use crate::config::ServeConfig;
 use crate::features::{FeatureBuilder, FeatureConfig};
 use crate::pdm::{self, PdmResult};
 use crate::planner::{PlanInput, Planners};
+use crate::scene::context::Pose;
+use crate::scene::sensors::EgoStatus;
 
 /// The request files of a directory, sorted.
 pub fn request_files(dir: &Path) -> Result<Vec<PathBuf>> {
@@ -24,6 +26,37 @@ pub fn request_files(dir: &Path) -> Result<Vec<PathBuf>> {
         bail!("{} holds no *{} files", dir.display(), super::train::REQUEST_SUFFIX);
     }
     Ok(v)
+}
+
+/// One scene's result: its file name, the status the planner read, the plan (none when it could not plan)
+/// and the scores.
+#[derive(Debug, Clone)]
+pub struct SceneRow {
+    /// The request file's name.
+    pub scene: String,
+    /// The ego status of the request.
+    pub status: EgoStatus,
+    /// The planner's poses (x, y, heading in the ego frame), or none when it failed on this scene.
+    pub plan: Option<Vec<Pose>>,
+    /// The PDM Score and its parts (zeros when the scene could not be planned or scored).
+    pub result: PdmResult,
+}
+
+impl SceneRow {
+    /// The row as the JSON object of `drama eval --per-scene`.
+    pub fn to_json(&self) -> serde_json::Value {
+        let s = &self.status;
+        serde_json::json!({
+            "scene": self.scene,
+            "status": {
+                "command": format!("{:?}", s.command).to_lowercase(),
+                "velocity": s.velocity,
+                "acceleration": s.acceleration,
+            },
+            "plan": self.plan,
+            "result": self.result,
+        })
+    }
 }
 
 /// NAVSIM's table for one planner.
@@ -47,9 +80,8 @@ pub struct EvalTable {
 
 /// Plans every scene of `dir` with `planner` (empty: the configuration's default, the model when one is
 /// loaded) and scores it. A scene the planner cannot plan scores 0 on every column, as a failed agent does in
-/// NAVSIM's benchmark. Returns the table and the per-scene results.
-#[allow(clippy::type_complexity)]
-pub fn evaluate(cfg: &ServeConfig, planner: &str, dir: &Path) -> Result<(String, EvalTable, Vec<(String, PdmResult)>)> {
+/// NAVSIM's benchmark. Returns the planner's name, the table and the per-scene rows.
+pub fn evaluate(cfg: &ServeConfig, planner: &str, dir: &Path) -> Result<(String, EvalTable, Vec<SceneRow>)> {
     let planners = Planners::from_config(cfg)?;
     let reg = planners.resolve(planner).map_err(anyhow::Error::msg)?;
     let needs = reg.info.needs;
@@ -73,20 +105,20 @@ pub fn evaluate(cfg: &ServeConfig, planner: &str, dir: &Path) -> Result<(String,
             scenes.push((f.clone(), scoring));
         }
         let plans = reg.planner.plan_batch(&inputs);
-        for ((f, scene), plan) in scenes.into_iter().zip(plans) {
+        for (((f, scene), input), plan) in scenes.into_iter().zip(&inputs).zip(plans) {
             let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            let result = match plan {
-                Ok(t) => pdm::score(&scene, &t).unwrap_or_else(|_| failed()),
+            let (result, plan) = match plan {
+                Ok(t) => (pdm::score(&scene, &t).unwrap_or_else(|_| failed()), Some(t.poses)),
                 Err(e) => {
                     eprintln!("{name}: {} could not plan it ({e}); scored 0", reg.info.name);
-                    failed()
+                    (failed(), None)
                 }
             };
-            rows.push((name, result));
+            rows.push(SceneRow { scene: name, status: input.status, plan, result });
         }
     }
     let n = rows.len().max(1) as f64;
-    let mean = |f: fn(&PdmResult) -> f64| rows.iter().map(|(_, r)| f(r)).sum::<f64>() / n;
+    let mean = |f: fn(&PdmResult) -> f64| rows.iter().map(|r| f(&r.result)).sum::<f64>() / n;
     let table = EvalTable {
         scenes: rows.len(),
         nc: mean(|r| r.no_at_fault_collisions),
