@@ -40,7 +40,7 @@ async fn the_default_server_runs_the_shipped_model_and_describes_it() {
 
 /// Held-out scenes (split seed 5; training used 1, 4, 6 and 9, validation 2 and 8, the README's test split 3):
 /// the shipped model plans the first eight of them without an at-fault collision and inside the drivable area,
-/// and over 40 its mean PDMS beats constant velocity's on the same scenes (0.651 against 0.540 for the model
+/// and over 40 its mean PDMS beats constant velocity's on the same scenes (0.620 against 0.540 for run 5,
 /// shipped on 2026-12-17). A retrained model must pass the same check.
 #[test]
 fn the_shipped_model_plans_held_out_scenes_without_collision() {
@@ -56,6 +56,11 @@ fn the_shipped_model_plans_held_out_scenes_without_collision() {
         serde_json::from_slice(&std::fs::read(dir.join("model.json")).unwrap()).unwrap();
     assert_eq!(scenes.len(), 40);
     scenes.sort_by_key(|s| s["scene"].as_str().unwrap_or_default().to_string());
+    for s in &scenes {
+        // Each row carries the plan that was scored and the status it was planned from.
+        assert_eq!(s["plan"].as_array().map(Vec::len), Some(8), "{s}");
+        assert_eq!(s["status"]["acceleration"].as_array().map(Vec::len), Some(2), "{s}");
+    }
     for s in &scenes[..8] {
         let r = &s["result"];
         assert_eq!(r["no_at_fault_collisions"], 1.0, "{s}");
