@@ -40,8 +40,8 @@ async fn the_default_server_runs_the_shipped_model_and_describes_it() {
 
 /// Held-out scenes (split seed 5; training used 1, 4, 6 and 9, validation 2 and 8, the README's test split 3):
 /// the shipped model plans the first eight of them without an at-fault collision and inside the drivable area,
-/// and over 40 its mean PDMS beats constant velocity's on the same scenes (0.620 against 0.540 for run 5,
-/// shipped on 2026-12-17). A retrained model must pass the same check.
+/// its plans turn where the road bends, and over 40 its mean PDMS beats constant velocity's on the same scenes
+/// (0.620 against 0.540 for run 5, shipped on 2026-12-17). A retrained model must pass the same check.
 #[test]
 fn the_shipped_model_plans_held_out_scenes_without_collision() {
     let dir = std::env::temp_dir().join(format!("drama-shipped-{}", std::process::id()));
@@ -66,6 +66,20 @@ fn the_shipped_model_plans_held_out_scenes_without_collision() {
         assert_eq!(r["no_at_fault_collisions"], 1.0, "{s}");
         assert_eq!(r["drivable_area_compliance"], 1.0, "{s}");
     }
+    // Its plans follow the road: where the status's lateral acceleration says the road bends (drama synth sets
+    // a_y from the route's curvature, 0 elsewhere), the final y turns the same way, scaled as the expert's
+    // (6-8 m per m/s²) more than as run 4's, which stayed straight (0.01; README, "Plans that follow the road").
+    let curves: Vec<(f64, f64)> = scenes
+        .iter()
+        .map(|s| (s["status"]["acceleration"][1].as_f64().unwrap(), s["plan"][7][1].as_f64().unwrap()))
+        .filter(|(ay, _)| ay.abs() > 0.05)
+        .collect();
+    assert!(!curves.is_empty(), "the 40 scenes hold no curve");
+    for (ay, y) in &curves {
+        assert!(ay * y > 0.0, "a_y {ay} but final y {y}: {curves:?}");
+    }
+    let slope = curves.iter().map(|(a, y)| a * y).sum::<f64>() / curves.iter().map(|(a, _)| a * a).sum::<f64>();
+    assert!(slope > 2.0, "final y / a_y on the curves is {slope}: {curves:?}");
     let (m, c) = (model["pdms"].as_f64().unwrap(), cv["pdms"].as_f64().unwrap());
     assert!(m > c, "shipped model {m} vs constant velocity {c}");
     std::fs::remove_dir_all(&dir).ok();
