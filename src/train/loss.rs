@@ -356,6 +356,10 @@ pub fn decoder_loss(
 
 #[cfg(test)]
 mod tests {
+    use candle_core::Device;
+
+    use super::*;
+    use crate::model::weights::Prng;
 
     #[test]
     fn loss_weights_parse_in_order_and_refuse_bad_values() {
@@ -373,10 +377,6 @@ mod tests {
             assert!(e.contains(says), "{bad}: {e}");
         }
     }
-    use candle_core::Device;
-
-    use super::*;
-    use crate::model::weights::Prng;
 
     fn rand(rng: &mut Prng, dims: &[usize], scale: f64) -> Tensor {
         let n: usize = dims.iter().product();

@@ -212,7 +212,7 @@ fn frozen_trunks_train_the_decoder_side_alone() {
     let (mut fixed, mut moved) = (0, 0);
     for (k, v) in &after {
         let d = crate::model::layers::max_abs_diff(v, &init[k]).unwrap();
-        if k.starts_with("_backbone.") || k.starts_with("_bev_semantic_head.") {
+        if super::trainer::is_frozen_side(k) {
             assert_eq!(d, 0.0, "{k} is frozen");
             fixed += 1;
         } else if d > 0.0 {
@@ -235,7 +235,7 @@ fn frozen_trunks_train_the_decoder_side_alone() {
     let seeded = weights::init(&c.model, 77).unwrap();
     let (mut from_file, mut from_seed) = (0, 0);
     for (k, v) in &weights::read_tensors(fresh_dir.join("model.safetensors")).unwrap() {
-        let frozen_side = k.starts_with("_backbone.") || k.starts_with("_bev_semantic_head.");
+        let frozen_side = super::trainer::is_frozen_side(k);
         let want = if frozen_side { &after[k] } else { &seeded[k] };
         assert_eq!(crate::model::layers::max_abs_diff(v, want).unwrap(), 0.0, "{k}");
         *(if frozen_side { &mut from_file } else { &mut from_seed }) += 1;

@@ -441,7 +441,7 @@ impl Fused {
 const FROZEN_PREFIXES: [&str; 2] = ["_backbone.", "_bev_semantic_head."];
 
 /// Whether tensor `name` belongs to the side that `freeze_trunks` keeps fixed.
-fn is_frozen_side(name: &str) -> bool {
+pub(super) fn is_frozen_side(name: &str) -> bool {
     FROZEN_PREFIXES.iter().any(|p| name.starts_with(p))
 }
 
