@@ -38,10 +38,11 @@ async fn the_default_server_runs_the_shipped_model_and_describes_it() {
     running.wait().await.unwrap();
 }
 
-/// Held-out scenes (split seed 5; training used 1, 4, 6 and 9, validation 2 and 8, the README's test split 3):
-/// the shipped model plans the first eight of them without an at-fault collision and inside the drivable area,
-/// its plans turn where the road bends, and over 40 its mean PDMS beats constant velocity's on the same scenes
-/// (0.620 against 0.540 for run 5, shipped on 2026-12-17). A retrained model must pass the same check.
+/// Held-out scenes (split seed 5; training used 1, 4, 6, 9, 10 and 11, validation 2, 8 and 12, the README's test
+/// split 3): the shipped model plans the first eight of them without an at-fault collision and inside the
+/// drivable area, its plans turn where the road bends, and over 40 its mean PDMS beats constant velocity's on the
+/// same scenes (0.684 against 0.540 for run 6, shipped on 2026-12-17; run 5 0.620). A retrained model must pass the
+/// same check.
 #[test]
 fn the_shipped_model_plans_held_out_scenes_without_collision() {
     let dir = std::env::temp_dir().join(format!("drama-shipped-{}", std::process::id()));
