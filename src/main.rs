@@ -429,6 +429,10 @@ struct TrainCli {
     /// it a plan ahead of the expert costs more than one behind it (pinball loss on `x`; needs l1).
     #[arg(long, default_value_t = 0.5)]
     x_quantile: f64,
+    /// The probability, per training sample and step, of zeroing the status's acceleration, so the
+    /// decoder learns to brake and turn from the sensors where the status does not say it (0: never).
+    #[arg(long, default_value_t = 0.0)]
+    accel_dropout: f64,
     /// Loss weights `trajectory,agent_class,agent_box,bev_semantic` (official: 10,10,1,10). With
     /// --freeze-trunks the BEV semantic term is left out whatever its weight.
     #[arg(long, default_value = "10,10,1,10")]
@@ -595,6 +599,7 @@ fn train(t: TrainCli) -> anyhow::Result<ExitCode> {
     config.seed_decoder = t.seed_decoder;
     config.trajectory_loss = t.trajectory_loss;
     config.x_quantile = t.x_quantile;
+    config.accel_dropout = t.accel_dropout;
     config.loss_weights = t.loss_weights;
     let args = cli::TrainArgs {
         out: t.out,

@@ -246,3 +246,54 @@ fn frozen_trunks_train_the_decoder_side_alone() {
     assert_eq!(resumed.config().x_quantile, 0.3);
     assert_eq!(resumed.parameter_count(), trained);
 }
+
+#[test]
+fn acceleration_dropout_zeroes_only_the_acceleration_of_some_rows_and_replays() {
+    use crate::model::rng;
+    use crate::train::trainer::{check_accel_dropout, mask_acceleration};
+    let rows = 2000;
+    let v: Vec<f32> = (0..rows * 8).map(|i| 1.0 + (i % 97) as f32 * 0.25).collect();
+    let status = Tensor::from_vec(v.clone(), (rows, 8), &Device::Cpu).unwrap();
+    // p = 0 draws nothing and changes nothing.
+    rng::seed(7);
+    let before = rng::state();
+    let same = mask_acceleration(&status, 0.0).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!((same, rng::state()), (v.clone(), before));
+
+    rng::seed(7);
+    let a = mask_acceleration(&status, 0.3).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let mut masked = 0;
+    for r in 0..rows {
+        let (got, want) = (&a[r * 8..r * 8 + 8], &v[r * 8..r * 8 + 8]);
+        assert_eq!(got[..6], want[..6], "row {r}: command and velocity are kept");
+        if got[6..] == [0.0, 0.0] {
+            masked += 1;
+        } else {
+            assert_eq!(got[6..], want[6..], "row {r}: the acceleration is kept or zeroed whole");
+        }
+    }
+    // 600 expected; 5 standard deviations is about ±100.
+    assert!((500..700).contains(&masked), "{masked} of {rows} rows masked at p = 0.3");
+    rng::seed(7);
+    let b = mask_acceleration(&status, 0.3).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(a, b, "the same generator state gives the same masks");
+
+    for bad in [-0.1, 1.0, f64::NAN] {
+        assert!(check_accel_dropout(bad, 8).is_err(), "{bad} refused");
+    }
+    assert!(check_accel_dropout(0.3, 5).is_err(), "a status without NAVSIM's layout is refused");
+    assert!(check_accel_dropout(0.0, 5).is_ok() && check_accel_dropout(0.5, 8).is_ok());
+
+    let mut c = config(1);
+    c.accel_dropout = 1.0;
+    let err = Trainer::create(c.clone(), &tmp("bad-accel"), None).err().expect("refused");
+    assert!(err.to_string().contains("acceleration dropout"), "{err}");
+
+    // The rate is part of the run: recorded in config.json and kept by a resume.
+    c.accel_dropout = 0.5;
+    let data = tmp("accel-data");
+    let set = samples(&data, &c.model, 2);
+    let dir = tmp("accel-run");
+    Trainer::create(c, &dir, None).unwrap().run(&set, &[], |_| {}).unwrap();
+    assert_eq!(Trainer::resume(&dir, Some(2)).unwrap().config().accel_dropout, 0.5);
+}

@@ -66,6 +66,13 @@ pub struct TrainConfig {
     /// where a fresh one learns to follow a curve (README, "Plans that follow the road").
     #[serde(default)]
     pub seed_decoder: bool,
+    /// The probability, per training sample and step, of zeroing the status's acceleration (a_x, a_y)
+    /// before the network reads it (0: never). A status whose acceleration already says that the driver
+    /// brakes or turns lets the decoder plan without looking; zeroing it in some samples makes it find
+    /// the lead vehicle and the road's bend in the sensors, as it must when a client sends a zero
+    /// acceleration (README, "A status that does not say it all"). Inference never masks.
+    #[serde(default)]
+    pub accel_dropout: f64,
 }
 
 fn median() -> f64 {
@@ -88,6 +95,7 @@ impl TrainConfig {
             trajectory_loss: TrajectoryLoss::L1,
             x_quantile: 0.5,
             seed_decoder: false,
+            accel_dropout: 0.0,
         }
     }
 }
@@ -166,6 +174,7 @@ impl Trainer {
             bail!("batch size and epochs must be at least 1");
         }
         check_objective(cfg.trajectory_loss, cfg.x_quantile)?;
+        check_accel_dropout(cfg.accel_dropout, cfg.model.status_dim)?;
         if dir.join("state.json").exists() {
             bail!("{} already holds a run: resume it, or pick another directory", dir.display());
         }
@@ -265,13 +274,15 @@ impl Trainer {
                 let (terms, traj, target) = match &cache {
                     Some(cache) => {
                         let b = Fused::batch(cache, idx)?;
-                        let (traj, states, logits) = self.model.forward_from_fused(&b.fused, &b.status, true)?;
+                        let status = mask_acceleration(&b.status, self.cfg.accel_dropout)?;
+                        let (traj, states, logits) = self.model.forward_from_fused(&b.fused, &status, true)?;
                         (decoder_loss(&traj, &states, &logits, &b.targets, w)?, traj, b.targets.trajectory)
                     }
                     None => {
                         let paths: Vec<&Path> = idx.iter().map(|&k| train[k].path.as_path()).collect();
                         let b = load_batch(&paths, &dev)?;
-                        let out = self.model.forward_t(&b.camera, &b.lidar, &b.status, true)?;
+                        let status = mask_acceleration(&b.status, self.cfg.accel_dropout)?;
+                        let out = self.model.forward_t(&b.camera, &b.lidar, &status, true)?;
                         (transfuser_loss(&out, &b.targets, w)?, out.trajectory, b.targets.trajectory)
                     }
                 };
@@ -435,6 +446,38 @@ impl Fused {
             },
         })
     }
+}
+
+/// Where NAVSIM's status vector keeps the acceleration: after the 4 command values and the 2 velocity ones.
+const ACCEL: std::ops::Range<usize> = 6..8;
+
+/// Refuses an acceleration dropout outside [0, 1) or on a status without NAVSIM's 8 values.
+pub(super) fn check_accel_dropout(p: f64, status_dim: usize) -> Result<()> {
+    if !(0.0..1.0).contains(&p) {
+        bail!("the acceleration dropout must lie in [0, 1), got {p}");
+    }
+    if p > 0.0 && status_dim != crate::features::STATUS_LEN {
+        bail!(
+            "the acceleration dropout needs NAVSIM's {}-value status, the model has {status_dim}",
+            crate::features::STATUS_LEN
+        );
+    }
+    Ok(())
+}
+
+/// `status` `[B, 8]` with the acceleration of each row zeroed with probability `p` (a draw per row from
+/// the mask generator, so a run replays; nothing is drawn at `p` = 0, so runs without it are unchanged).
+pub(super) fn mask_acceleration(status: &Tensor, p: f64) -> Result<Tensor> {
+    if p <= 0.0 {
+        return Ok(status.clone());
+    }
+    let (b, n) = status.dims2()?;
+    let keep = rng::uniform((b, 1), status.device())?.ge(p)?.to_dtype(status.dtype())?;
+    let is_accel: Vec<f32> = (0..n).map(|j| if ACCEL.contains(&j) { 1.0 } else { 0.0 }).collect();
+    let is_accel = Tensor::from_vec(is_accel, (1, n), status.device())?.to_dtype(status.dtype())?;
+    // factor = 1 off the acceleration columns, keep[b] on them.
+    let factor = (keep.broadcast_mul(&is_accel)? - is_accel.affine(1.0, -1.0)?.broadcast_as((b, n))?)?;
+    Ok(status.mul(&factor)?)
 }
 
 /// Names of the parts that frozen trunks keep fixed: the trunks, fusion and FPN, and the BEV semantic head.
