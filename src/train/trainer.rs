@@ -68,9 +68,10 @@ pub struct TrainConfig {
     pub seed_decoder: bool,
     /// The probability, per training sample and step, of zeroing the status's acceleration (a_x, a_y)
     /// before the network reads it (0: never). A status whose acceleration already says that the driver
-    /// brakes or turns lets the decoder plan without looking; zeroing it in some samples makes it find
-    /// the lead vehicle and the road's bend in the sensors, as it must when a client sends a zero
-    /// acceleration (README, "A status that does not say it all"). Inference never masks.
+    /// brakes or turns lets the decoder plan without looking; zeroing it in some samples asks the network
+    /// to find the lead vehicle and the road's bend in the sensors, as it must when a client sends a zero
+    /// acceleration. On frozen trunks the decoder alone does not manage it (README, "A status that does
+    /// not say it all"). Inference never masks.
     #[serde(default)]
     pub accel_dropout: f64,
 }
