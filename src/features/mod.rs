@@ -55,6 +55,8 @@ pub const CAMERA_SHAPE: [usize; 3] = [CAMERA_CHANNELS, CAMERA_HEIGHT, CAMERA_WID
 pub const LIDAR_SIZE: usize = 256;
 /// Length of the status feature.
 pub const STATUS_LEN: usize = 8;
+/// Where the status feature keeps the ego's acceleration (after the 4 command and 2 velocity values).
+pub const STATUS_ACCELERATION: std::ops::Range<usize> = 6..8;
 
 /// The default of `--max-lidar-points` (a nuPlan merged sweep has ~100k-200k points).
 pub const DEFAULT_MAX_LIDAR_POINTS: usize = 1_000_000;

@@ -5,7 +5,7 @@
 use crate::scene::Violations;
 use crate::scene::sensors::{DrivingCommand, EgoStatus};
 
-use super::STATUS_LEN;
+use super::{STATUS_ACCELERATION, STATUS_LEN};
 
 /// Index of `command` in NAVSIM's one-hot: left 0, straight 1, right 2, unknown 3.
 pub fn command_index(command: DrivingCommand) -> usize {
@@ -36,7 +36,7 @@ pub fn status_feature(status: &EgoStatus, violations: &mut Violations) -> [f32; 
     let mut out = [0.0; STATUS_LEN];
     out[command_index(status.command)] = 1.0;
     out[4..6].copy_from_slice(&status.velocity);
-    out[6..8].copy_from_slice(&status.acceleration);
+    out[STATUS_ACCELERATION].copy_from_slice(&status.acceleration);
     out
 }
 

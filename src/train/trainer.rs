@@ -17,6 +17,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
+use crate::features::{STATUS_ACCELERATION, STATUS_LEN};
 use crate::model::weights::{self, Prng};
 use crate::model::{ConvBackend, DramaModel, ModelConfig, ModelOutput, Precision, rng};
 use crate::render::chart;
@@ -449,19 +450,13 @@ impl Fused {
     }
 }
 
-/// Where NAVSIM's status vector keeps the acceleration: after the 4 command values and the 2 velocity ones.
-const ACCEL: std::ops::Range<usize> = 6..8;
-
 /// Refuses an acceleration dropout outside [0, 1) or on a status without NAVSIM's 8 values.
 pub(super) fn check_accel_dropout(p: f64, status_dim: usize) -> Result<()> {
     if !(0.0..1.0).contains(&p) {
         bail!("the acceleration dropout must lie in [0, 1), got {p}");
     }
-    if p > 0.0 && status_dim != crate::features::STATUS_LEN {
-        bail!(
-            "the acceleration dropout needs NAVSIM's {}-value status, the model has {status_dim}",
-            crate::features::STATUS_LEN
-        );
+    if p > 0.0 && status_dim != STATUS_LEN {
+        bail!("the acceleration dropout needs NAVSIM's {STATUS_LEN}-value status, the model has {status_dim}");
     }
     Ok(())
 }
@@ -472,13 +467,11 @@ pub(super) fn mask_acceleration(status: &Tensor, p: f64) -> Result<Tensor> {
     if p <= 0.0 {
         return Ok(status.clone());
     }
-    let (b, n) = status.dims2()?;
+    let b = status.dim(0)?;
     let keep = rng::uniform((b, 1), status.device())?.ge(p)?.to_dtype(status.dtype())?;
-    let is_accel: Vec<f32> = (0..n).map(|j| if ACCEL.contains(&j) { 1.0 } else { 0.0 }).collect();
-    let is_accel = Tensor::from_vec(is_accel, (1, n), status.device())?.to_dtype(status.dtype())?;
-    // factor = 1 off the acceleration columns, keep[b] on them.
-    let factor = (keep.broadcast_mul(&is_accel)? - is_accel.affine(1.0, -1.0)?.broadcast_as((b, n))?)?;
-    Ok(status.mul(&factor)?)
+    let (start, len) = (STATUS_ACCELERATION.start, STATUS_ACCELERATION.len());
+    let accel = status.narrow(1, start, len)?.broadcast_mul(&keep)?;
+    Ok(Tensor::cat(&[status.narrow(1, 0, start)?, accel], 1)?)
 }
 
 /// Names of the parts that frozen trunks keep fixed: the trunks, fusion and FPN, and the BEV semantic head.
